@@ -1,0 +1,211 @@
+"""Correspondence operations on dense descriptor maps.
+
+Pure tensor functions, batched over images ``B`` and query points ``N``; they know no model.
+Coordinate conventions are in ``docs/conventions.md``: points are ``(x, y)`` input-image pixels,
+``(0, 0)`` the centre of the top-left pixel; a stride-``s`` map's cell ``i`` is centred at input
+pixel ``s * i + (s - 1) / 2``.
+
+The matching distribution of a query descriptor ``d`` over a descriptor map ``D_B`` is
+``P(x, y) = softmax_xy(<d, D_B[x, y]> / tau)`` (cosine similarity of unit vectors); its spatial
+expectation is the predicted location and its variance the (un)certainty.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+import torch.nn.functional as F
+
+from cyclecorr.utils import check_shape
+
+VARIANCE_UNITS = ("cells", "pixels", "normalized")
+
+
+class MatchDistribution(NamedTuple):
+    """Result of matching ``N`` query descriptors against a descriptor map.
+
+    prob: ``(B, N, h, w)`` probabilities (sum to 1 over ``h, w``).
+    mean: ``(B, N, 2)`` spatial expectation ``(x, y)`` in input pixels.
+    var: ``(B, N, 2)`` variances ``(sigma_x^2, sigma_y^2)`` in input pixels squared.
+    """
+
+    prob: torch.Tensor
+    mean: torch.Tensor
+    var: torch.Tensor
+
+
+def cell_to_pixel(cells: torch.Tensor, stride: int) -> torch.Tensor:
+    """Map coordinates in units of a stride-``stride`` map's cells to input pixels."""
+    return cells * stride + (stride - 1) / 2.0
+
+
+def pixel_to_cell(points: torch.Tensor, stride: int) -> torch.Tensor:
+    """Map input-pixel coordinates to (fractional) cell coordinates of a stride-``stride`` map."""
+    return (points - (stride - 1) / 2.0) / stride
+
+
+def cell_centers(h: int, w: int, stride: int, device=None, dtype=torch.float32):
+    """Input-pixel centres of a ``h x w`` stride-``stride`` map: ``xs (w,)`` and ``ys (h,)``."""
+    xs = cell_to_pixel(torch.arange(w, device=device, dtype=dtype), stride)
+    ys = cell_to_pixel(torch.arange(h, device=device, dtype=dtype), stride)
+    return xs, ys
+
+
+def sample_descriptors(
+    desc: torch.Tensor, points: torch.Tensor, stride: int = 1, normalize: bool = True
+) -> torch.Tensor:
+    """Bilinearly sample descriptors at sub-pixel points.
+
+    Args:
+        desc: ``(B, D, h, w)`` descriptor map of stride ``stride``.
+        points: ``(B, N, 2)`` points ``(x, y)`` in input pixels. Points beyond the outermost cell
+            centres take the border value.
+        stride: the map's output stride relative to the input image.
+        normalize: re-normalise the interpolated vectors to unit length.
+
+    Returns:
+        ``(B, N, D)`` descriptors.
+    """
+    check_shape("desc", desc, (None, None, None, None))
+    check_shape("points", points, (desc.shape[0], None, 2))
+    _, _, h, w = desc.shape
+    cells = pixel_to_cell(points.to(desc.dtype), stride)
+    # grid_sample with align_corners=True puts -1 / +1 on the first / last cell centre.
+    scale = cells.new_tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)])
+    grid = (cells * scale - 1.0).unsqueeze(2)  # B, N, 1, 2
+    out = F.grid_sample(desc, grid, mode="bilinear", padding_mode="border", align_corners=True)
+    out = out.squeeze(3).transpose(1, 2)  # B, N, D
+    return F.normalize(out, dim=-1) if normalize else out
+
+
+def similarity_heatmap(queries: torch.Tensor, desc: torch.Tensor) -> torch.Tensor:
+    """Cosine similarity of ``N`` unit query descriptors with every cell of a map.
+
+    Args:
+        queries: ``(B, N, D)`` unit descriptors.
+        desc: ``(B, D, h, w)`` unit descriptor map.
+
+    Returns:
+        ``(B, N, h, w)`` similarities in ``[-1, 1]``.
+    """
+    check_shape("queries", queries, (None, None, None))
+    check_shape("desc", desc, (queries.shape[0], queries.shape[2], None, None))
+    b, d, h, w = desc.shape
+    sim = torch.bmm(queries, desc.reshape(b, d, h * w))
+    return sim.reshape(b, queries.shape[1], h, w)
+
+
+def heatmap_softmax(similarity: torch.Tensor, temperature: float = 0.03) -> torch.Tensor:
+    """Temperature softmax over all cells: ``(B, N, h, w) -> (B, N, h, w)``, computed in float32."""
+    if temperature <= 0:
+        raise ValueError(f"temperature must be positive, got {temperature}")
+    b, n, h, w = similarity.shape
+    logits = similarity.float().reshape(b, n, h * w) / temperature
+    return torch.softmax(logits, dim=-1).reshape(b, n, h, w)
+
+
+def spatial_expectation(prob: torch.Tensor, stride: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """Spatial expectation and variance of distributions over a stride-``stride`` map.
+
+    Args:
+        prob: ``(B, N, h, w)`` probabilities.
+        stride: output stride of the map (cell centres as in ``cell_to_pixel``).
+
+    Returns:
+        mean ``(B, N, 2)`` ``(x, y)`` in input pixels, and var ``(B, N, 2)``
+        ``(sigma_x^2, sigma_y^2)`` in input pixels squared.
+    """
+    check_shape("prob", prob, (None, None, None, None))
+    h, w = prob.shape[-2:]
+    xs, ys = cell_centers(h, w, stride, device=prob.device, dtype=prob.dtype)
+    px = prob.sum(dim=-2)  # B, N, w: marginal over columns
+    py = prob.sum(dim=-1)  # B, N, h
+    mx = (px * xs).sum(-1)
+    my = (py * ys).sum(-1)
+    # Central second moments: no E[x^2] - E[x]^2 cancellation.
+    vx = (px * (xs - mx.unsqueeze(-1)) ** 2).sum(-1)
+    vy = (py * (ys - my.unsqueeze(-1)) ** 2).sum(-1)
+    return torch.stack([mx, my], dim=-1), torch.stack([vx, vy], dim=-1)
+
+
+def expected_descriptor(prob: torch.Tensor, desc: torch.Tensor, normalize: bool = True) -> torch.Tensor:
+    """Probability-weighted mean descriptor of a map, re-normalised to unit length.
+
+    Args:
+        prob: ``(B, N, h, w)`` probabilities.
+        desc: ``(B, D, h, w)`` descriptor map.
+
+    Returns:
+        ``(B, N, D)`` expected descriptors.
+    """
+    check_shape("prob", prob, (None, None, None, None))
+    check_shape("desc", desc, (prob.shape[0], None, prob.shape[2], prob.shape[3]))
+    b, d, h, w = desc.shape
+    out = torch.bmm(prob.reshape(b, -1, h * w).to(desc.dtype), desc.reshape(b, d, h * w).transpose(1, 2))
+    return F.normalize(out.float(), dim=-1) if normalize else out
+
+
+def match_distribution(
+    queries: torch.Tensor, desc: torch.Tensor, stride: int = 1, temperature: float = 0.03
+) -> MatchDistribution:
+    """Matching distribution of ``(B, N, D)`` queries over a ``(B, D, h, w)`` map, with its
+    spatial expectation and variance (see ``MatchDistribution``)."""
+    prob = heatmap_softmax(similarity_heatmap(queries, desc), temperature)
+    mean, var = spatial_expectation(prob, stride)
+    return MatchDistribution(prob, mean, var)
+
+
+def variance_in_unit(var_px: torch.Tensor, unit: str, stride: int, image_size: tuple[int, int]) -> torch.Tensor:
+    """Convert variances from input pixels squared to ``unit``.
+
+    Args:
+        var_px: ``(..., 2)`` variances ``(sigma_x^2, sigma_y^2)`` in input pixels squared.
+        unit: ``"cells"`` (stride cells squared), ``"pixels"`` or ``"normalized"`` (coordinates
+            scaled so the image spans ``[-1, 1]``).
+        stride: the map's stride (for ``"cells"``).
+        image_size: ``(H, W)`` of the input image (for ``"normalized"``).
+    """
+    if unit == "pixels":
+        return var_px
+    if unit == "cells":
+        return var_px / float(stride) ** 2
+    if unit == "normalized":
+        h, w = image_size
+        scale = var_px.new_tensor([(2.0 / max(w - 1, 1)) ** 2, (2.0 / max(h - 1, 1)) ** 2])
+        return var_px * scale
+    raise ValueError(f"unknown variance unit {unit!r}; choose one of {VARIANCE_UNITS}")
+
+
+def argmax_match(
+    queries: torch.Tensor, desc: torch.Tensor, stride: int = 1, max_elements: int = 2**25
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Nearest neighbour (highest cosine similarity) of each query in a descriptor map.
+
+    Processes the queries in chunks so that at most ``max_elements`` similarities exist at once,
+    which keeps full-resolution maps (e.g. 1024 x 768 pixels) within memory.
+
+    Args:
+        queries: ``(B, N, D)`` unit descriptors.
+        desc: ``(B, D, h, w)`` unit descriptor map of stride ``stride``.
+
+    Returns:
+        points ``(B, N, 2)`` ``(x, y)`` in input pixels of the best cells, and their similarity
+        ``(B, N)``.
+    """
+    check_shape("queries", queries, (None, None, None))
+    check_shape("desc", desc, (queries.shape[0], queries.shape[2], None, None))
+    b, d, h, w = desc.shape
+    n = queries.shape[1]
+    flat = desc.reshape(b, d, h * w)
+    chunk = max(1, max_elements // max(b * h * w, 1))
+    scores, indices = [], []
+    for start in range(0, n, chunk):  # chunks of queries, not a loop per keypoint
+        sim = torch.bmm(queries[:, start : start + chunk].to(flat.dtype), flat)
+        s, i = sim.max(dim=-1)
+        scores.append(s)
+        indices.append(i)
+    score = torch.cat(scores, 1) if scores else queries.new_zeros(b, 0)
+    index = torch.cat(indices, 1) if indices else torch.zeros(b, 0, dtype=torch.long, device=desc.device)
+    cells = torch.stack([index % w, index // w], dim=-1).to(torch.float32)
+    return cell_to_pixel(cells, stride), score.float()

@@ -1,0 +1,119 @@
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from cyclecorr.ops import correspondence as C
+
+
+def unique_descriptors(h, w, d=64, dtype=torch.float32):
+    """Random unit descriptors (distinct per cell with overwhelming probability)."""
+    g = torch.Generator().manual_seed(0)
+    return F.normalize(torch.randn(1, d, h, w, generator=g, dtype=dtype), dim=1)
+
+
+@pytest.mark.parametrize("stride", [1, 8])
+def test_cell_pixel_roundtrip(stride):
+    cells = torch.tensor([[0.0, 0.0], [3.0, 2.5]])
+    px = C.cell_to_pixel(cells, stride)
+    assert torch.allclose(C.pixel_to_cell(px, stride), cells)
+    assert px[0, 0] == (stride - 1) / 2
+
+
+def test_one_hot_expectation_and_zero_variance(device, dtype):
+    prob = torch.zeros(2, 3, 5, 7, device=device, dtype=dtype)
+    locs = [(1, 4), (0, 0), (4, 6)]  # (row, col)
+    for b in range(2):
+        for n, (r, c) in enumerate(locs):
+            prob[b, n, r, c] = 1
+    mean, var = C.spatial_expectation(prob, stride=8)
+    expected = torch.tensor([[8 * c + 3.5, 8 * r + 3.5] for r, c in locs], dtype=dtype, device=device)
+    assert torch.allclose(mean, expected.expand(2, -1, -1))
+    assert var.abs().max() < 1e-9
+
+
+def test_uniform_heatmap_centre_and_variance(dtype):
+    h, w, s = 6, 10, 8
+    prob = torch.full((1, 1, h, w), 1.0 / (h * w), dtype=dtype)
+    mean, var = C.spatial_expectation(prob, stride=s)
+    # Centre of the image in input pixels: (W - 1) / 2 with W = s * w.
+    assert torch.allclose(mean[0, 0], torch.tensor([(s * w - 1) / 2, (s * h - 1) / 2], dtype=dtype))
+    # Discrete uniform over n cells spaced s apart: s^2 (n^2 - 1) / 12.
+    assert torch.allclose(var[0, 0], torch.tensor([s**2 * (w**2 - 1) / 12, s**2 * (h**2 - 1) / 12], dtype=dtype))
+
+
+def test_expected_descriptor_of_one_hot_is_that_descriptor():
+    desc = unique_descriptors(4, 5)
+    prob = torch.zeros(1, 2, 4, 5)
+    prob[0, 0, 2, 3] = 1
+    prob[0, 1, 0, 1] = 1
+    out = C.expected_descriptor(prob, desc)
+    assert torch.allclose(out[0, 0], desc[0, :, 2, 3], atol=1e-6)
+    assert torch.allclose(out[0, 1], desc[0, :, 0, 1], atol=1e-6)
+    assert torch.allclose(out.norm(dim=-1), torch.ones(1, 2))
+
+
+@pytest.mark.parametrize("stride", [1, 8])
+def test_sample_at_cell_centres_is_exact(stride, dtype):
+    desc = unique_descriptors(4, 6, dtype=dtype)
+    cells = torch.tensor([[[0, 0], [5, 3], [2, 1]]], dtype=dtype)
+    out = C.sample_descriptors(desc, C.cell_to_pixel(cells, stride), stride)
+    for n, (x, y) in enumerate(cells[0].long().tolist()):
+        assert torch.allclose(out[0, n], desc[0, :, y, x], atol=1e-6)
+
+
+def test_sample_between_cells_is_bilinear():
+    desc = torch.zeros(1, 2, 1, 2)
+    desc[0, 0, 0, 0] = 1.0
+    desc[0, 1, 0, 1] = 1.0
+    out = C.sample_descriptors(desc, torch.tensor([[[0.5, 0.0]]]), stride=1, normalize=False)
+    assert torch.allclose(out, torch.tensor([[[0.5, 0.5]]]))
+
+
+def test_self_matching_recovers_points():
+    """Unique descriptors matched against their own map: expectation and argmax at the point."""
+    desc = unique_descriptors(12, 16)
+    cells = torch.tensor([[[3, 4], [15, 11], [0, 0]]], dtype=torch.float32)
+    pts = C.cell_to_pixel(cells, 8)
+    q = C.sample_descriptors(desc, pts, 8)
+    dist = C.match_distribution(q, desc, stride=8, temperature=0.03)
+    assert torch.allclose(dist.mean, pts, atol=0.5)
+    assert torch.allclose(dist.prob.sum((-1, -2)), torch.ones(1, 3))
+    best, score = C.argmax_match(q, desc, stride=8)
+    assert torch.equal(best, pts)
+    assert torch.allclose(score, torch.ones(1, 3), atol=1e-5)
+
+
+def test_argmax_chunking_matches_unchunked():
+    desc = unique_descriptors(9, 11)
+    q = F.normalize(torch.randn(1, 37, 64), dim=-1)
+    a, sa = C.argmax_match(q, desc, max_elements=99 * 5)
+    b, sb = C.argmax_match(q, desc)
+    assert torch.equal(a, b) and torch.allclose(sa, sb)
+
+
+def test_variance_units():
+    var = torch.tensor([[64.0, 128.0]])
+    assert torch.allclose(C.variance_in_unit(var, "cells", 8, (240, 320)), torch.tensor([[1.0, 2.0]]))
+    assert torch.equal(C.variance_in_unit(var, "pixels", 8, (240, 320)), var)
+    norm = C.variance_in_unit(var, "normalized", 8, (241, 321))
+    assert torch.allclose(norm, torch.tensor([[64.0 / 160**2, 128.0 / 120**2]]))
+    with pytest.raises(ValueError, match="unknown variance unit"):
+        C.variance_in_unit(var, "metres", 8, (1, 1))
+
+
+def test_shape_errors_are_clear():
+    with pytest.raises(ValueError, match="points: expected shape"):
+        C.sample_descriptors(torch.zeros(1, 4, 3, 3), torch.zeros(1, 5, 3))
+    with pytest.raises(ValueError, match="temperature"):
+        C.heatmap_softmax(torch.zeros(1, 1, 2, 2), 0.0)
+
+
+def test_gradients_flow_through_expectation():
+    desc = unique_descriptors(5, 5).requires_grad_(True)
+    q = C.sample_descriptors(desc, torch.tensor([[[10.0, 12.0]]]), 8)
+    dist = C.match_distribution(q, desc, 8)
+    dist.mean.sum().backward()
+    assert desc.grad is not None and torch.isfinite(desc.grad).all()
+    assert math.isfinite(float(dist.var.sum().detach()))
