@@ -13,6 +13,8 @@ import sys
 
 # name -> module; the order is the order in ``cyclecorr --help``.
 COMMANDS = {
+    "train": "cyclecorr.commands.train",
+    "evaluate": "cyclecorr.commands.evaluate",
 }
 
 

@@ -1,0 +1,73 @@
+"""``cyclecorr train``: argument parsing for cyclecorr.train.run.train."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+HELP = "train a descriptor network (cycle, identical, cycle+identical or distributional loss)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", help="folder of images (recursive), an image list file, or an RGB-D / pairs folder")
+    p.add_argument("--loss", choices=["cycle", "identical", "cycle+identical", "distributional"], help="default: cycle")
+    p.add_argument("--config", default=None, help="preset (paper, cpu) or a YAML file; default: built-in paper defaults")
+    p.add_argument("--out", help="output folder (checkpoints, logs, model.safetensors)")
+    p.add_argument("--kind", choices=["unordered", "correspondences", "rgbd"], help="data kind (default unordered)")
+    p.add_argument("--backbone", help="backbone name (see cyclecorr.models.list_backbones())")
+    p.add_argument("--init", help="start from this model (weights only): .safetensors or training .ckpt")
+    p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"), help="training resolution")
+    p.add_argument("--steps", type=int, help="stop after this many optimizer steps")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batches-per-epoch", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--devices", help="number of devices, or auto")
+    p.add_argument("--num-nodes", type=int)
+    p.add_argument("--strategy", help="auto, ddp, ... (Lightning strategies; ddp for multi-GPU/multi-node)")
+    p.add_argument("--accelerator", help="auto, cpu, gpu")
+    p.add_argument("--masks", help="folder of foreground masks (same stems as the images)")
+    p.add_argument("--foreground-fraction", type=float, help="fraction of points drawn on the foreground")
+    p.add_argument("--resume", default="auto", help="auto (default: continue OUT/checkpoints/last.ckpt), a .ckpt path, or none")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config value, e.g. loss.quantile=0.5")
+    p.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
+
+
+def run(args: argparse.Namespace) -> int:
+    import yaml
+
+    from cyclecorr.train.config import build_config, nested, parse_override
+
+    shortcuts = {
+        "data.root": args.data,
+        "loss.name": args.loss,
+        "out": args.out,
+        "data.kind": args.kind,
+        "model.backbone": args.backbone,
+        "init": args.init,
+        "data.size": list(args.size) if args.size else None,
+        "trainer.max_steps": args.steps,
+        "trainer.epochs": args.epochs,
+        "trainer.batches_per_epoch": args.batches_per_epoch,
+        "trainer.batch_size": args.batch_size,
+        "optim.lr": args.lr,
+        "trainer.devices": int(args.devices) if args.devices and args.devices.isdigit() else args.devices,
+        "trainer.num_nodes": args.num_nodes,
+        "trainer.strategy": args.strategy,
+        "trainer.accelerator": args.accelerator,
+        "data.masks": args.masks,
+        "sampling.foreground_fraction": args.foreground_fraction,
+    }
+    overrides = [nested(key, value) for key, value in shortcuts.items() if value is not None]
+    overrides += [parse_override(item) for item in args.set]
+    conf = build_config(args.config, overrides)
+    if args.print_config:
+        print(yaml.safe_dump(conf, sort_keys=False))
+        return 0
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from cyclecorr.train.run import train
+
+    resume = None if args.resume in ("none", "no", "") else args.resume
+    path = train(conf, resume=resume)
+    print(f"model written to {path}")
+    return 0

@@ -1,0 +1,6 @@
+# Short CPU runs: EfficientNet-Lite0 with the offline ImageNet weights, small images, and a larger
+# learning rate (METHOD_NOTES item 3: in 100-step CPU probes 3e-4 beat the paper's 3e-5).
+model: {backbone: efficientnet_lite0, dim: 64, pretrained: true}
+data: {size: [240, 320], num_workers: 1}
+optim: {lr: 3.0e-4}
+trainer: {batch_size: 4, batches_per_epoch: 200, epochs: 1, checkpoint_every: 100, log_every: 5}

@@ -1,0 +1,1 @@
+"""Training: config defaults, the Lightning module, and the run builder."""

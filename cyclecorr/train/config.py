@@ -1,0 +1,102 @@
+"""Training configuration: defaults (the paper's numbers), presets and command-line overrides.
+
+A configuration is a nested dict. ``DEFAULT_CONF`` holds the paper's settings; the YAML presets in
+``cyclecorr/configs/`` (``paper.yaml``: GPU, ResNet-50; ``cpu.yaml``: EfficientNet-Lite0, small
+images, a CPU learning rate) override parts of it, and ``--set key.sub=value`` overrides single
+values. Unknown keys are errors.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from cyclecorr.utils import merge_conf
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+
+DEFAULT_CONF: dict[str, Any] = {
+    "model": {"backbone": "resnet50", "dim": 64, "pretrained": True, "weights": None},
+    "loss": {
+        "name": "cycle",  # cycle | identical | cycle+identical | distributional
+        "temperature": 0.03,
+        "quantile": 0.35,
+        "quantile_drop": True,
+        "variance_scaling": True,
+        "variance_unit": "cells",  # cells | pixels | normalized (METHOD_NOTES item 1)
+        "weight_identical": 0.1,  # lambda of cycle+identical
+        "reduction": "mean",
+    },
+    "data": {
+        "root": None,  # folder of images or a text file listing them
+        "kind": "unordered",  # unordered | correspondences | rgbd
+        "size": [480, 640],  # training resolution (H, W): keep aspect, scale to cover, crop
+        "pairs": None,  # optional pair list file (unordered kind)
+        "masks": None,  # optional folder of foreground masks (same file stems)
+        "num_workers": 2,
+        "rgbd": {"gaps": [1, 10], "points": 500},
+    },
+    "augment": {},  # PairAugmentation conf overrides (cyclecorr.geometry.augment)
+    "sampling": {"num_points": 500, "foreground_fraction": 0.0},
+    "optim": {"lr": 3.0e-5, "weight_decay": 0.01},
+    "trainer": {
+        "batch_size": 4,
+        "batches_per_epoch": 2000,
+        "epochs": 10,
+        "max_steps": -1,
+        "precision": "auto",  # auto: 16-mixed on GPU, 32-true on CPU
+        "accelerator": "auto",
+        "devices": "auto",
+        "num_nodes": 1,
+        "strategy": "auto",  # ddp for multi-GPU / multi-node (torchrun or SLURM)
+        "checkpoint_every": 500,  # steps
+        "log_every": 10,  # steps
+        "seed": 0,
+        "progress_bar": True,
+    },
+    # Start from an earlier model (weights only, fresh optimizer; METHOD_NOTES item 4): a cyclecorr
+    # .safetensors checkpoint or a training .ckpt.
+    "init": None,
+    "out": "runs/cyclecorr",
+}
+
+PRESETS = ("paper", "cpu")
+
+
+def load_preset(name_or_path: str) -> dict[str, Any]:
+    """A preset by name (``paper``, ``cpu``) or a YAML file path."""
+    path = CONFIG_DIR / f"{name_or_path}.yaml" if name_or_path in PRESETS else Path(name_or_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"config {name_or_path!r} not found (presets: {PRESETS}, or a YAML file)")
+    with open(path) as f:
+        conf = yaml.safe_load(f) or {}
+    if not isinstance(conf, dict):
+        raise ValueError(f"{path}: a config file must hold a mapping, got {type(conf).__name__}")
+    return conf
+
+
+def nested(key: str, value: Any) -> dict[str, Any]:
+    """``nested("a.b", 3)`` -> ``{"a": {"b": 3}}``."""
+    *parents, last = key.strip().split(".")
+    out: dict[str, Any] = {last: value}
+    for part in reversed(parents):
+        out = {part: out}
+    return out
+
+
+def parse_override(item: str) -> dict[str, Any]:
+    """``"a.b=3"`` -> ``{"a": {"b": 3}}``; values are parsed as YAML (numbers, lists, null, ...)."""
+    if "=" not in item:
+        raise ValueError(f"override {item!r} must look like key.sub=value")
+    key, value = item.split("=", 1)
+    return nested(key, yaml.safe_load(value))
+
+
+def build_config(preset: str | None = None, overrides: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """Defaults, then the preset, then each override (later wins)."""
+    conf = merge_conf(DEFAULT_CONF, load_preset(preset) if preset else None)
+    for override in overrides or []:
+        conf = merge_conf(conf, override)
+    return conf

@@ -1,0 +1,146 @@
+"""The Lightning module: one training step of any cyclecorr loss.
+
+Unordered images (identical view, cycle, cycle + identical):
+
+* A is the loaded image with colour jitter only; A^ is A under a random geometric + colour
+  augmentation with the known map ``A -> A^``; B is another image of the set, augmented
+  independently (its map is never needed).
+* ``N`` points are sampled in A where the map lands on real pixels of A^ (never on fill), and
+  mapped exactly.
+* One backbone forward over the stacked ``[A, A^, B]`` gives stride-8 descriptor maps; the loss
+  is computed on those (the paper trains on the low-resolution maps).
+
+Given correspondences (``data.kind`` ``correspondences`` or ``rgbd``): the distributional loss from
+A's points to their ground-truth locations in B.
+
+A step whose loss is not finite is skipped (no optimizer update) and counted.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+from kornia.augmentation import ColorJitter
+
+from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
+from cyclecorr.losses import create_loss
+from cyclecorr.losses.base import masked_mean
+from cyclecorr.models import create_model
+
+
+def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
+    """The loss section of a training config, in the form the chosen loss class takes."""
+    c = conf["loss"]
+    cycle = {k: c[k] for k in ("temperature", "quantile", "quantile_drop", "variance_scaling", "variance_unit", "reduction")}
+    identical = {k: c[k] for k in ("temperature", "reduction")}
+    if c["name"] == "cycle":
+        return cycle
+    if c["name"] in ("identical", "distributional"):
+        return identical
+    if c["name"] == "cycle+identical":
+        return {"weight_identical": c["weight_identical"], "cycle": cycle, "identical": identical}
+    raise ValueError(f"unknown loss {c['name']!r}; choose cycle, identical, cycle+identical or distributional")
+
+
+class DescriptorTrainer(pl.LightningModule):
+    """Trains a ``DescriptorNet`` with the loss named in ``conf["loss"]["name"]``."""
+
+    def __init__(self, conf: dict[str, Any]):
+        super().__init__()
+        self.save_hyperparameters({"conf": conf})
+        self.conf = conf
+        m = conf["model"]
+        self.model = create_model(m["backbone"], dim=m["dim"], pretrained=m["pretrained"], weights=m["weights"])
+        self.loss_name = conf["loss"]["name"]
+        self.loss = create_loss(self.loss_name, loss_conf(conf), stride=self.model.stride)
+        self.supervised = self.loss_name == "distributional"
+        if not self.supervised:
+            self.augment = PairAugmentation(conf["augment"])
+            self.jitter_a = ColorJitter(brightness=0.2, contrast=0.2, p=1.0)
+        self.skipped_steps = 0  # non-finite losses
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.model(images)
+
+    # -- one step -----------------------------------------------------------------------------
+    def unordered_inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """Augment, sample points, describe: the loss inputs for identical / cycle / combined."""
+        image_a, image_b = batch["image_a"], batch["image_b"]
+        mask_a = batch.get("mask_a")
+        with torch.no_grad():
+            a = self.jitter_a(image_a)
+            view_ahat = self.augment(image_a, mask_a)
+            b = self.augment(image_b).image
+            sample = sample_keypoints(
+                view_ahat,
+                self.conf["sampling"]["num_points"],
+                foreground=mask_a,
+                foreground_fraction=self.conf["sampling"]["foreground_fraction"] if mask_a is not None else 0.0,
+            )
+        n = image_a.shape[0]
+        desc = self.model(torch.cat([a, view_ahat.image, b]))
+        return {
+            "desc_a": desc[:n],
+            "desc_ahat": desc[n : 2 * n],
+            "desc_b": desc[2 * n :],
+            "points_a": sample.points_a,
+            "points_ahat": sample.points_b,
+            "valid": sample.valid,
+            "on_foreground": sample.on_foreground if mask_a is not None else None,
+            "image_size": tuple(image_a.shape[-2:]),
+        }
+
+    def supervised_inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        n = batch["image_a"].shape[0]
+        desc = self.model(torch.cat([batch["image_a"], batch["image_b"]]))
+        return {
+            "desc_a": desc[:n],
+            "desc_b": desc[n:],
+            "points_a": batch["points_a"],
+            "points_b": batch["points_b"],
+            "valid": batch["valid"],
+        }
+
+    def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int):
+        data = self.supervised_inputs(batch) if self.supervised else self.unordered_inputs(batch)
+        out = self.loss(data)
+        logs = {f"train/{k}": v for k, v in out.diagnostics.items()}
+        logs.update(self.foreground_diagnostics(data, out.per_point))
+        if not torch.isfinite(out.loss):
+            self.skipped_steps += 1
+            self.log("train/skipped_steps", float(self.skipped_steps), on_step=True, sync_dist=False)
+            if self.trainer.world_size > 1:
+                # Every rank must take part in the all-reduce: a zero loss with zero gradients.
+                return sum((p * 0.0).sum() for p in self.parameters() if p.requires_grad)
+            return None  # Lightning skips the optimizer step
+        logs["train/loss"] = float(out.loss.detach())
+        logs["train/skipped_steps"] = float(self.skipped_steps)
+        self.log_dict(logs, on_step=True, batch_size=batch["image_a"].shape[0])
+        self.log("loss", out.loss.detach(), prog_bar=True, logger=False, batch_size=batch["image_a"].shape[0])
+        return out.loss
+
+    @staticmethod
+    def foreground_diagnostics(data: dict[str, Any], per_point: dict[str, torch.Tensor] | None) -> dict[str, float]:
+        """Where the points fall when foreground masks exist (static-background training)."""
+        fg = data.get("on_foreground")
+        if fg is None or per_point is None:
+            return {}
+        valid = data["valid"].bool()
+        fg = fg.bool() & valid
+        bg = ~fg & valid
+        keep = per_point.get("keep", valid)
+        logs = {
+            "train/fg/sampled_fraction": float(masked_mean(fg.float(), valid)),
+            "train/fg/kept_fraction": float(masked_mean(fg.float(), keep)),
+        }
+        if "variance" in per_point:
+            logs["train/fg/variance_fg"] = float(masked_mean(per_point["variance"], fg))
+            logs["train/fg/variance_bg"] = float(masked_mean(per_point["variance"], bg))
+        return logs
+
+    def configure_optimizers(self):
+        o = self.conf["optim"]
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        return torch.optim.AdamW(params, lr=o["lr"], weight_decay=o["weight_decay"])

@@ -1,0 +1,189 @@
+"""Build the data, the module and the Lightning trainer from a config, and run training.
+
+Output folder layout (``conf["out"]``)::
+
+    config.yaml               the full configuration of the run
+    checkpoints/last.ckpt     latest training state (weights, optimizer, step): resume point
+    checkpoints/step=*.ckpt   the checkpoint written every ``trainer.checkpoint_every`` steps
+    model.safetensors(.json)  the descriptor network alone (loads without training code)
+    tb/                       TensorBoard logs        csv/  the same scalars as CSV
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+import yaml
+from lightning.pytorch.callbacks import Callback, ModelCheckpoint, TQDMProgressBar
+from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+from safetensors.torch import load_file
+
+from cyclecorr.models import load_model, save_model
+from cyclecorr.train.module import DescriptorTrainer
+
+log = logging.getLogger("cyclecorr.train")
+
+
+def build_dataset(conf: dict[str, Any]):
+    d, t = conf["data"], conf["trainer"]
+    if d["root"] is None:
+        raise ValueError("no training data: set data.root (cyclecorr train --data DIR)")
+    length = t["batches_per_epoch"] * t["batch_size"]
+    size = tuple(d["size"])
+    if d["kind"] == "unordered":
+        from cyclecorr.data.folder import UnorderedImageDataset
+
+        return UnorderedImageDataset(
+            d["root"], size=size, pairs=d["pairs"], length=length, seed=t["seed"], masks=d["masks"]
+        )
+    if d["kind"] == "correspondences":
+        from cyclecorr.data.pairs import CorrespondenceDataset
+
+        return CorrespondenceDataset(d["root"], size=size, num_points=conf["sampling"]["num_points"], length=length)
+    if d["kind"] == "rgbd":
+        from cyclecorr.data.rgbd import RGBDCorrespondenceDataset
+
+        return RGBDCorrespondenceDataset(
+            d["root"], size=size, gaps=tuple(d["rgbd"]["gaps"]), num_points=d["rgbd"]["points"], length=length,
+            seed=t["seed"],
+        )
+    raise ValueError(f"unknown data.kind {d['kind']!r}; choose unordered, correspondences or rgbd")
+
+
+def check_loss_matches_data(conf: dict[str, Any]) -> None:
+    supervised = conf["loss"]["name"] == "distributional"
+    if supervised != (conf["data"]["kind"] != "unordered"):
+        raise ValueError(
+            f"loss {conf['loss']['name']!r} does not fit data.kind {conf['data']['kind']!r}: the distributional "
+            "loss needs correspondences (kind correspondences or rgbd); the other losses need unordered images"
+        )
+
+
+def load_initial_weights(module: DescriptorTrainer, path: str) -> None:
+    """Initialise the network from an earlier model: weights only, the optimizer starts fresh."""
+    p = Path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"init checkpoint {p} does not exist")
+    if p.suffix == ".ckpt":
+        state = torch.load(p, map_location="cpu", weights_only=True)["state_dict"]
+        state = {k[len("model.") :]: v for k, v in state.items() if k.startswith("model.")}
+    elif p.is_dir() or p.suffix == ".safetensors":
+        state = load_model(p).state_dict()
+    else:
+        state = load_file(str(p))
+    missing, unexpected = module.model.load_state_dict(state, strict=False)
+    if missing or unexpected:
+        raise ValueError(f"{p}: does not fit the model ({len(missing)} missing, {len(unexpected)} unexpected keys)")
+    log.info("initialised the network from %s (fresh optimizer)", p)
+
+
+class ExportModel(Callback):
+    """Writes ``model.safetensors`` next to every training checkpoint and at the end."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def _export(self, trainer: pl.Trainer, module: DescriptorTrainer) -> None:
+        if trainer.is_global_zero:
+            save_model(module.model, self.path)
+
+    def on_save_checkpoint(self, trainer, module, checkpoint) -> None:
+        self._export(trainer, module)
+
+    def on_train_end(self, trainer, module) -> None:
+        self._export(trainer, module)
+
+
+class CountSkippedImages(Callback):
+    """Logs how many unreadable images the dataset skipped."""
+
+    def on_train_epoch_end(self, trainer, module) -> None:
+        dataset = trainer.train_dataloader.dataset if trainer.train_dataloader is not None else None
+        skipped = getattr(dataset, "skipped", None)
+        if skipped is not None:
+            module.log("train/skipped_images", float(len(skipped)), sync_dist=False)
+
+
+def precision_for(conf: dict[str, Any]) -> str:
+    p = conf["trainer"]["precision"]
+    if p != "auto":
+        return str(p)
+    return "16-mixed" if torch.cuda.is_available() and conf["trainer"]["accelerator"] in ("auto", "gpu", "cuda") else "32-true"
+
+
+def train(conf: dict[str, Any], resume: str | None = "auto", extra_callbacks: list[Callback] | None = None) -> Path:
+    """Train as configured; returns the path of the exported ``model.safetensors``.
+
+    ``resume``: ``"auto"`` continues from ``OUT/checkpoints/last.ckpt`` when it exists (a killed run
+    started again with the same command goes on from its last checkpoint), a path resumes from that
+    training checkpoint, ``None`` starts anew.
+    """
+    check_loss_matches_data(conf)
+    t = conf["trainer"]
+    out = Path(conf["out"])
+    ckpt_dir = out / "checkpoints"
+    pl.seed_everything(t["seed"], workers=True)
+
+    ckpt_path = None
+    if resume == "auto":
+        ckpt_path = ckpt_dir / "last.ckpt" if (ckpt_dir / "last.ckpt").exists() else None
+    elif resume:
+        ckpt_path = Path(resume)
+        if not ckpt_path.exists():
+            raise FileNotFoundError(f"resume checkpoint {ckpt_path} does not exist")
+
+    dataset = build_dataset(conf)
+    loader = torch.utils.data.DataLoader(
+        dataset,
+        batch_size=t["batch_size"],
+        shuffle=True,
+        num_workers=conf["data"]["num_workers"],
+        drop_last=True,
+        persistent_workers=conf["data"]["num_workers"] > 0,
+    )
+    module = DescriptorTrainer(conf)
+    if conf["init"] and ckpt_path is None:
+        load_initial_weights(module, conf["init"])
+
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / "config.yaml", "w") as f:
+        yaml.safe_dump(conf, f, sort_keys=False)
+
+    callbacks: list[Callback] = [
+        ModelCheckpoint(
+            dirpath=ckpt_dir,
+            filename="{step}",
+            every_n_train_steps=t["checkpoint_every"],
+            save_last=True,
+            save_top_k=1,
+        ),
+        ExportModel(out / "model.safetensors"),
+        CountSkippedImages(),
+    ]
+    if t["progress_bar"]:
+        callbacks.append(TQDMProgressBar(refresh_rate=max(1, t["log_every"])))
+    callbacks += extra_callbacks or []
+    trainer = pl.Trainer(
+        default_root_dir=out,
+        max_epochs=t["epochs"],
+        max_steps=t["max_steps"],
+        limit_train_batches=t["batches_per_epoch"],
+        precision=precision_for(conf),
+        accelerator=t["accelerator"],
+        devices=t["devices"],
+        num_nodes=t["num_nodes"],
+        strategy=t["strategy"],
+        logger=[TensorBoardLogger(out, name="tb", version=""), CSVLogger(out, name="csv", version="")],
+        log_every_n_steps=t["log_every"],
+        callbacks=callbacks,
+        enable_progress_bar=bool(t["progress_bar"]),
+        enable_model_summary=False,
+    )
+    if ckpt_path is not None:
+        log.info("resuming from %s", ckpt_path)
+    trainer.fit(module, loader, ckpt_path=ckpt_path, weights_only=True)
+    return out / "model.safetensors"

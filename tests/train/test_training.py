@@ -1,0 +1,148 @@
+"""Short real training runs on real photos (CPU, small images, tens of steps)."""
+
+from __future__ import annotations
+
+import csv
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import lightning.pytorch as pl
+import pytest
+import torch
+
+from cyclecorr.models import load_model
+from cyclecorr.train.config import build_config, parse_override
+from cyclecorr.train.run import train
+
+
+def tiny_conf(data: Path, out: Path, **sets) -> dict:
+    overrides = [
+        "data.size=[96, 128]", "data.num_workers=0", "trainer.batch_size=2", "trainer.batches_per_epoch=30",
+        "trainer.epochs=1", "trainer.log_every=1", "trainer.progress_bar=false", "sampling.num_points=100",
+        "optim.lr=1.0e-3", "loss.name=identical",
+    ] + [f"{k}={v}" for k, v in sets.items()]
+    conf = build_config("cpu", [parse_override(o) for o in overrides])
+    conf["data"]["root"] = str(data)
+    conf["out"] = str(out)
+    return conf
+
+
+def read_metrics(out: Path) -> list[dict[str, str]]:
+    with open(out / "csv" / "metrics.csv") as f:
+        return list(csv.DictReader(f))
+
+
+def column(rows, key):
+    return [float(r[key]) for r in rows if r.get(key) not in (None, "")]
+
+
+@pytest.fixture(scope="module")
+def identical_run(photo_folder, tmp_path_factory):
+    out = tmp_path_factory.mktemp("identical")
+    torch.manual_seed(0)
+    model_path = train(tiny_conf(photo_folder, out), resume=None)
+    return out, model_path
+
+
+def test_identical_view_training_lowers_the_loss(identical_run):
+    out, model_path = identical_run
+    errors = column(read_metrics(out), "train/error")
+    assert len(errors) >= 25
+    first, last = sum(errors[:5]) / 5, sum(errors[-5:]) / 5
+    assert last < 0.7 * first, (first, last)
+    model = load_model(model_path)  # the exported network loads without training code
+    assert model.dim == 64
+
+
+def test_cycle_run_from_identical_model_logs_kept_fraction_and_variances(identical_run, photo_folder, tmp_path):
+    _, model_path = identical_run
+    conf = tiny_conf(photo_folder, tmp_path, **{"loss.name": "cycle", "trainer.batches_per_epoch": 4})
+    conf["init"] = str(model_path)
+    train(conf, resume=None)
+    rows = read_metrics(tmp_path)
+    kept = column(rows, "train/kept_fraction")
+    assert kept and all(abs(k - 0.35) < 0.02 for k in kept)
+    assert all(v > 0 for v in column(rows, "train/variance"))
+    assert column(rows, "train/weight")
+
+
+class Crash(pl.Callback):
+    def __init__(self, at_step: int):
+        self.at_step = at_step
+
+    def on_train_batch_start(self, trainer, module, batch, batch_idx):
+        if trainer.global_step == self.at_step:
+            raise RuntimeError("simulated crash")
+
+
+class Record(pl.Callback):
+    def on_train_start(self, trainer, module):
+        self.start_step = trainer.global_step
+        self.start_weights = {k: v.clone() for k, v in module.model.state_dict().items()}
+
+
+def test_killed_run_resumes_at_its_last_checkpoint(photo_folder, tmp_path):
+    conf = tiny_conf(photo_folder, tmp_path, **{"trainer.max_steps": 5, "trainer.checkpoint_every": 2})
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(conf, resume=None, extra_callbacks=[Crash(at_step=3)])
+    saved = torch.load(tmp_path / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert saved["global_step"] == 2
+    record = Record()
+    train(conf, resume="auto", extra_callbacks=[record])
+    assert record.start_step == 2
+    for key, value in saved["state_dict"].items():
+        if key.startswith("model."):
+            assert torch.equal(record.start_weights[key[len("model."):]], value), key
+    final = torch.load(tmp_path / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert final["global_step"] == 5
+
+
+def test_non_finite_loss_skips_the_step(photo_folder, tmp_path, monkeypatch):
+    from cyclecorr.losses.identical import IdenticalViewLoss
+
+    original = IdenticalViewLoss.forward
+    calls = {"n": 0}
+
+    def poisoned(self, data):
+        out = original(self, data)
+        calls["n"] += 1
+        return out._replace(loss=out.loss * float("nan")) if calls["n"] == 2 else out
+
+    monkeypatch.setattr(IdenticalViewLoss, "forward", poisoned)
+    conf = tiny_conf(photo_folder, tmp_path, **{"trainer.max_steps": 3})
+    train(conf, resume=None)
+    model = load_model(tmp_path / "model.safetensors")
+    assert all(torch.isfinite(p).all() for p in model.parameters())
+    skipped = column(read_metrics(tmp_path), "train/skipped_steps")
+    assert max(skipped) == 1
+
+
+def test_bad_data_gives_clear_errors(tmp_path, photo_folder):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ValueError, match="0 images"):
+        train(tiny_conf(empty, tmp_path / "o1"), resume=None)
+    one = tmp_path / "one"
+    one.mkdir()
+    (one / "a.png").write_bytes((photo_folder / "coffee.png").read_bytes())
+    with pytest.raises(ValueError, match="one image|1 image|two"):
+        train(tiny_conf(one, tmp_path / "o2"), resume=None)
+    with pytest.raises(ValueError, match="does not fit"):
+        train(tiny_conf(photo_folder, tmp_path / "o3", **{"loss.name": "distributional"}), resume=None)
+
+
+def test_ddp_on_cpu_with_two_processes(photo_folder, tmp_path):
+    cmd = [
+        sys.executable, "-m", "cyclecorr.cli", "train", "--config", "cpu", "--data", str(photo_folder),
+        "--out", str(tmp_path), "--loss", "identical", "--size", "64", "96", "--steps", "3", "--batch-size", "2",
+        "--accelerator", "cpu", "--devices", "2", "--strategy", "ddp", "--resume", "none",
+        "--set", "data.num_workers=0", "--set", "sampling.num_points=50", "--set", "trainer.progress_bar=false",
+    ]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=300, env=env)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (tmp_path / "model.safetensors").exists()
+    final = torch.load(tmp_path / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert final["global_step"] == 3
