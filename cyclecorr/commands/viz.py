@@ -1,0 +1,82 @@
+"""``cyclecorr viz``: PNG pictures of a model (matching heatmaps, PCA colours, confidence maps)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+HELP = "draw matching heatmaps, PCA descriptor images or confidence maps as PNG files"
+
+
+def _point(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"point {text!r} must look like X,Y") from err
+    return x, y
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    sub = p.add_subparsers(dest="what", required=True, metavar="WHAT")
+    h = sub.add_parser("heatmap", help="matching distribution of reference points over target images")
+    h.add_argument("--model", required=True)
+    h.add_argument("--reference", required=True)
+    h.add_argument("--points", type=_point, nargs="+", required=True, metavar="X,Y")
+    h.add_argument("--targets", nargs="+", required=True)
+    h.add_argument("--out", default="heatmaps.png")
+    c = sub.add_parser("pca", help="descriptor images as RGB (one PCA fitted over all images)")
+    c.add_argument("--model", required=True)
+    c.add_argument("images", nargs="+")
+    c.add_argument("--out", default="pca")
+    f = sub.add_parser("confidence", help="per-pixel matching variance of IMAGE over REFERENCE")
+    f.add_argument("--model", required=True)
+    f.add_argument("--image", required=True)
+    f.add_argument("--reference", required=True)
+    f.add_argument("--out", default="confidence.png")
+    for q in (h, c, f):
+        q.add_argument("--device", default="cpu")
+
+
+def run(args: argparse.Namespace) -> int:
+    from PIL import Image
+
+    from cyclecorr.api import DescriptorModel
+    from cyclecorr.data.images import load_image
+
+    model = DescriptorModel.load(args.model, device=args.device)
+    if args.what == "heatmap":
+        from cyclecorr.viz.heatmap import plot_matching_heatmaps
+
+        path = plot_matching_heatmaps(model, load_image(args.reference), args.points, [load_image(t) for t in args.targets], args.out)
+        print(f"wrote {path}")
+    elif args.what == "pca":
+        from cyclecorr.viz.pca import fit_pca
+
+        images = [load_image(p) for p in args.images]
+        descs = [model.describe(img)[0].cpu() for img in images]
+        pca = fit_pca(descs)
+        out = Path(args.out)
+        out.mkdir(parents=True, exist_ok=True)
+        for src, desc in zip(args.images, descs):
+            target = out / f"{Path(src).stem}_pca.png"
+            Image.fromarray(pca.to_rgb(desc)).save(target)
+            print(f"wrote {target}")
+    else:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from cyclecorr.viz.heatmap import confidence_map
+
+        var = confidence_map(model, load_image(args.image), load_image(args.reference))
+        fig, ax = plt.subplots(1, 2, figsize=(9, 3.6))
+        ax[0].imshow(load_image(args.image))
+        im = ax[1].imshow(var.numpy(), cmap="magma_r")
+        fig.colorbar(im, ax=ax[1], label="matching variance (px²), low = confident")
+        for a in ax:
+            a.axis("off")
+        fig.tight_layout()
+        fig.savefig(args.out, dpi=100)
+        print(f"wrote {args.out}")
+    return 0
