@@ -1,0 +1,41 @@
+"""``cyclecorr grasp``: predict annotated grasp axes in a new image."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+HELP = "predict grasp axes (2D, and a 6D gripper pose with depth) from a reference annotation"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, help="cyclecorr checkpoint (.safetensors)")
+    p.add_argument("--reference", required=True, help="JSON: {image, objects: [{name, points: [[x1,y1],[x2,y2]]}]}")
+    p.add_argument("--image", required=True)
+    p.add_argument("--depth", help="depth of IMAGE: 16-bit PNG (millimetres) or .npy (metres)")
+    p.add_argument("--depth-scale", type=float, default=1000.0, help="PNG depth units per metre")
+    p.add_argument("--intrinsics", help="3x3 camera matrix text file (needed with --depth)")
+    p.add_argument("--out", help="write the predictions as JSON")
+    p.add_argument("--device", default="cpu")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cyclecorr.api import DescriptorModel
+    from cyclecorr.data.images import load_image
+    from cyclecorr.grasp import predict_grasps, read_depth, read_intrinsics, read_reference
+
+    ref_path, objects = read_reference(args.reference)
+    model = DescriptorModel.load(args.model, device=args.device)
+    depth = read_depth(args.depth, args.depth_scale) if args.depth else None
+    K = read_intrinsics(args.intrinsics) if args.intrinsics else None
+    grasps = predict_grasps(model, load_image(ref_path), objects, load_image(args.image), depth, K)
+    for g in grasps:
+        line = f"{g.name}: centre ({g.center[0]:.1f}, {g.center[1]:.1f}) px, angle {g.angle:.1f} deg, length {g.length:.1f} px, confidence {g.confidence:.2f}"
+        if g.pose is not None:
+            x, y, z = g.pose[:3, 3]
+            line += f", position ({x:.3f}, {y:.3f}, {z:.3f}) m, width {g.width:.3f} m"
+        print(line)
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump([g.to_dict() for g in grasps], f, indent=2)
+    return 0
