@@ -1,0 +1,33 @@
+"""``cyclecorr view``: the interactive heatmap viewer on localhost."""
+
+from __future__ import annotations
+
+import argparse
+
+HELP = "serve an interactive heatmap viewer for a model and some images on localhost"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", required=True, help="cyclecorr checkpoint (.safetensors)")
+    p.add_argument("images", nargs="+", help="two or more images")
+    p.add_argument("--port", type=int, default=8765, help="port on 127.0.0.1 (0: any free port)")
+    p.add_argument("--max-side", type=int, default=640, help="downscale images so the longer side is at most this")
+    p.add_argument("--device", default="cpu")
+
+
+def run(args: argparse.Namespace) -> int:
+    from cyclecorr.api import DescriptorModel
+    from cyclecorr.viz.viewer import ViewerState, load_viewer_images, make_server
+
+    model = DescriptorModel.load(args.model, device=args.device)
+    state = ViewerState(model, load_viewer_images(args.images, args.max_side))
+    server = make_server(state, args.port)
+    host, port = server.server_address[:2]
+    print(f"cyclecorr viewer on http://{host}:{port}/  (Ctrl-C to stop)", flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+    return 0

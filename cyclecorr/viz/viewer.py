@@ -1,0 +1,191 @@
+"""Interactive heatmap viewer in the browser (the live tool of Dense Object Nets).
+
+``cyclecorr view --model M IMAGES...`` serves a page on 127.0.0.1 only. A click on a pixel of one
+image shows, on every other image, the matching distribution of that pixel's descriptor as a
+heatmap, the best match (nearest neighbour) and the spatial expectation with its variance.
+
+Each image is described once when the server starts; a click costs one similarity map per image.
+
+Routes: ``/`` the page; ``/image/<i>.png`` image i; ``/match?src=i&x=X&y=Y`` JSON with, per
+other image, ``best`` (x, y), ``mean`` (x, y), ``variance`` (px^2), ``score`` and ``heatmap``
+(a data-URL PNG, RGBA, the size of that image).
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import threading
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any
+from urllib.parse import parse_qs, urlparse
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from PIL import Image
+
+from cyclecorr.api import DescriptorModel
+from cyclecorr.models import upsample_descriptors
+from cyclecorr.ops.correspondence import argmax_match, match_distribution, sample_descriptors
+
+PAGE = """<!doctype html>
+<html><head><meta charset="utf-8"><title>cyclecorr viewer</title>
+<style>
+body { font-family: sans-serif; margin: 12px; background: #222; color: #eee; }
+#grid { display: flex; flex-wrap: wrap; gap: 12px; }
+.cell { position: relative; }
+.cell img { display: block; max-width: 480px; }
+.cell img.heat { position: absolute; left: 0; top: 0; pointer-events: none; opacity: 0.6; }
+.mark { position: absolute; width: 10px; height: 10px; margin: -7px 0 0 -7px; border: 2px solid; border-radius: 50%; pointer-events: none; }
+.caption { font-size: 12px; }
+</style></head>
+<body><div id="status">click a pixel of any image</div><div id="grid"></div>
+<script>
+const N = __COUNT__;
+const grid = document.getElementById('grid');
+for (let i = 0; i < N; i++) {
+  const cell = document.createElement('div'); cell.className = 'cell'; cell.id = 'cell' + i;
+  const img = document.createElement('img'); img.src = '/image/' + i + '.png'; img.id = 'img' + i;
+  img.addEventListener('click', ev => query(i, ev));
+  const cap = document.createElement('div'); cap.className = 'caption'; cap.id = 'cap' + i; cap.textContent = 'image ' + i;
+  cell.appendChild(img); cell.appendChild(cap); grid.appendChild(cell);
+}
+function clear() { document.querySelectorAll('.heat, .mark').forEach(e => e.remove()); }
+function mark(i, x, y, color) {
+  const img = document.getElementById('img' + i), s = img.clientWidth / img.naturalWidth;
+  const m = document.createElement('div'); m.className = 'mark'; m.style.borderColor = color;
+  m.style.left = (x + 0.5) * s + 'px'; m.style.top = (y + 0.5) * s + 'px';
+  document.getElementById('cell' + i).appendChild(m);
+}
+async function query(i, ev) {
+  const img = document.getElementById('img' + i), s = img.naturalWidth / img.clientWidth;
+  const x = ev.offsetX * s - 0.5, y = ev.offsetY * s - 0.5;
+  const r = await fetch(`/match?src=${i}&x=${x.toFixed(1)}&y=${y.toFixed(1)}`);
+  const data = await r.json();
+  clear(); mark(i, x, y, 'red');
+  for (const t of data.targets) {
+    const h = document.createElement('img'); h.className = 'heat'; h.src = t.heatmap;
+    h.style.width = document.getElementById('img' + t.index).clientWidth + 'px';
+    document.getElementById('cell' + t.index).appendChild(h);
+    mark(t.index, t.best[0], t.best[1], 'lime');
+    document.getElementById('cap' + t.index).textContent =
+      `image ${t.index}: best (${t.best[0].toFixed(0)}, ${t.best[1].toFixed(0)}), score ${t.score.toFixed(2)}, variance ${t.variance.toFixed(0)} px²`;
+  }
+  document.getElementById('status').textContent = `query (${x.toFixed(0)}, ${y.toFixed(0)}) in image ${i}`;
+  document.body.dataset.ready = '1';
+}
+</script></body></html>
+"""
+
+
+def _png_bytes(array: np.ndarray) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(array).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+class ViewerState:
+    """Images, their descriptors (computed once) and the click query."""
+
+    def __init__(self, model: DescriptorModel, images: list[np.ndarray], temperature: float = 0.03):
+        if len(images) < 2:
+            raise ValueError("the viewer needs at least two images")
+        self.model, self.temperature = model, temperature
+        self.images = [np.asarray(img)[..., :3].astype(np.uint8) for img in images]
+        self.coarse = [model.describe_coarse(img)[0] for img in self.images]
+        self.full = [upsample_descriptors(c, img.shape[:2], model.stride) for c, img in zip(self.coarse, self.images)]
+        self.pngs = [_png_bytes(img) for img in self.images]
+        self.lock = threading.Lock()  # one model query at a time
+
+    def match(self, src: int, x: float, y: float) -> dict[str, Any]:
+        if not 0 <= src < len(self.images):
+            raise ValueError(f"no image {src}")
+        h, w = self.images[src].shape[:2]
+        if not (-0.5 <= x <= w - 0.5 and -0.5 <= y <= h - 0.5):
+            raise ValueError(f"point ({x}, {y}) is outside image {src} ({w}x{h})")
+        point = torch.tensor([[[x, y]]], dtype=torch.float32, device=self.model.device)
+        with self.lock, torch.no_grad():
+            query = sample_descriptors(self.full[src], point, stride=1)
+            targets = []
+            for t in range(len(self.images)):
+                if t == src:
+                    continue
+                best, score = argmax_match(query, self.full[t])
+                dist = match_distribution(query, self.coarse[t], self.model.stride, self.temperature)
+                th, tw = self.images[t].shape[:2]
+                prob = F.interpolate(dist.prob, scale_factor=self.model.stride, mode="bilinear", align_corners=False)
+                heat = prob[0, 0, :th, :tw].cpu().numpy()
+                targets.append({
+                    "index": t,
+                    "best": best[0, 0].tolist(),
+                    "score": float(score[0, 0]),
+                    "mean": dist.mean[0, 0].tolist(),
+                    "variance": float(dist.var[0, 0].sum()),
+                    "heatmap": "data:image/png;base64," + base64.b64encode(_heat_png(heat)).decode(),
+                })
+        return {"source": src, "point": [x, y], "targets": targets}
+
+
+def _heat_png(heat: np.ndarray) -> bytes:
+    import matplotlib
+
+    norm = heat / max(float(heat.max()), 1e-12)
+    rgba = matplotlib.colormaps["jet"](norm)
+    rgba[..., 3] = np.clip(norm * 1.5, 0, 1)  # transparent where the probability is low
+    return _png_bytes((rgba * 255).astype(np.uint8))
+
+
+def make_server(state: ViewerState, port: int = 0, host: str = "127.0.0.1") -> ThreadingHTTPServer:
+    """An HTTP server for ``state`` bound to localhost (``port=0`` picks a free port)."""
+    if host not in ("127.0.0.1", "localhost", "::1"):
+        raise ValueError("the viewer serves on localhost only")
+    page = PAGE.replace("__COUNT__", str(len(state.images))).encode()
+
+    class Handler(BaseHTTPRequestHandler):
+        def log_message(self, *args):  # keep the terminal quiet
+            pass
+
+        def _send(self, code: int, body: bytes, ctype: str) -> None:
+            self.send_response(code)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(body)))
+            self.send_header("Cache-Control", "no-store")
+            self.end_headers()
+            self.wfile.write(body)
+
+        def do_GET(self):  # noqa: N802 (http.server's name)
+            url = urlparse(self.path)
+            try:
+                if url.path == "/":
+                    return self._send(200, page, "text/html; charset=utf-8")
+                if url.path.startswith("/image/") and url.path.endswith(".png"):
+                    i = int(url.path[len("/image/") : -len(".png")])
+                    return self._send(200, state.pngs[i], "image/png")
+                if url.path == "/match":
+                    q = parse_qs(url.query)
+                    result = state.match(int(q["src"][0]), float(q["x"][0]), float(q["y"][0]))
+                    return self._send(200, json.dumps(result).encode(), "application/json")
+                return self._send(404, b"not found", "text/plain")
+            except (KeyError, ValueError, IndexError) as err:
+                return self._send(400, json.dumps({"error": str(err)}).encode(), "application/json")
+
+    return ThreadingHTTPServer((host, port), Handler)
+
+
+def load_viewer_images(paths: list[str], max_side: int | None = 640) -> list[np.ndarray]:
+    """Load images for the viewer, downscaled so the longer side is at most ``max_side``."""
+    from cyclecorr.data.images import load_image
+
+    out = []
+    for p in paths:
+        img = load_image(p)
+        if max_side and max(img.shape[:2]) > max_side:
+            s = max_side / max(img.shape[:2])
+            img = np.asarray(Image.fromarray(img).resize((round(img.shape[1] * s), round(img.shape[0] * s)), Image.BILINEAR))
+        out.append(img)
+    return out
+
+
+__all__ = ["ViewerState", "load_viewer_images", "make_server"]

@@ -1,0 +1,100 @@
+"""The web viewer: its query, its HTTP routes, and a real click in headless Chromium."""
+
+import json
+import shutil
+import threading
+import urllib.request
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from cyclecorr.api import DescriptorModel
+from cyclecorr.models import create_model
+from cyclecorr.viz.viewer import ViewerState, make_server
+
+
+def photo(name, size=(96, 128)):
+    from skimage import data
+
+    return np.asarray(Image.fromarray(getattr(data, name)()).resize((size[1], size[0])))
+
+
+@pytest.fixture(scope="module")
+def server():
+    torch.manual_seed(0)
+    model = DescriptorModel(create_model("efficientnet_lite0", pretrained=True))
+    img = photo("astronaut")
+    state = ViewerState(model, [img, np.roll(img, 8, axis=1), photo("coffee")])
+    srv = make_server(state, port=0)
+    thread = threading.Thread(target=srv.serve_forever, daemon=True)
+    thread.start()
+    yield state, f"http://127.0.0.1:{srv.server_address[1]}"
+    srv.shutdown()
+    srv.server_close()
+
+
+def test_match_follows_the_shift(server):
+    state, _ = server
+    res = state.match(0, 40.0, 30.0)
+    by_index = {t["index"]: t for t in res["targets"]}
+    assert set(by_index) == {1, 2}
+    assert np.allclose(by_index[1]["best"], [48.0, 30.0], atol=1.5)
+    assert by_index[1]["variance"] < by_index[2]["variance"]
+    with pytest.raises(ValueError, match="outside"):
+        state.match(0, 500.0, 1.0)
+
+
+def test_http_routes(server):
+    _, url = server
+    page = urllib.request.urlopen(url + "/").read().decode()
+    assert "cyclecorr viewer" in page
+    png = urllib.request.urlopen(url + "/image/1.png").read()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    data = json.loads(urllib.request.urlopen(url + "/match?src=0&x=40&y=30").read())
+    assert len(data["targets"]) == 2 and data["targets"][0]["heatmap"].startswith("data:image/png;base64,")
+    with pytest.raises(urllib.error.HTTPError) as err:
+        urllib.request.urlopen(url + "/match?src=9&x=1&y=1")
+    assert err.value.code == 400
+    with pytest.raises(ValueError, match="localhost"):
+        make_server(server[0], host="0.0.0.0")
+
+
+def test_click_in_headless_chromium(server, tmp_path):
+    chromium, driver = shutil.which("chromium"), shutil.which("chromedriver")
+    if not (chromium and driver):
+        pytest.skip("chromium and chromedriver are not installed (.ci/run installs them)")
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+    from selenium.webdriver.common.action_chains import ActionChains
+    from selenium.webdriver.common.by import By
+    from selenium.webdriver.support.ui import WebDriverWait
+
+    _, url = server
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = chromium
+    for flag in ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                 f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1200,800"]:
+        opts.add_argument(flag)
+    browser = webdriver.Chrome(service=Service(driver), options=opts)
+    try:
+        browser.get(url + "/")
+        img = WebDriverWait(browser, 30).until(lambda b: b.find_element(By.ID, "img0"))
+        WebDriverWait(browser, 30).until(lambda b: b.execute_script("return document.getElementById('img0').complete && document.getElementById('img0').naturalWidth > 0"))
+        # Click at image pixel ~(40, 30): offsets are from the element's centre.
+        w, h = img.size["width"], img.size["height"]
+        ActionChains(browser).move_to_element_with_offset(img, int(40 * w / 128 - w / 2), int(30 * h / 96 - h / 2)).click().perform()
+        WebDriverWait(browser, 60).until(lambda b: b.execute_script("return document.body.dataset.ready === '1'"))
+        assert len(browser.find_elements(By.CSS_SELECTOR, "img.heat")) == 2
+        caption = browser.find_element(By.ID, "cap1").text
+        assert caption.startswith("image 1: best (")
+        best_x = float(caption.split("(")[1].split(",")[0])
+        assert abs(best_x - 48) <= 4  # the shifted copy: 8 px to the right
+        shot = tmp_path / "viewer.png"
+        browser.save_screenshot(str(shot))
+        pixels = np.asarray(Image.open(shot).convert("L"))
+        assert pixels.std() > 20  # not a blank page
+    finally:
+        browser.quit()
