@@ -1,0 +1,427 @@
+"""Video or photo folder -> a folder of training frames (``cyclecorr prepare``).
+
+Two streaming passes over the input (a video is decoded twice; nothing but a few numbers per
+frame and one small thumbnail is held in memory):
+
+1. **Sharpness** of every candidate frame (every ``stride``-th): variance of the Laplacian of the
+   grayscale frame, at most 512 pixels on the long side so values do not depend on resolution.
+2. **Selection**: a frame is *blurry* below the blur threshold, a *duplicate* when it differs
+   from the last **kept** frame in less than ``duplicate_fraction`` of a 128-pixel grayscale
+   thumbnail (a pixel differs when it changed by more than ``duplicate_level`` grey levels after
+   removing the global brightness change); otherwise it is kept, resized and written.
+
+The automatic blur threshold is relative to the video: ``blur_fraction`` times the
+``blur_percentile``-th percentile of the sharpness of the candidates in a window of
+``blur_window`` candidates around the frame (in input order; the whole set when 0), so it
+follows slow changes of scene content along a video,
+and never below the absolute floor ``blur_min`` (so a video that is blurry throughout is
+reported, not quietly kept). ``blur_threshold`` replaces it with a fixed value.
+
+Everything is written into a hidden temporary folder next to the output that is renamed to the
+output only when complete; ``prepare.json`` (the summary) is the last file written inside it.
+Output layout::
+
+    OUT/images/<name>.png|jpg   kept frames (train on this folder)
+    OUT/masks/<name>.png        foreground masks (fixed-camera sets, see cyclecorr.foreground)
+    OUT/masks/background.png    the median background, OUT/masks/masks.json its summary
+    OUT/contact_sheet.png       thumbnails of (up to ``sheet_max``) kept frames
+    OUT/frames.csv              one row per candidate frame: status and the numbers behind it
+    OUT/prepare.json            settings, counts, thresholds, camera report
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from cyclecorr.data.images import IMAGE_EXTENSIONS, ImageReadError, find_images, load_image
+from cyclecorr.utils import merge_conf
+
+default_conf: dict[str, Any] = {
+    "stride": 1,  # use every stride-th frame (videos) / image (folders)
+    "resize": None,  # long side of the written frames in pixels (only shrinks); None: unchanged
+    "max_frames": None,  # stop after this many kept frames
+    "blur_threshold": None,  # fixed sharpness threshold; None: automatic (below)
+    "blur_fraction": 0.4,
+    "blur_percentile": 75.0,
+    "blur_window": 31,  # candidates; 0: the whole input
+    "blur_min": 15.0,  # absolute floor: heavy blur scores 2-12, sharp photos 100-1200, 7-Scenes frames >= 29
+    "duplicate_fraction": 0.002,  # 0 disables duplicate removal
+    "duplicate_level": 8.0,  # grey levels (0..255) of the thumbnail
+    "image_format": "png",  # "png" or "jpg"
+    "jpeg_quality": 95,
+    "masks": "auto",  # "auto": when the set looks fixed-camera; "always"; "none"
+    "sheet_max": 48,
+    "overwrite": False,  # replace an existing output folder written by an earlier prepare
+}
+
+ANALYSIS_SIZE = 512
+THUMB_SIZE = 128
+VIDEO_HINT = "not a video, corrupt, or its codec is not supported by this OpenCV build"
+
+
+@dataclass
+class _Frame:
+    index: int  # position in the input (video frame number / image number)
+    source: str  # file name, or "frame N" of the video
+    image: np.ndarray | None  # H, W, 3 uint8 RGB, None when not decoded or unreadable
+    error: str | None = None
+
+
+def _is_video(path: Path) -> bool:
+    return path.is_file() and path.suffix.lower() not in IMAGE_EXTENSIONS + (".txt", ".lst")
+
+
+def _video_frames(path: Path, stride: int, decode: Callable[[int], bool]) -> Iterator[_Frame]:
+    """Every ``stride``-th frame of a video; pixels only where ``decode(index)`` (others are only grabbed)."""
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise ValueError(f"{path}: cannot open video ({VIDEO_HINT})")
+    try:
+        index = 0
+        while True:
+            if not cap.grab():
+                break
+            if index % stride == 0:
+                image = None
+                if decode(index):
+                    ok, bgr = cap.retrieve()
+                    if not ok or bgr is None:
+                        raise ValueError(f"{path}: frame {index} could not be decoded ({VIDEO_HINT})")
+                    image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                yield _Frame(index, f"frame {index}", image)
+            index += 1
+    finally:
+        cap.release()
+
+
+def _folder_frames(paths: list[Path], root: Path, stride: int, decode: Callable[[int], bool]) -> Iterator[_Frame]:
+    for index in range(0, len(paths), stride):
+        p = paths[index]
+        name = p.relative_to(root).as_posix() if root.is_dir() else p.name
+        if not decode(index):
+            yield _Frame(index, name, None)
+            continue
+        try:
+            yield _Frame(index, name, load_image(p))
+        except ImageReadError as err:
+            yield _Frame(index, name, None, error=err.reason)
+
+
+def sharpness(image: np.ndarray) -> float:
+    """Variance of the Laplacian of the grayscale image, shrunk to at most 512 pixels long side."""
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    scale = ANALYSIS_SIZE / max(gray.shape)
+    if scale < 1:
+        gray = cv2.resize(gray, (max(1, round(gray.shape[1] * scale)), max(1, round(gray.shape[0] * scale))),
+                          interpolation=cv2.INTER_AREA)
+    return float(cv2.Laplacian(gray, cv2.CV_64F).var())
+
+
+def _thumbnail(image: np.ndarray, size: int = THUMB_SIZE) -> np.ndarray:
+    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+    scale = size / max(gray.shape)
+    dsize = (max(1, round(gray.shape[1] * scale)), max(1, round(gray.shape[0] * scale)))
+    return cv2.resize(gray, dsize, interpolation=cv2.INTER_AREA).astype(np.float32)
+
+
+def change_fraction(thumb: np.ndarray, reference: np.ndarray, level: float) -> float:
+    """Fraction of thumbnail pixels that changed by more than ``level`` (global brightness change removed)."""
+    if thumb.shape != reference.shape:
+        return 1.0
+    d = thumb - reference
+    return float(np.mean(np.abs(d - np.median(d)) > level))
+
+
+def blur_thresholds(values: np.ndarray, conf: dict[str, Any], window: int) -> np.ndarray:
+    """Per-candidate blur thresholds (see the module docstring); NaN values (unreadable) are ignored."""
+    if conf["blur_threshold"] is not None:
+        return np.full(len(values), float(conf["blur_threshold"]))
+    valid = values[np.isfinite(values)]
+    if window <= 0 or window >= len(values):
+        ref = np.full(len(values), np.percentile(valid, conf["blur_percentile"]) if len(valid) else np.nan)
+    else:
+        half = window // 2
+        ref = np.array([np.nanpercentile(values[max(0, i - half): i + half + 1], conf["blur_percentile"])
+                        if np.isfinite(values[max(0, i - half): i + half + 1]).any() else np.nan
+                        for i in range(len(values))])
+    return np.maximum(conf["blur_min"], conf["blur_fraction"] * ref)
+
+
+def _resize_long_side(image: np.ndarray, long_side: int | None) -> np.ndarray:
+    if not long_side or max(image.shape[:2]) <= long_side:
+        return image
+    s = long_side / max(image.shape[:2])
+    dsize = (max(1, round(image.shape[1] * s)), max(1, round(image.shape[0] * s)))
+    return cv2.resize(image, dsize, interpolation=cv2.INTER_AREA)
+
+
+class _Sheet:
+    """Thumbnails of kept frames, evenly spaced, memory bounded: every other one is dropped when full."""
+
+    def __init__(self, max_items: int, width: int = 160) -> None:
+        self.max_items, self.width, self.step, self.items = max(1, max_items), width, 1, []
+        self.count = 0
+
+    def add(self, image: np.ndarray, label: str) -> None:
+        if self.count % self.step == 0:
+            h = max(1, round(image.shape[0] * self.width / image.shape[1]))
+            self.items.append((cv2.resize(image, (self.width, h), interpolation=cv2.INTER_AREA), label))
+            if len(self.items) > 2 * self.max_items:
+                self.items, self.step = self.items[::2], self.step * 2
+        self.count += 1
+
+    def write(self, path: Path) -> None:
+        items = self.items[:: max(1, int(np.ceil(len(self.items) / self.max_items)))]
+        if not items:
+            return
+        cols = min(8, len(items))
+        h = max(t.shape[0] for t, _ in items)
+        rows = int(np.ceil(len(items) / cols))
+        sheet = np.full((rows * (h + 4) + 4, cols * (self.width + 4) + 4, 3), 255, np.uint8)
+        for k, (thumb, label) in enumerate(items):
+            r, c = divmod(k, cols)
+            y, x = 4 + r * (h + 4), 4 + c * (self.width + 4)
+            tile = thumb.copy()
+            tile[:14] = (0.4 * tile[:14]).astype(np.uint8)  # darkened strip behind the label
+            cv2.putText(tile, label, (3, 10), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (255, 255, 255), 1, cv2.LINE_AA)
+            sheet[y: y + thumb.shape[0], x: x + self.width] = tile
+        cv2.imwrite(str(path), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+
+
+def _check_conf(conf: dict[str, Any]) -> None:
+    if int(conf["stride"]) < 1:
+        raise ValueError(f"stride must be >= 1, got {conf['stride']}")
+    if conf["resize"] is not None and int(conf["resize"]) < 8:
+        raise ValueError(f"resize (long side) must be >= 8 pixels, got {conf['resize']}")
+    if conf["max_frames"] is not None and int(conf["max_frames"]) < 1:
+        raise ValueError(f"max_frames must be >= 1, got {conf['max_frames']}")
+    if conf["image_format"] not in ("png", "jpg"):
+        raise ValueError(f"image_format must be 'png' or 'jpg', got {conf['image_format']!r}")
+    if conf["masks"] not in ("auto", "always", "none"):
+        raise ValueError(f"masks must be 'auto', 'always' or 'none', got {conf['masks']!r}")
+
+
+def _prepare_output(out: Path, overwrite: bool) -> Path:
+    """Check the output folder and return a fresh hidden temporary folder next to it."""
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        if not overwrite:
+            raise ValueError(f"{out} already exists and is not empty; choose another folder or pass --overwrite")
+        if not (out / "prepare.json").is_file():
+            raise ValueError(f"{out} exists but was not written by cyclecorr prepare (no prepare.json); "
+                             "refusing to replace it")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    (tmp / "images").mkdir(parents=True)
+    return tmp
+
+
+def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = None,
+            log: Callable[[str], None] | None = print) -> dict[str, Any]:
+    """Turn a video file or a photo folder (or list file) into a training folder.
+
+    Args:
+        source: a video file (anything OpenCV's ``VideoCapture`` reads), a folder of images
+            (recursive) or a text file listing image paths.
+        out: the output folder (layout in the module docstring).
+        conf: overrides of :data:`default_conf`.
+        log: called with progress lines; ``None`` for silence.
+
+    Returns:
+        The summary also written to ``OUT/prepare.json``.
+
+    Raises:
+        FileNotFoundError: ``source`` does not exist.
+        ValueError: unreadable video, no frames, all frames blurry / unreadable, bad settings, or
+            an output folder that exists. Nothing is left at ``out`` then.
+    """
+    conf = merge_conf(default_conf, conf)
+    _check_conf(conf)
+    say = log or (lambda _msg: None)
+    source, out = Path(source), Path(out)
+    if not source.exists():
+        raise FileNotFoundError(f"input not found: {source}")
+    start = time.time()
+    stride = int(conf["stride"])
+    if _is_video(source):
+        kind, paths = "video", []
+        cap = cv2.VideoCapture(str(source))
+        opened = cap.isOpened()
+        fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0) if opened else 0.0
+        reported = int(cap.get(cv2.CAP_PROP_FRAME_COUNT) or 0) if opened else 0
+        cap.release()
+        if not opened:
+            raise ValueError(f"{source}: cannot open video ({VIDEO_HINT})")
+
+        def frames(decode):
+            return _video_frames(source, stride, decode)
+    else:
+        kind, fps = "folder", 0.0
+        paths = find_images(source)
+        reported = len(paths)
+
+        def frames(decode):
+            return _folder_frames(paths, source, stride, decode)
+
+    # pass 1: sharpness of every candidate
+    indices, sources, sharp, errors = [], [], [], {}
+    for fr in frames(lambda _i: True):
+        indices.append(fr.index)
+        sources.append(fr.source)
+        if fr.image is None:
+            errors[fr.index] = fr.error or "unreadable"
+            sharp.append(np.nan)
+        else:
+            sharp.append(sharpness(fr.image))
+    if not indices:
+        raise ValueError(f"{source}: contains no frames ({VIDEO_HINT})" if kind == "video"
+                         else f"{source}: no images")
+    values = np.array(sharp, dtype=np.float64)
+    if not np.isfinite(values).any():
+        raise ValueError(f"{source}: none of the {len(indices)} images could be read "
+                         f"(first: {sources[0]}: {errors[indices[0]]})")
+    thresholds = blur_thresholds(values, conf, int(conf["blur_window"]))
+    blurry = np.isfinite(values) & (values < thresholds)
+    readable = np.isfinite(values)
+    if not (readable & ~blurry).any():
+        raise ValueError(
+            f"{source}: all {int(readable.sum())} readable frames are blurry (sharpness at most "
+            f"{np.nanmax(values):.1f}, threshold {np.nanmin(thresholds[readable]):.1f}); pass "
+            f"--blur-threshold with a lower value (e.g. {0.5 * np.nanmax(values):.1f}) to keep them")
+    say(f"{source}: {len(indices)} candidate frames ({kind}, stride {stride}), "
+        f"sharpness median {np.nanmedian(values):.1f}, {int(blurry.sum())} below the blur threshold")
+
+    target = out.resolve()  # "." or "dir/.." must still give a sibling temporary folder
+    tmp = _prepare_output(target, conf["overwrite"])
+    try:
+        summary = _select_and_write(source, kind, frames, indices, sources, values, thresholds, blurry,
+                                    errors, conf, tmp, say)
+        summary.update({
+            "input": str(source), "kind": kind, "fps": fps, "frames_reported": reported,
+            "settings": {k: v for k, v in conf.items() if k != "overwrite"},
+            "sharpness": {q: round(float(np.nanpercentile(values, p)), 2)
+                          for q, p in (("p10", 10), ("median", 50), ("p90", 90))},
+            "seconds": round(time.time() - start, 2),
+            "complete": True,
+        })
+        (tmp / "prepare.json").write_text(json.dumps(summary, indent=2))  # last file: marks completion
+        if target.exists():
+            old = target.parent / f".{target.name}.old-{os.getpid()}"
+            target.rename(old)
+            tmp.rename(target)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(target)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    c = summary["counts"]
+    say(f"kept {c['kept']} of {c['candidates']} frames (blurry {c['blurry']}, duplicate {c['duplicate']}, "
+        f"unreadable {c['unreadable']}, after max-frames {c['after_max_frames']}) -> {out / 'images'}")
+    cam = summary["camera"]
+    if cam is not None:
+        say(f"camera: {'fixed' if cam['fixed_camera'] else 'moving'} (stability {cam['stability']:.3f}, "
+            f"shift {cam['shift']:.5f} of the long side); masks: "
+            f"{'written to ' + str(out / 'masks') if summary['masks'] else 'not written'}")
+    return summary
+
+
+def _select_and_write(source, kind, frames, indices, sources, values, thresholds, blurry, errors, conf,
+                      tmp: Path, say) -> dict[str, Any]:
+    """Pass 2: drop blurry / duplicate frames, write the kept ones, the CSV, the sheet and masks."""
+    pos = {idx: k for k, idx in enumerate(indices)}
+    ext = conf["image_format"]
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(conf["jpeg_quality"])] if ext == "jpg" else []
+    max_frames = conf["max_frames"]
+    counts: Counter = Counter()
+    sheet = _Sheet(conf["sheet_max"])
+    last_thumb: np.ndarray | None = None
+    written: list[Path] = []
+    seen = 0
+    names: set[str] = set()
+    with open(tmp / "frames.csv", "w", newline="") as fh:
+        rows = csv.writer(fh)
+        rows.writerow(["index", "source", "status", "sharpness", "blur_threshold", "change", "output"])
+
+        def decode(i: int) -> bool:  # blurry and unreadable frames are known from pass 1
+            k = pos.get(i)
+            return k is not None and not blurry[k] and i not in errors and \
+                (max_frames is None or len(written) < max_frames)
+
+        for fr in frames(decode):
+            k = pos.get(fr.index)
+            if k is None:
+                raise ValueError(f"{source}: the second read returned frame {fr.index}, not seen in the first "
+                                 "(the file changed while being read?)")
+            seen += 1
+            change, output = "", ""
+            if fr.index in errors:
+                status = "unreadable"
+            elif blurry[k]:
+                status = "blurry"
+            elif max_frames is not None and len(written) >= max_frames:
+                status = "after_max_frames"
+            elif fr.image is None:
+                raise ValueError(f"{source}: {fr.source} could not be decoded on the second read")
+            else:
+                thumb = _thumbnail(fr.image)
+                frac = 1.0 if last_thumb is None else change_fraction(thumb, last_thumb, conf["duplicate_level"])
+                change = f"{frac:.5f}"
+                if last_thumb is not None and frac < conf["duplicate_fraction"]:
+                    status = "duplicate"
+                else:
+                    status = "kept"
+                    last_thumb = thumb
+                    if kind == "video":
+                        name = f"frame_{fr.index:06d}"
+                    else:
+                        name = "_".join(Path(fr.source).with_suffix("").parts)
+                        if name in names or name == "background":  # a.jpg and a.png; masks/background.png
+                            name = f"{name}_{fr.index:06d}"
+                    names.add(name)
+                    path = tmp / "images" / f"{name}.{ext}"
+                    img = _resize_long_side(fr.image, conf["resize"])
+                    if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), params):
+                        raise OSError(f"{path}: could not write frame")
+                    written.append(path)
+                    output = f"images/{path.name}"
+                    sheet.add(img, name)
+            counts[status] += 1
+            sharp = "" if not np.isfinite(values[k]) else f"{values[k]:.2f}"
+            rows.writerow([fr.index, fr.source, status if status != "unreadable" else f"unreadable: {errors[fr.index]}",
+                           sharp, f"{thresholds[k]:.2f}", change, output])
+    if seen != len(indices):
+        raise ValueError(f"{source}: the second read gave {seen} frames, the first {len(indices)} "
+                         "(a truncated or variable video?)")
+    sheet.write(tmp / "contact_sheet.png")
+    counts = {key: int(counts.get(key, 0)) for key in ("kept", "blurry", "duplicate", "unreadable", "after_max_frames")}
+    counts["candidates"] = len(indices)
+
+    camera, masks_written = None, False
+    if len(written) >= 3:
+        from cyclecorr.foreground import camera_report, compute_masks
+
+        camera = camera_report(written)
+        if conf["masks"] == "always" or (conf["masks"] == "auto" and camera["fixed_camera"]):
+            say(f"computing foreground masks for {len(written)} frames")
+            compute_masks(written, tmp / "masks")
+            masks_written = True
+    elif conf["masks"] == "always":
+        raise ValueError(f"{source}: masks need at least 3 kept frames, got {len(written)}")
+    return {"counts": counts, "camera": camera, "masks": masks_written,
+            "blur_threshold": {"mode": "fixed" if conf["blur_threshold"] is not None else "auto",
+                               "median": round(float(np.nanmedian(thresholds)), 2)},
+            "images": "images", "num_images": len(written)}

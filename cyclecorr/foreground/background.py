@@ -1,0 +1,183 @@
+"""Background model of a fixed-camera image set, and a test of whether the camera was fixed.
+
+With one fixed camera and objects re-arranged between frames, every pixel shows the static scene
+in most frames, so the per-pixel median over frames is the empty scene (as long as no object stays
+at the same place in more than half of the frames). The median is taken over a bounded random
+subset of the frames, so memory stays at ``max_frames * H * W * 3`` bytes whatever the set size
+(50 frames of 640x480 are 46 MB; pass ``size`` to work on smaller copies of large frames).
+
+Whether the camera was fixed is judged on small blurred copies of the frames by two numbers:
+
+* **stability**: how well the median explains the frames themselves, the fraction of pixels whose
+  colour is within ``tolerance`` of the median (after removing each frame's global colour offset,
+  i.e. exposure changes), medianed over frames. A fixed camera with small moving objects scores
+  close to 1 (one minus the object area); a moving camera turns the median into a smear that
+  explains only flat regions, and scores low.
+* **shift**: the median over frames of the global translation between frame and median found by
+  phase correlation, as a fraction of the long side. Stability alone misses small motion (a
+  camera drifting by a pixel or two smears only edges); the static part of a fixed-camera frame
+  aligns with the median to a small fraction of a pixel even when objects cover a third of it.
+
+A set is fixed-camera when stability is high **and** shift is small.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from cyclecorr.foreground.io import iter_rgb, resize_to
+
+ImageSource = Sequence[str | Path | np.ndarray] | Iterable[str | Path | np.ndarray]
+
+# Calibrated on synthetic sequences and on 7-Scenes (table in docs/foreground.md): fixed sets with
+# one object covering 1% to 28% of the image scored stability 0.99 to 0.71 and shift <= 0.00066;
+# a photo shifted by at most 0.25% of its size per frame scored shift >= 0.0019; larger motion
+# scored stability <= 0.61 (7-Scenes, 600 frames: 0.10).
+DEFAULT_STABILITY_THRESHOLD = 0.6
+DEFAULT_MAX_SHIFT = 0.00125
+
+
+def _subset(images: ImageSource, max_frames: int, size: tuple[int, int] | None, seed: int,
+            long_side: int | None = None) -> np.ndarray:
+    """Load at most ``max_frames`` frames (random subset) as a ``K, H, W, 3`` uint8 stack.
+
+    A sequence is subsampled by index, so only the chosen frames are read. An iterator is read
+    once with reservoir sampling, holding at most ``max_frames`` frames at any time. All frames are
+    resized to ``size`` (height, width), by default the first frame's size (or, with ``long_side``,
+    that size scaled to the given long side).
+    """
+    if max_frames < 3:
+        raise ValueError(f"max_frames must be >= 3 for a median background, got {max_frames}")
+    rng = np.random.default_rng(seed)
+    target = None if size is None else (int(size[0]), int(size[1]))
+
+    def fit(img: np.ndarray) -> np.ndarray:
+        nonlocal target
+        if target is None:
+            h, w = img.shape[:2]
+            if long_side is not None:
+                s = long_side / max(h, w)
+                h, w = max(1, round(h * s)), max(1, round(w * s))
+            target = (h, w)
+        return resize_to(img, target)
+
+    if isinstance(images, (Sequence, np.ndarray)) and not isinstance(images, (str, bytes)):
+        n = len(images)
+        if n < 3:
+            raise ValueError(f"need at least 3 frames for a background model, got {n}")
+        idx = np.sort(rng.choice(n, size=min(n, max_frames), replace=False))
+        frames = [fit(img) for img in iter_rgb(images[i] for i in idx)]
+    else:
+        frames = []
+        n = 0
+        for img in iter_rgb(images):
+            if len(frames) < max_frames:
+                frames.append(fit(img))
+            else:  # reservoir sampling: every frame seen so far is kept with equal probability
+                j = int(rng.integers(0, n + 1))
+                if j < max_frames:
+                    frames[j] = fit(img)
+            n += 1
+        if n < 3:
+            raise ValueError(f"need at least 3 frames for a background model, got {n}")
+    return np.stack(frames)
+
+
+def _median(stack: np.ndarray, rows_per_chunk: int = 64) -> np.ndarray:
+    """Per-pixel median of a ``K, H, W, C`` uint8 stack, in row chunks to bound temporary memory."""
+    out = np.empty(stack.shape[1:], dtype=np.uint8)
+    for r in range(0, stack.shape[1], rows_per_chunk):
+        out[r:r + rows_per_chunk] = np.rint(np.median(stack[:, r:r + rows_per_chunk], axis=0))
+    return out
+
+
+def estimate_background(images: ImageSource, size: tuple[int, int] | None = None,
+                        max_frames: int = 50, seed: int = 0) -> np.ndarray:
+    """Per-pixel median background of a fixed-camera set.
+
+    Args:
+        images: image paths or ``H, W, 3`` arrays (uint8, or float in [0, 1]); a sequence or any
+            iterator (read once).
+        size: ``(height, width)`` of the background; frames are resized to it. Default: the
+            first frame's size.
+        max_frames: the median uses a random subset of at most this many frames (memory bound
+            ``max_frames * height * width * 3`` bytes).
+        seed: seed of the random subset.
+
+    Returns:
+        ``H, W, 3`` uint8 RGB background.
+    """
+    return _median(_subset(images, max_frames, size, seed))
+
+
+def _thumbnails(images: ImageSource, max_frames: int, thumb_size: int, seed: int) -> np.ndarray:
+    stack = _subset(images, max_frames, None, seed, long_side=thumb_size)
+    # a light blur so sensor noise and JPEG blocks do not count as change
+    return np.stack([cv2.GaussianBlur(f, (0, 0), 1.0) for f in stack])
+
+
+def frame_stability(stack: np.ndarray, background: np.ndarray, tolerance: float = 0.06) -> np.ndarray:
+    """Fraction of each frame's pixels explained by ``background``.
+
+    Args:
+        stack: ``K, H, W, 3`` uint8 frames; background: ``H, W, 3`` uint8.
+        tolerance: largest per-channel difference, in [0, 1] units, that still counts as background
+            (after subtracting the frame's median difference per channel, i.e. its exposure offset).
+
+    Returns:
+        ``K`` fractions in [0, 1].
+    """
+    diff = stack.astype(np.int16) - background.astype(np.int16)[None]
+    offset = np.median(diff.reshape(diff.shape[0], -1, 3), axis=1)  # K, 3
+    dev = np.abs(diff - np.rint(offset)[:, None, None, :].astype(np.int16)).max(axis=-1)
+    return (dev <= tolerance * 255.0).reshape(stack.shape[0], -1).mean(axis=1)
+
+
+def camera_report(images: ImageSource, max_frames: int = 50, thumb_size: int = 256,
+                  tolerance: float = 0.06, seed: int = 0,
+                  threshold: float = DEFAULT_STABILITY_THRESHOLD,
+                  max_shift: float = DEFAULT_MAX_SHIFT) -> dict:
+    """Stability, shift and the fixed-camera verdict of a set (see the module docstring).
+
+    Computed on copies with long side ``thumb_size`` of a random subset of at most ``max_frames``
+    frames.
+
+    Returns:
+        ``{"fixed_camera": bool, "stability": float, "shift": float, "threshold": float,
+        "max_shift": float, "frames_used": int}``; ``shift`` is a fraction of the long side.
+    """
+    stack = _thumbnails(images, max_frames, thumb_size, seed)
+    background = _median(stack)
+    stability = float(np.median(frame_stability(stack, background, tolerance)))
+    gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float32) for f in stack]
+    bg_gray = cv2.cvtColor(background, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    window = cv2.createHanningWindow((bg_gray.shape[1], bg_gray.shape[0]), cv2.CV_32F)
+    shifts = [np.hypot(*cv2.phaseCorrelate(bg_gray, g, window)[0]) for g in gray]
+    shift = float(np.median(shifts)) / max(bg_gray.shape)
+    return {
+        "fixed_camera": bool(stability >= threshold and shift <= max_shift),
+        "stability": round(stability, 4),
+        "shift": round(shift, 6),
+        "threshold": threshold,
+        "max_shift": max_shift,
+        "frames_used": int(stack.shape[0]),
+    }
+
+
+def camera_stability(images: ImageSource, **kwargs) -> float:
+    """Stability of a set: ~1 for a fixed camera, low when it moved (see :func:`camera_report`)."""
+    return camera_report(images, **kwargs)["stability"]
+
+
+def is_fixed_camera(images: ImageSource, threshold: float = DEFAULT_STABILITY_THRESHOLD,
+                    **kwargs) -> tuple[bool, float]:
+    """``(fixed, stability)``: fixed when stability >= ``threshold`` and the shift is small.
+
+    ``kwargs`` go to :func:`camera_report` (``max_shift``, ``max_frames``, ``thumb_size``, ...).
+    """
+    report = camera_report(images, threshold=threshold, **kwargs)
+    return report["fixed_camera"], report["stability"]

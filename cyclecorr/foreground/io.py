@@ -1,0 +1,93 @@
+"""Reading images as ``uint8`` RGB arrays for the foreground tools.
+
+Uses the project's robust loader (``cyclecorr.data.images``) when it is installed, OpenCV
+otherwise, so the foreground tools work on their own.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import cv2
+import numpy as np
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
+
+
+def to_uint8_rgb(image: np.ndarray, name: str = "image") -> np.ndarray:
+    """Convert an ``H, W`` / ``H, W, 3`` / ``H, W, 4`` array (uint8, or float in [0, 1]) to ``H, W, 3`` uint8."""
+    arr = np.asarray(image)
+    if hasattr(image, "detach"):  # a torch tensor C,H,W in [0, 1]
+        arr = image.detach().cpu().numpy()
+        if arr.ndim == 3 and arr.shape[0] in (1, 3):
+            arr = np.moveaxis(arr, 0, -1)
+    if arr.ndim == 2:
+        arr = arr[..., None]
+    if arr.ndim != 3 or arr.shape[2] not in (1, 3, 4):
+        raise ValueError(f"{name}: expected an H,W,3 image, got shape {arr.shape}")
+    if arr.shape[2] == 1:
+        arr = np.repeat(arr, 3, axis=2)
+    arr = arr[..., :3]
+    if arr.dtype != np.uint8:
+        if np.issubdtype(arr.dtype, np.floating):
+            arr = np.clip(np.rint(arr * 255.0), 0, 255).astype(np.uint8)
+        elif arr.dtype == np.uint16:
+            arr = (arr >> 8).astype(np.uint8)
+        else:
+            arr = np.clip(arr, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(arr)
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """Read an image file as ``H, W, 3`` uint8 RGB; ``ValueError`` naming the file when unreadable."""
+    path = Path(path)
+    try:
+        from cyclecorr.data.images import load_image  # the project's loader (EXIF, 16 bit, ...)
+    except ImportError:
+        load_image = None
+    if load_image is not None:
+        return to_uint8_rgb(load_image(path), str(path))
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file")
+    data = np.fromfile(str(path), dtype=np.uint8)  # imdecode also handles non-ASCII paths
+    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if img is None:
+        raise ValueError(f"{path}: not a readable image (empty, corrupt or unknown format)")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def list_images(folder: str | Path) -> list[Path]:
+    """Image files in ``folder`` (recursively), sorted; ``FileNotFoundError`` when none."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise FileNotFoundError(f"{folder}: not a folder")
+    try:
+        from cyclecorr.data.images import find_images
+    except ImportError:
+        find_images = None
+    if find_images is not None:
+        paths = [Path(p) for p in find_images(folder)]
+    else:
+        paths = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not paths:
+        raise FileNotFoundError(f"{folder}: no images found")
+    return paths
+
+
+def iter_rgb(images: Iterable[str | Path | np.ndarray]) -> Iterable[np.ndarray]:
+    """Yield ``H, W, 3`` uint8 arrays from paths or arrays."""
+    for i, item in enumerate(images):
+        if isinstance(item, (str, Path)):
+            yield read_rgb(item)
+        else:
+            yield to_uint8_rgb(item, f"image {i}")
+
+
+def resize_to(image: np.ndarray, size: tuple[int, int] | Sequence[int]) -> np.ndarray:
+    """Resize an ``H, W, C`` array to ``size = (height, width)`` (area filter when shrinking)."""
+    h, w = int(size[0]), int(size[1])
+    if image.shape[:2] == (h, w):
+        return image
+    shrink = h * w < image.shape[0] * image.shape[1]
+    return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)

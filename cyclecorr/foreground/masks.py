@@ -1,0 +1,289 @@
+"""Foreground masks from the difference to a background model, and user-supplied masks.
+
+``foreground_mask`` compares an image with the background in CIE Lab (lightness down-weighted so
+that shadows and exposure changes count less than colour changes), after removing the image's
+global offset per channel. The threshold is automatic: a noise floor from the median and the
+median absolute deviation (MAD) of the difference (most pixels are background), and Otsu's
+threshold as the "strong" level of a hysteresis: pixels above the floor are kept where they are
+connected to pixels above the strong level. The mask is then cleaned with a morphological open
+(removes speckle) and close (bridges small gaps), small components are dropped and holes filled.
+
+Masks on disk are PNGs, 255 = foreground, 0 = background, with the image's file stem.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from cyclecorr.foreground.background import camera_report, estimate_background
+from cyclecorr.foreground.io import IMAGE_SUFFIXES, list_images, read_rgb, resize_to, to_uint8_rgb
+from cyclecorr.utils import merge_conf
+
+default_conf: dict[str, Any] = {
+    "threshold": "auto",  # "auto", or a fixed colour distance (Lab units, ~2.3 = just noticeable)
+    "min_threshold": 8.0,  # the automatic threshold never goes below this (Lab units)
+    "mad_k": 6.0,  # noise floor = median + mad_k * 1.4826 * MAD of the difference
+    "lightness_weight": 0.5,  # weight of the L channel in the colour distance
+    "blur_sigma": 0.5,  # Gaussian blur (pixels) of image and background before differencing
+    "open_radius": 0.004,  # morphology radii, fractions of the long side (at least 1 pixel)
+    "close_radius": 0.01,
+    "min_area": 0.0005,  # components smaller than this fraction of the image are dropped
+    "fill_holes": True,
+}
+
+
+def _to_lab(image: np.ndarray, sigma: float) -> np.ndarray:
+    img = image.astype(np.float32) / 255.0
+    if sigma > 0:
+        img = cv2.GaussianBlur(img, (0, 0), sigma)
+    return cv2.cvtColor(img, cv2.COLOR_RGB2Lab)
+
+
+def color_difference(image: np.ndarray, background: np.ndarray, lightness_weight: float = 0.5,
+                     blur_sigma: float = 0.5) -> np.ndarray:
+    """Per-pixel colour distance ``H, W`` float32 (Lab units) between ``image`` and ``background``.
+
+    Both are ``H, W, 3`` RGB (uint8, or float in [0, 1]). The image's median difference per channel
+    (a global exposure / white-balance change) is removed first.
+    """
+    img = to_uint8_rgb(image, "image")
+    bg = to_uint8_rgb(background, "background")
+    if img.shape != bg.shape:
+        raise ValueError(f"image {img.shape} and background {bg.shape} differ in size")
+    diff = _to_lab(img, blur_sigma) - _to_lab(bg, blur_sigma)
+    diff -= np.median(_sample(diff.reshape(-1, 3)), axis=0)
+    diff[..., 0] *= lightness_weight
+    return np.sqrt((diff ** 2).sum(-1))
+
+
+def _sample(values: np.ndarray, max_count: int = 200_000) -> np.ndarray:
+    """A regular subsample of at most ``max_count`` rows: robust statistics need no more, and are fast."""
+    step = max(1, len(values) // max_count)
+    return values[::step]
+
+
+def _hysteresis(values: np.ndarray, low: float, high: float) -> np.ndarray:
+    """Pixels above ``low`` in 8-connected components that contain a pixel above ``high``."""
+    n, labels = cv2.connectedComponents((values > low).astype(np.uint8), connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[np.unique(labels[values > high])] = True
+    keep[0] = False
+    return keep[labels]
+
+
+def _otsu(values: np.ndarray, top: float) -> float:
+    """Otsu's threshold of ``values`` clipped to ``[0, top]``, in the units of ``values``."""
+    scaled = np.clip(values / top * 255.0, 0, 255).astype(np.uint8)
+    t, _ = cv2.threshold(scaled.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    return float(t) * top / 255.0
+
+
+def _disk(radius: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def clean_mask(mask: np.ndarray, open_radius: int, close_radius: int, min_area: int,
+               fill_holes: bool = True) -> np.ndarray:
+    """Open, close, drop components below ``min_area`` pixels, fill holes; ``H, W`` bool."""
+    m = mask.astype(np.uint8)
+    if open_radius > 0:
+        m = cv2.morphologyEx(m, cv2.MORPH_OPEN, _disk(open_radius))
+    if close_radius > 0:
+        # pad so that closing does not glue the mask to the image border
+        p = close_radius
+        m = cv2.morphologyEx(cv2.copyMakeBorder(m, p, p, p, p, cv2.BORDER_CONSTANT, value=0),
+                             cv2.MORPH_CLOSE, _disk(close_radius))[p:-p, p:-p]
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+    keep = np.zeros(n, bool)
+    keep[1:] = stats[1:, cv2.CC_STAT_AREA] >= min_area
+    out = keep[labels]
+    if fill_holes:
+        # holes = background components that do not touch the image border
+        n, labels = cv2.connectedComponents((~out).astype(np.uint8), connectivity=4)
+        border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+        hole = np.ones(n, bool)
+        hole[border] = False
+        hole[0] = False  # label 0 is the foreground itself
+        out |= hole[labels]
+    return out
+
+
+def foreground_mask(image: np.ndarray, background: np.ndarray, threshold: str | float = "auto",
+                    conf: dict[str, Any] | None = None) -> np.ndarray:
+    """Foreground mask of ``image`` against ``background``.
+
+    Args:
+        image, background: ``H, W, 3`` RGB (uint8, or float in [0, 1]), same size.
+        threshold: ``"auto"`` or a colour distance in Lab units (overrides ``conf["threshold"]``).
+        conf: overrides of :data:`default_conf`.
+
+    Returns:
+        ``H, W`` bool, True on foreground.
+    """
+    conf = merge_conf(default_conf, conf)
+    if threshold != "auto":
+        conf["threshold"] = threshold
+    dist = color_difference(image, background, conf["lightness_weight"], conf["blur_sigma"])
+    h, w = dist.shape
+    long_side = max(h, w)
+    if conf["threshold"] == "auto":
+        sample = _sample(dist.reshape(-1))
+        med = float(np.median(sample))
+        mad = float(np.median(np.abs(sample - med)))
+        low = max(conf["min_threshold"], med + conf["mad_k"] * 1.4826 * mad)
+        high = max(low, _otsu(sample, top=max(4.0 * low, float(np.percentile(sample, 99.9)))))
+        raw = _hysteresis(dist, low, high)
+    else:
+        raw = dist > float(conf["threshold"])
+    return clean_mask(
+        raw,
+        open_radius=max(1, round(conf["open_radius"] * long_side)),
+        close_radius=max(1, round(conf["close_radius"] * long_side)),
+        min_area=max(1, round(conf["min_area"] * h * w)),
+        fill_holes=conf["fill_holes"],
+    )
+
+
+def _check_stems(image_paths: Sequence[Path]) -> None:
+    seen: dict[str, Path] = {}
+    for p in image_paths:
+        if p.stem in seen:
+            raise ValueError(f"two images share the stem {p.stem!r} ({seen[p.stem]}, {p}); "
+                             "masks are matched by stem, rename one")
+        seen[p.stem] = p
+
+
+def write_mask(path: str | Path, mask: np.ndarray) -> None:
+    """Write an ``H, W`` bool mask as a PNG (255 = foreground)."""
+    if not cv2.imwrite(str(path), mask.astype(np.uint8) * 255):
+        raise OSError(f"{path}: could not write mask")
+
+
+def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path,
+                  conf: dict[str, Any] | None = None, max_frames: int = 50, seed: int = 0,
+                  progress: bool = False) -> dict[str, Any]:
+    """Background model and one foreground mask per image of a fixed-camera set.
+
+    Args:
+        images: a folder (searched recursively) or a list of image paths.
+        out_dir: created if needed. Receives ``<stem>.png`` per image, ``background.png`` and
+            ``masks.json`` (the summary, written last).
+        conf: overrides of :data:`default_conf` for :func:`foreground_mask`.
+        max_frames, seed: for :func:`estimate_background` and the camera report.
+        progress: show a progress bar (rich) while writing masks.
+
+    Returns:
+        The summary: the camera report (``fixed_camera``, ``stability``, ``shift``, ...),
+        ``foreground_fraction`` per image stem, their mean, and the background's file name.
+        Masks are written whether or not the camera looks fixed; check ``fixed_camera``.
+    """
+    paths = list_images(images) if isinstance(images, (str, Path)) else [Path(p) for p in images]
+    if not paths:
+        raise ValueError("compute_masks: no images given")
+    _check_stems(paths)
+    if any(p.stem == "background" for p in paths):
+        raise ValueError("an image is named 'background', which would clash with background.png")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report = camera_report(paths, max_frames=max_frames, seed=seed)
+    background = estimate_background(paths, max_frames=max_frames, seed=seed)
+    cv2.imwrite(str(out_dir / "background.png"), cv2.cvtColor(background, cv2.COLOR_RGB2BGR))
+    fractions: dict[str, float] = {}
+    iterator: Any = paths
+    if progress:
+        from rich.progress import track
+
+        iterator = track(paths, description="masks")
+    for p in iterator:
+        img = read_rgb(p)
+        h, w = img.shape[:2]
+        mask = foreground_mask(resize_to(img, background.shape[:2]), background, conf=conf)
+        if mask.shape != (h, w):  # images of another size: mask at the image's own size
+            mask = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
+        write_mask(out_dir / f"{p.stem}.png", mask)
+        fractions[p.stem] = round(float(mask.mean()), 5)
+    summary = {
+        **report,
+        "background": "background.png",
+        "num_images": len(paths),
+        "mean_foreground_fraction": round(float(np.mean(list(fractions.values()))), 5),
+        "foreground_fraction": fractions,
+    }
+    (out_dir / "masks.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def _image_size(path: Path) -> tuple[int, int]:
+    """``(height, width)`` from the file header (no decoding)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            w, h = im.size
+            if (im.getexif() or {}).get(0x0112) in (5, 6, 7, 8):  # EXIF rotation swaps the sides
+                w, h = h, w
+    except Exception as err:
+        raise ValueError(f"{path}: not a readable image ({err})") from err
+    return h, w
+
+
+def find_user_masks(mask_dir: str | Path, image_paths: Sequence[str | Path]) -> list[Path]:
+    """Mask files of ``image_paths`` in ``mask_dir``, matched by file stem, checked for size.
+
+    Raises:
+        FileNotFoundError: ``mask_dir`` is missing, or masks are missing (names them).
+        ValueError: two masks share a stem, or a mask's size differs from its image's (names them).
+    """
+    mask_dir = Path(mask_dir)
+    if not mask_dir.is_dir():
+        raise FileNotFoundError(f"{mask_dir}: mask folder not found")
+    image_paths = [Path(p) for p in image_paths]
+    _check_stems(image_paths)
+    by_stem: dict[str, list[Path]] = {}
+    for p in sorted(mask_dir.iterdir()):
+        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES:
+            by_stem.setdefault(p.stem, []).append(p)
+    missing = [p.name for p in image_paths if p.stem not in by_stem]
+    if missing:
+        shown = ", ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
+        raise FileNotFoundError(f"{mask_dir}: no mask for {len(missing)} of {len(image_paths)} images: {shown}")
+    out, problems = [], []
+    for img in image_paths:
+        found = by_stem[img.stem]
+        if len(found) > 1:
+            raise ValueError(f"{mask_dir}: several masks for {img.name}: {', '.join(f.name for f in found)}")
+        mh, mw = _image_size(found[0])
+        ih, iw = _image_size(img)
+        if (mh, mw) != (ih, iw):
+            problems.append(f"{found[0].name} is {mw}x{mh} but {img.name} is {iw}x{ih}")
+        out.append(found[0])
+    if problems:
+        shown = "; ".join(problems[:10]) + (f"; and {len(problems) - 10} more" if len(problems) > 10 else "")
+        raise ValueError(f"{mask_dir}: mask size differs from image size for {len(problems)} images: {shown}")
+    return out
+
+
+def read_mask(path: str | Path) -> np.ndarray:
+    """Read a mask file as ``H, W`` bool: any non-zero value of a 0/1 mask, or > 127 otherwise."""
+    path = Path(path)
+    data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else np.empty(0, np.uint8)
+    m = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if m is None:
+        raise ValueError(f"{path}: not a readable mask image")
+    if m.ndim == 3:  # colour masks: a non-constant alpha channel if present, else the brightest channel
+        has_alpha = m.shape[2] == 4 and m[..., 3].min() != m[..., 3].max()
+        m = m[..., 3] if has_alpha else m[..., :3].max(axis=2)
+    if m.dtype == np.uint16:
+        m = (m >> 8).astype(np.uint8) if m.max() > 255 else m.astype(np.uint8)
+    return m > 0 if m.max() <= 1 else m > 127
+
+
+def load_user_masks(mask_dir: str | Path, image_paths: Sequence[str | Path]) -> list[np.ndarray]:
+    """Read the masks of ``image_paths`` from ``mask_dir`` (see :func:`find_user_masks`); ``H, W`` bool each."""
+    return [read_mask(p) for p in find_user_masks(mask_dir, image_paths)]

@@ -1,0 +1,72 @@
+"""Background model and fixed-camera detection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from cyclecorr.foreground.background import _subset, camera_report, estimate_background, is_fixed_camera
+from cyclecorr.foreground.synthetic import moving_camera_sequence
+from tests.conftest import shared_data
+
+
+def test_median_background_recovers_the_empty_scene(fixed_sequence):
+    frames, masks, clean = fixed_sequence
+    assert masks.mean() > 0.02  # the objects are really there
+    bg = estimate_background(list(frames))
+    err = np.abs(bg.astype(int) - clean.astype(int)).max(-1)
+    assert bg.shape == clean.shape and bg.dtype == np.uint8
+    assert np.mean(err <= 6) > 0.99  # noise and a 3% exposure jitter, never the objects
+    # without the median (a single frame) the objects would be there
+    assert np.mean(np.abs(frames[0].astype(int) - clean.astype(int)).max(-1) > 30) > 0.01
+
+
+def test_background_from_an_iterator_and_memory_bound(fixed_sequence):
+    frames, _, clean = fixed_sequence
+    stack = _subset(iter(frames), max_frames=9, size=None, seed=0)
+    assert stack.shape[0] == 9  # never more than max_frames frames held
+    bg = estimate_background(iter(frames), max_frames=9)
+    assert np.mean(np.abs(bg.astype(int) - clean.astype(int)).max(-1) <= 8) > 0.97
+    small = estimate_background(list(frames), size=(120, 160))
+    assert small.shape == (120, 160, 3)
+
+
+def test_fixed_camera_detected(fixed_sequence):
+    frames, masks, _ = fixed_sequence
+    fixed, score = is_fixed_camera(list(frames))
+    assert fixed
+    # stability ~ the fraction of pixels not covered by objects
+    assert abs(score - (1 - masks.mean())) < 0.05
+
+
+def test_moving_camera_detected(moving_sequence):
+    fixed, score = is_fixed_camera(list(moving_sequence))
+    assert not fixed and score < 0.6
+
+
+def test_small_camera_drift_detected_as_moving(static_photo):
+    # shifts of at most 0.5% of the size (about 1 pixel here): stability alone would say fixed
+    frames, _ = moving_camera_sequence(static_photo, 20, max_shift=0.005, max_angle=0.0,
+                                       zoom_range=(1.0, 1.0), seed=2)
+    report = camera_report(list(frames))
+    assert report["stability"] > 0.6
+    assert not report["fixed_camera"] and report["shift"] > report["max_shift"]
+
+
+def test_too_few_frames(static_photo):
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        estimate_background([static_photo, static_photo])
+    with pytest.raises(ValueError, match="at least 3 frames"):
+        estimate_background(iter([static_photo]))
+    with pytest.raises(ValueError, match="max_frames"):
+        estimate_background([static_photo] * 5, max_frames=2)
+
+
+@pytest.mark.slow
+def test_sevenscenes_is_a_moving_camera():
+    folder = shared_data("sevenscenes")
+    paths = sorted(folder.glob("frame-*.color.jpg"))[::10]
+    report = camera_report(paths)
+    assert not report["fixed_camera"], report
+    # even 20 consecutive frames (under a second of slow hand-held motion) are moving
+    assert not camera_report(sorted(folder.glob("frame-*.color.jpg"))[:20])["fixed_camera"]
