@@ -1,0 +1,434 @@
+"""The three simulator outputs (unordered RGB, multi-view RGB-D, keypoint benchmark) and contact sheets.
+
+Every generator takes a ``seed``; scene ``s`` draws from ``numpy.random.default_rng([seed, s, ...])``
+so the same seed gives byte-identical files, and scene ``s`` does not depend on how many scenes
+were asked for. Folder layouts are described in ``docs/sim.md``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+from cyclecorr.sim.assets import ObjectAsset, builtin_assets, load_obj
+from cyclecorr.sim.keypoints import OUTSIDE, boundary_distance, keypoint_names, mesh_keypoints, visibility
+from cyclecorr.sim.render import Camera, look_at, project
+from cyclecorr.sim.scene import TabletopSim, quat_to_matrix
+
+# Scene options per mode, on top of cyclecorr.sim.scene.default_conf.
+UNORDERED_CONF: dict = {}
+# Static background (issue 7 regime): fixed light and table, no walls, no distractors.
+TOP_DOWN_CONF = {
+    "num_distractors": (0, 0),
+    "random_light": False,
+    "walls": False,
+    "place_radius": 0.18,
+    "min_gap": 0.02,
+}
+SMALL_OBJECTS_CONF = {"num_objects": (1, 3), "object_scale": 0.7, "num_distractors": (0, 0)}
+TOP_DOWN_HEIGHT = 0.7  # m above the table
+MULTIVIEW_CONF: dict = {}
+BENCHMARK_CONF = {"place_radius": 0.15, "camera_elevation": (20.0, 80.0), "num_distractors": (1, 3)}
+
+
+def _progress(enabled: bool):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    return Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(), disable=not enabled
+    )
+
+
+def _assets(assets: list[ObjectAsset] | None) -> list[ObjectAsset]:
+    assets = builtin_assets() if assets is None else assets
+    if not assets:
+        raise ValueError("no object assets: install pybullet (pybullet_data) or pass --objects DIR")
+    return assets
+
+
+def _save_png(path: Path, image: np.ndarray) -> None:
+    Image.fromarray(image).save(path, compress_level=6)
+
+
+def _save_mask(path: Path, instance: np.ndarray) -> None:
+    import cv2
+
+    if not cv2.imwrite(str(path), instance.astype(np.uint16)):
+        raise OSError(f"{path}: cannot write mask image")
+
+
+def contact_sheet(images: Iterable[np.ndarray], path: str | Path, cols: int = 4, max_images: int = 16) -> Path:
+    """Tile up to ``max_images`` RGB images ``(H, W, 3)`` uint8 (same size) into one PNG."""
+    images = list(images)[:max_images]
+    if not images:
+        raise ValueError("contact sheet needs at least one image")
+    H, W = images[0].shape[:2]
+    cols = min(cols, len(images))
+    rows = -(-len(images) // cols)
+    sheet = np.full((rows * (H + 2), cols * (W + 2), 3), 255, np.uint8)
+    for k, img in enumerate(images):
+        r, c = divmod(k, cols)
+        sheet[r * (H + 2) : r * (H + 2) + H, c * (W + 2) : c * (W + 2) + W] = img
+    path = Path(path)
+    _save_png(path, sheet)
+    return path
+
+
+def _jitter(T_wc: np.ndarray, rng: np.random.Generator, amount: float) -> np.ndarray:
+    """Move the camera by ~``amount`` metres and turn it by ~``amount`` radians x 2."""
+    if amount <= 0:
+        return T_wc
+    eye = T_wc[:3, 3] + rng.normal(0, amount, 3)
+    target = T_wc[:3, 3] + T_wc[:3, 2] * 0.6 + rng.normal(0, amount, 3)
+    return look_at(eye, target)
+
+
+# -- unordered RGB ------------------------------------------------------------------------------
+def generate_unordered(
+    out: str | Path,
+    num: int,
+    seed: int = 0,
+    assets: list[ObjectAsset] | None = None,
+    scene_conf: dict | None = None,
+    jitter: float = 0.0,
+    top_down: bool = False,
+    small_objects: bool = False,
+    masks_dir: str | Path | None = None,
+    progress: bool = True,
+) -> dict:
+    """One fixed camera (optionally jittered per frame), objects re-arranged every frame.
+
+    Writes ``out/frame-NNNNNN.png`` (RGB only: this folder is a CCL training set). With
+    ``top_down`` the static-background regime: a fixed top-down camera over a static table and
+    light, 1-3 small objects. ``masks_dir`` (default for ``top_down``: ``<out>-masks`` beside
+    ``out``) receives the true foreground masks ``frame-NNNNNN.png`` (255 = any object) for tests
+    and benchmarks. A contact sheet goes beside the folder: ``<out>-contact.png``.
+    """
+    out = Path(out)
+    if num < 1:
+        raise ValueError(f"--num must be at least 1, got {num}")
+    out.mkdir(parents=True, exist_ok=True)
+    conf = {**UNORDERED_CONF, **(TOP_DOWN_CONF if top_down else {}), **(SMALL_OBJECTS_CONF if small_objects else {})}
+    conf.update(scene_conf or {})
+    if top_down and masks_dir is None:
+        masks_dir = out.parent / f"{out.name}-masks"
+    if masks_dir is not None:
+        masks_dir = Path(masks_dir)
+        masks_dir.mkdir(parents=True, exist_ok=True)
+    sheet, fg_fraction = [], []
+    with TabletopSim(_assets(assets), conf) as sim, _progress(progress) as bar:
+        rng = np.random.default_rng([seed, 0])
+        sim.new_scene(rng)
+        if top_down:
+            camera = sim.camera(
+                look_at(np.array([0.0, 0.0, TOP_DOWN_HEIGHT]), np.zeros(3), up=np.array([0.0, 1.0, 0.0]))
+            )
+        else:
+            camera = sim.random_camera(rng)
+        task = bar.add_task("sim unordered" + (" (top-down)" if top_down else ""), total=num)
+        for i in range(num):
+            frng = np.random.default_rng([seed, 1, i])
+            sim.rearrange(frng)
+            cam = Camera(camera.K, _jitter(camera.T_wc, frng, jitter), camera.width, camera.height)
+            frame = sim.render(cam)
+            _save_png(out / f"frame-{i:06d}.png", frame["rgb"])
+            fg = frame["instance"] > 0
+            fg_fraction.append(float(fg.mean()))
+            if masks_dir is not None:
+                _save_png(masks_dir / f"frame-{i:06d}.png", (fg * 255).astype(np.uint8))
+            if len(sheet) < 16:
+                sheet.append(frame["rgb"])
+            bar.advance(task)
+    contact = contact_sheet(sheet, out.parent / f"{out.name}-contact.png")
+    return {
+        "mode": "unordered",
+        "frames": num,
+        "out": str(out),
+        "masks": str(masks_dir) if masks_dir else None,
+        "contact_sheet": str(contact),
+        "mean_foreground_fraction": float(np.mean(fg_fraction)),
+    }
+
+
+# -- multi-view RGB-D -----------------------------------------------------------------------------
+def orbit_cameras(sim: TabletopSim, rng: np.random.Generator, views: int) -> list[Camera]:
+    """A smooth camera path around the table (consecutive frames are close, like a video)."""
+    c = sim.conf
+    t = np.linspace(0.0, 1.0, views)
+    a0, sweep = rng.uniform(0, 2 * np.pi), rng.uniform(0.5, 1.0) * 2 * np.pi
+    e_lo, e_hi = np.deg2rad(c["camera_elevation"])
+    d_lo, d_hi = c["camera_distance"]
+    ph = rng.uniform(0, 2 * np.pi, 3)
+    elev = e_lo + (e_hi - e_lo) * (0.5 + 0.5 * np.sin(2 * np.pi * t + ph[0]))
+    dist = d_lo + (d_hi - d_lo) * (0.5 + 0.5 * np.sin(2 * np.pi * 1.5 * t + ph[1]))
+    azim = a0 + sweep * t
+    tgt = c["target_jitter"] * np.stack([np.sin(2 * np.pi * t + ph[2]), np.cos(2 * np.pi * t + ph[2]), 0 * t], 1)
+    eye = tgt + dist[:, None] * np.stack([np.cos(elev) * np.cos(azim), np.cos(elev) * np.sin(azim), np.sin(elev)], 1)
+    return [sim.camera(look_at(e, g)) for e, g in zip(eye, tgt, strict=True)]
+
+
+def generate_multiview(
+    out: str | Path,
+    views: int,
+    scenes: int = 1,
+    seed: int = 0,
+    assets: list[ObjectAsset] | None = None,
+    scene_conf: dict | None = None,
+    trajectory: str = "orbit",
+    progress: bool = True,
+) -> dict:
+    """Static scenes seen from many cameras, in the 7-Scenes layout (one folder per scene).
+
+    ``out/scene-SSS/``: ``frame-NNNNNN.color.png``, ``frame-NNNNNN.depth.png`` (16-bit mm, 0 =
+    no surface), ``frame-NNNNNN.pose.txt`` (4x4 camera-to-world, metres, OpenCV axes),
+    ``frame-NNNNNN.mask.png`` (16-bit instance ids: 0 background, 1.. objects, 1000+ distractors),
+    ``camera-intrinsics.txt`` (3x3, pixel-centre convention), ``objects.json`` (object poses).
+    ``trajectory``: ``orbit`` (smooth path: small motion between consecutive frames) or
+    ``random`` (independent random views).
+    """
+    from cyclecorr.data.rgbd import write_rgbd_frame
+
+    if trajectory not in ("orbit", "random"):
+        raise ValueError(f"trajectory must be 'orbit' or 'random', got {trajectory!r}")
+    if views < 1 or scenes < 1:
+        raise ValueError(f"need at least one view and one scene, got views={views}, scenes={scenes}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    conf = {**MULTIVIEW_CONF, **(scene_conf or {})}
+    sheet, folders = [], []
+    with TabletopSim(_assets(assets), conf) as sim, _progress(progress) as bar:
+        task = bar.add_task("sim multiview", total=views * scenes)
+        for s in range(scenes):
+            rng = np.random.default_rng([seed, s])
+            sim.new_scene(rng)
+            folder = out / f"scene-{s:03d}"
+            folder.mkdir(exist_ok=True)
+            if trajectory == "orbit":
+                cams = orbit_cameras(sim, rng, views)
+            else:
+                cams = [sim.random_camera(rng) for _ in range(views)]
+            for i, cam in enumerate(cams):
+                frame = sim.render(cam)
+                write_rgbd_frame(folder, i, frame["rgb"], frame["depth"], cam.T_wc, K=cam.K if i == 0 else None)
+                _save_mask(folder / f"frame-{i:06d}.mask.png", frame["instance"])
+                if i == 0 and len(sheet) < 16:
+                    sheet.append(frame["rgb"])
+                bar.advance(task)
+            meta = {
+                "objects": sim.object_poses(),
+                "distractor_instance_ids": [1000 + k for k in range(len(sim.distractor_bodies))],
+                "width": sim.conf["width"],
+                "height": sim.conf["height"],
+                "K": sim.K.tolist(),
+                "depth_scale": 1000.0,
+                "conventions": "poses camera-to-world in metres, OpenCV camera axes (x right, y down, z forward); "
+                "K in pixel-centre coordinates ((0, 0) = centre of the top-left pixel)",
+                "seed": seed,
+                "scene": s,
+            }
+            (folder / "objects.json").write_text(json.dumps(meta, indent=1))
+            folders.append(str(folder))
+    contact = contact_sheet(sheet, out / "contact_sheet.png")
+    return {"mode": "multiview", "scenes": folders, "views": views, "contact_sheet": str(contact)}
+
+
+# -- keypoint benchmark ---------------------------------------------------------------------------
+class KeypointBank:
+    """Keypoints of each asset (mesh frame, scaled), computed once and cached."""
+
+    def __init__(self, num: int, object_scale: float = 1.0):
+        self.num, self.object_scale = num, object_scale
+        self._cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __call__(self, asset: ObjectAsset) -> tuple[np.ndarray, np.ndarray]:
+        if asset.name not in self._cache:
+            v, f = load_obj(asset.mesh)
+            v = v * np.asarray(asset.scale) * self.object_scale
+            self._cache[asset.name] = mesh_keypoints(v, f, self.num, seed=asset.seed)
+        return self._cache[asset.name]
+
+
+def annotate_view(sim: TabletopSim, camera: Camera, frame: dict, bank: KeypointBank) -> list[dict]:
+    """Keypoint annotations of every placed object in one rendered view (pixel-centre coordinates).
+
+    Each item: ``category`` (asset index), ``instance_id``, ``keypoints (K, 3)`` x, y, v,
+    ``boundary_distance (K,)``, ``bbox`` [x0, y0, w, h] (pixel extents), ``area`` (mask pixels).
+    """
+    anns = []
+    for inst in sim.instances:
+        if not inst.visible:
+            continue
+        local, _ = bank(inst.asset)
+        world = local @ quat_to_matrix(inst.quaternion).T + inst.position
+        uv, z = project(world, camera)
+        v = visibility(uv, z, frame["depth"], frame["instance"], inst.instance_id)
+        mask = frame["instance"] == inst.instance_id
+        area = int(mask.sum())
+        if area == 0 and not (v > OUTSIDE).any():
+            continue
+        if area:
+            rows, cols = np.nonzero(mask)
+            bbox = [cols.min() - 0.5, rows.min() - 0.5, cols.max() - cols.min() + 1.0, rows.max() - rows.min() + 1.0]
+        else:  # fully hidden: box of the projected keypoints inside the image
+            q = uv[v > OUTSIDE]
+            bbox = [q[:, 0].min(), q[:, 1].min(), np.ptp(q[:, 0]), np.ptp(q[:, 1])]
+        kps = np.concatenate([uv, v[:, None]], 1)
+        kps[v == OUTSIDE, :2] = 0.0  # COCO: unlabelled points carry x = y = 0
+        anns.append(
+            {
+                "asset": inst.asset,
+                "instance_id": inst.instance_id,
+                "keypoints": kps,
+                "boundary_distance": boundary_distance(uv, mask),
+                "depth": z,
+                "bbox": [float(b) for b in bbox],
+                "area": area,
+                "T_world_object": inst.T_wo,
+            }
+        )
+    return anns
+
+
+def _draw_keypoints(rgb: np.ndarray, anns: list[dict]) -> np.ndarray:
+    import cv2
+
+    img = rgb.copy()
+    for ann in anns:
+        for x, y, v in ann["keypoints"]:
+            if v == 2:
+                cv2.circle(img, (round(x), round(y)), 2, (0, 255, 0), -1)
+            elif v == 1:
+                cv2.circle(img, (round(x), round(y)), 2, (255, 0, 0), 1)
+    return img
+
+
+def generate_benchmark(
+    out: str | Path,
+    scenes: int,
+    views: int = 3,
+    seed: int = 0,
+    assets: list[ObjectAsset] | None = None,
+    scene_conf: dict | None = None,
+    num_keypoints: int = 10,
+    write_masks: bool = True,
+    progress: bool = True,
+) -> dict:
+    """Many scenes x a few random views, with mesh keypoints in COCO keypoints JSON.
+
+    Writes ``out/images/scene-SSSS-view-VV.png``, ``out/masks/...png`` (16-bit instance ids),
+    ``out/annotations.json`` and ``out/contact_sheet.png`` (green: visible, red: occluded).
+    Coordinates in the JSON are pixel-centre (``info.pixel_origin = "center"``): add 0.5 for
+    tools that put 0 at the top-left pixel corner. The identity of an object across images is its
+    category (each object appears at most once per scene), so cross-scene pairs are object-pose
+    changes and same-scene pairs are viewpoint changes.
+    """
+    if scenes < 1 or views < 1:
+        raise ValueError(f"need at least one scene and one view, got scenes={scenes}, views={views}")
+    out = Path(out)
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    if write_masks:
+        (out / "masks").mkdir(exist_ok=True)
+    assets = _assets(assets)
+    conf = {**BENCHMARK_CONF, **(scene_conf or {})}
+    images, annotations, sheet = [], [], []
+    counts = np.zeros(3, dtype=np.int64)
+    with TabletopSim(assets, conf) as sim, _progress(progress) as bar:
+        bank = KeypointBank(num_keypoints, sim.conf["object_scale"])
+        index = {a.name: k + 1 for k, a in enumerate(assets)}
+        task = bar.add_task("sim benchmark", total=scenes * views)
+        hi = sim.conf["num_objects"][1]
+        for s in range(scenes):
+            rng = np.random.default_rng([seed, s])
+            subset = np.sort(rng.choice(len(assets), size=min(hi, len(assets)), replace=False)).tolist()
+            sim.new_scene(rng, objects=subset)
+            for vi in range(views):
+                cam = sim.random_camera(rng)
+                frame = sim.render(cam)
+                name = f"scene-{s:04d}-view-{vi:02d}.png"
+                _save_png(out / "images" / name, frame["rgb"])
+                if write_masks:
+                    _save_mask(out / "masks" / name, frame["instance"])
+                image_id = len(images) + 1
+                images.append(
+                    {
+                        "id": image_id,
+                        "file_name": f"images/{name}",
+                        "width": cam.width,
+                        "height": cam.height,
+                        "scene_id": s,
+                        "view_id": vi,
+                        **({"mask_file": f"masks/{name}"} if write_masks else {}),
+                        "K": cam.K.tolist(),
+                        "T_world_camera": cam.T_wc.tolist(),
+                    }
+                )
+                anns = annotate_view(sim, cam, frame, bank)
+                for ann in anns:
+                    kps, bd = ann["keypoints"], ann["boundary_distance"]
+                    counts += np.bincount(kps[:, 2].astype(int), minlength=3)
+                    annotations.append(
+                        {
+                            "id": len(annotations) + 1,
+                            "image_id": image_id,
+                            "category_id": index[ann["asset"].name],
+                            "keypoints": [round(float(x), 3) for x in kps.reshape(-1)],
+                            "num_keypoints": int((kps[:, 2] > 0).sum()),
+                            "bbox": [round(b, 3) for b in ann["bbox"]],
+                            "area": ann["area"],
+                            "iscrowd": 0,
+                            "mask_value": ann["instance_id"],
+                            "boundary_distance": [None if np.isnan(d) else round(float(d), 2) for d in bd],
+                            "keypoints_depth": [round(float(d), 5) for d in ann["depth"]],
+                            "T_world_object": ann["T_world_object"].tolist(),
+                        }
+                    )
+                if len(sheet) < 16:
+                    sheet.append(_draw_keypoints(frame["rgb"], anns))
+                bar.advance(task)
+        categories = []
+        for k, asset in enumerate(assets):
+            local, boundary = bank(asset)
+            categories.append(
+                {
+                    "id": k + 1,
+                    "name": asset.name,
+                    "supercategory": "object",
+                    "keypoints": keypoint_names(num_keypoints),
+                    "skeleton": [],
+                    "keypoints_3d": np.round(local, 6).tolist(),
+                    "keypoint_is_boundary": boundary.tolist(),
+                    "mesh": str(asset.mesh),
+                    "mesh_scale": [float(x) * sim.conf["object_scale"] for x in asset.scale],
+                    "source": asset.source,
+                    "licence": asset.licence,
+                }
+            )
+    coco = {
+        "info": {
+            "description": "cyclecorr sim benchmark",
+            "seed": seed,
+            "pixel_origin": "center",
+            "coordinates": "x, y in pixels, (0, 0) = centre of the top-left pixel; bbox [x0, y0, w, h] "
+            "covers pixel extents; v: 2 visible, 1 occluded, 0 outside the image (x = y = 0)",
+            "poses": "T_world_camera camera-to-world (OpenCV axes), T_world_object object-to-world, metres",
+        },
+        "images": images,
+        "annotations": annotations,
+        "categories": categories,
+    }
+    (out / "annotations.json").write_text(json.dumps(coco))
+    contact = contact_sheet(sheet, out / "contact_sheet.png")
+    return {
+        "mode": "benchmark",
+        "images": len(images),
+        "annotations": len(annotations),
+        "keypoints_visible": int(counts[2]),
+        "keypoints_occluded": int(counts[1]),
+        "keypoints_outside": int(counts[0]),
+        "annotations_file": str(out / "annotations.json"),
+        "contact_sheet": str(contact),
+    }
