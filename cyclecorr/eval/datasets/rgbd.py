@@ -1,0 +1,160 @@
+"""RGB-D frames with camera poses (7-Scenes layout): correspondences by depth reprojection.
+
+Frame pairs ``(i, i + gap)`` for each gap in ``gaps``; in each pair ``points_per_pair`` query
+points are drawn (seeded) among the source pixels with a valid depth and carried into the target
+frame by reprojection (``cyclecorr.geometry.reproject``), keeping those in front of the target
+camera, inside the target image and agreeing with the target's own depth (the occlusion test).
+An optional photometric test drops points whose colour disagrees strongly (blurred RGB, mean
+absolute difference above ``photometric_threshold``), which removes most of what moving objects
+and the colour/depth misregistration of 7-Scenes get wrong.
+
+The folder layout, the conventions and measured numbers on 7-Scenes are in ``docs/rgbd.md``; the
+frame reader and the per-pair code are shared with the supervised training dataset
+(``cyclecorr.data.rgbd``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cyclecorr.data.rgbd import RGBDFolder, RGBDFrameError, _LRU, pair_correspondences
+from cyclecorr.eval.datasets.base import EvalDataset, ImageRecord, PairRecord
+from cyclecorr.utils import merge_conf
+
+__all__ = ["RGBDPairs", "RGBDPairRecord"]
+
+
+@dataclass
+class RGBDPairRecord(PairRecord):
+    """A ``PairRecord`` that also knows its frame ``gap`` (for per-gap reports)."""
+
+    gap: int | None = None
+
+
+class RGBDPairs(EvalDataset):
+    """Evaluation pairs from an RGB-D frame folder.
+
+    Args:
+        root: the folder (``camera-intrinsics.txt``, ``frame-NNNNNN.{color.jpg,depth.png,pose.txt}``).
+        conf: options (``default_conf``), also accepted as keyword arguments:
+            ``gaps``: frame gaps; pair ``(i, i + g)`` for each ``g`` and each frame ``i`` where both
+            frames are usable;
+            ``max_pairs``: at most this many pairs in total, split evenly over the gaps and drawn
+            (seeded) at random within each gap before any correspondence is computed;
+            ``points_per_pair``: wanted correspondences per pair (fewer when fewer pass the tests);
+            ``frames``: subset of frame numbers (e.g. ``range(400, 600)`` for a test split);
+            ``depth_scale``: depth-file units per metre; ``invalid_depth``: raw "no data" values;
+            ``occlusion_tolerance`` (metres) and ``occlusion_relative``: a point is visible in the
+            target when ``|target depth - projected depth| < max(tolerance, relative * depth)``;
+            ``photometric_check`` / ``photometric_threshold``: the colour test;
+            ``min_points``: pairs with fewer correspondences are skipped (counted);
+            ``seed``: seeds pair sampling and query points (each pair's points depend only on
+            the seed and the two frame numbers, not on which other pairs are present).
+
+    Images are identified by frame name (``"frame-000005"``); points are in pixels of the
+    original colour images. ``skipped`` counts frames with missing or malformed files, frames
+    whose depth is unreadable or of the wrong size, and pairs without enough correspondences.
+    """
+
+    name = "rgbd"
+    default_conf = {
+        "gaps": (5, 10),
+        "max_pairs": None,
+        "points_per_pair": 200,
+        "frames": None,
+        "depth_scale": 1000.0,
+        "invalid_depth": (0, 65535),
+        "occlusion_tolerance": 0.02,
+        "occlusion_relative": 0.02,
+        "photometric_check": True,
+        "photometric_threshold": 0.15,
+        "min_points": 1,
+        "seed": 0,
+    }
+
+    def __init__(self, root: str | Path, conf: dict | None = None, **kwargs) -> None:
+        super().__init__()
+        self.conf = conf = merge_conf(self.default_conf, {**(conf or {}), **kwargs})
+        gaps = [int(g) for g in (conf["gaps"] if np.iterable(conf["gaps"]) else [conf["gaps"]])]
+        if not gaps or min(gaps) < 1:
+            raise ValueError(f"gaps must be positive frame offsets, got {conf['gaps']!r}")
+        if conf["max_pairs"] is not None and conf["max_pairs"] < 1:
+            raise ValueError(f"max_pairs must be positive, got {conf['max_pairs']}")
+        if conf["points_per_pair"] < 1:
+            raise ValueError(f"points_per_pair must be positive, got {conf['points_per_pair']}")
+        self.folder = folder = RGBDFolder(root, conf["frames"], conf["depth_scale"], conf["invalid_depth"])
+        self.root = folder.root
+        self.name = f"rgbd:{folder.root.name}"
+        for message in folder.skipped:
+            name, _, detail = message.partition(": ")
+            self.skipped.add("unusable frame", name, detail)
+
+        sizes = {index: folder.image_size(index) for index in folder.frames}
+        candidates = {g: [(i, i + g) for i in sizes if i + g in sizes] for g in gaps}
+        chosen = self._choose(candidates)
+        threshold = conf["photometric_threshold"] if conf["photometric_check"] else None
+        # Pairs run in source-frame order, so a window of ~2 x the largest gap reuses most decodes;
+        # capped to bound memory (a 640x480 frame is ~5 MB as float colour + depth).
+        cache = min(2 * max(gaps) + 4, 64)
+        depth_cache, color_cache = _LRU(cache), _LRU(cache)
+        bad: set[int] = set()
+
+        def depth(i: int) -> np.ndarray:
+            return depth_cache.get(i, lambda: folder.depth(i))
+
+        def color(i: int) -> np.ndarray:
+            return color_cache.get(i, lambda: folder.color(i))
+
+        self.stats = {"candidates": 0, "geometric": 0, "photometric": 0}
+        for source, target in sorted(chosen):  # frame order keeps the caches warm
+            if source in bad or target in bad:
+                continue
+            label = f"{folder.frames[source].name} -> {folder.frames[target].name}"
+            rng = np.random.default_rng([int(conf["seed"]), source, target])
+            try:
+                colors = (color(source), color(target)) if threshold is not None else None
+                pa, pb, stats = pair_correspondences(
+                    folder, source, target, int(conf["points_per_pair"]), rng, depth(source), depth(target),
+                    conf["occlusion_tolerance"], conf["occlusion_relative"], threshold, colors,
+                )
+            except RGBDFrameError as err:
+                frame = folder.frames[err.frame].name if err.frame is not None else label
+                self.skipped.add("unusable frame", frame, str(err))
+                bad.add(err.frame if err.frame is not None else source)
+                continue
+            for key in self.stats:
+                self.stats[key] += stats[key]
+            if len(pa) < int(conf["min_points"]):
+                self.skipped.add(
+                    "pair without enough correspondences", label,
+                    f"{len(pa)} of {stats['candidates']} query points passed (need {conf['min_points']})",
+                )
+                continue
+            self.pairs.append(
+                RGBDPairRecord(folder.frames[source].name, folder.frames[target].name, pa, pb,
+                               name=f"{label} (gap {target - source})", gap=target - source)
+            )
+        # Pairs sorted by gap, then by frame, for readable per-pair reports.
+        self.pairs.sort(key=lambda p: (p.gap, p.source))
+        used = {p.source for p in self.pairs} | {p.target for p in self.pairs}
+        self.images = [
+            ImageRecord(frame.name, frame.color, sizes[i]) for i, frame in folder.frames.items() if frame.name in used
+        ]
+
+    def _choose(self, candidates: dict[int, list[tuple[int, int]]]) -> list[tuple[int, int]]:
+        """All candidate pairs, or a seeded sample of ``max_pairs`` split evenly over the gaps."""
+        max_pairs = self.conf["max_pairs"]
+        if max_pairs is None:
+            return [pair for pairs in candidates.values() for pair in pairs]
+        rng = np.random.default_rng(int(self.conf["seed"]))
+        gaps = list(candidates)
+        quota = {g: max_pairs // len(gaps) + (k < max_pairs % len(gaps)) for k, g in enumerate(gaps)}
+        chosen = []
+        for g in gaps:
+            pairs = candidates[g]
+            take = min(quota[g], len(pairs))
+            chosen += [pairs[i] for i in np.sort(rng.choice(len(pairs), size=take, replace=False))]
+        return chosen
