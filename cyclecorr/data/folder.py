@@ -1,0 +1,287 @@
+"""Unordered image folders: pairs of two *different* random images for training.
+
+CCL trains on pairs ``(A, B)`` of distinct images drawn from an unordered collection (the view
+``A^`` is made later on the batch by :class:`cyclecorr.geometry.augment.PairAugmentation`).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from cyclecorr.data.images import (
+    ImageReadError,
+    apply_resize,
+    find_images,
+    load_image,
+    load_mask,
+    plan_resize,
+    to_tensor,
+)
+
+logger = logging.getLogger(__name__)
+
+
+def read_pair_list(path: str | os.PathLike) -> list[tuple[Path, Path]]:
+    """Read a pair-list file: two image paths per line (relative to the file's folder), ``#`` comments."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"pair list not found: {path}")
+    out = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        fields = line.split("#", 1)[0].split()
+        if not fields:
+            continue
+        if len(fields) != 2:
+            raise ValueError(f"{path}:{number}: expected two image paths, got {len(fields)} fields: {line.strip()!r}")
+        out.append(tuple(p if p.is_absolute() else path.parent / p for p in map(Path, fields)))
+    if not out:
+        raise ValueError(f"{path}: no pairs listed")
+    return out
+
+
+class UnorderedImageDataset(Dataset):
+    """Pairs of different images from a folder (recursive) or an image list file.
+
+    Each item is a dict::
+
+        image_a, image_b: (3, H, W) float in [0, 1]   (resized to cover `size`, then cropped)
+        index_a, index_b: int (into `dataset.paths`), never equal
+        path_a, path_b:   str
+        mask_a, mask_b:   (1, H, W) float in {0, 1}   (only with `masks=`)
+
+    Args:
+        source: folder or list file (see :func:`cyclecorr.data.images.find_images`).
+        size: output ``(H, W)``.
+        pairs: ``None``: ``B`` is a random image other than ``A``; or a list of index pairs
+            ``(i, j)`` into ``paths``; or a pair-list file of two image paths per line (images not
+            under ``source`` are added to ``paths``).
+        length: number of items per epoch (default: number of images, or of pairs). Larger values
+            reuse images (index modulo); the paper's 2000 batches per epoch is
+            ``length = 2000 * batch_size``.
+        seed: with :meth:`set_epoch`, makes item ``k`` a function of ``(seed, epoch, k)`` only.
+        random_crop: random crop position (training) instead of the centre.
+        masks: optional folder of user masks (png) with the images' file names: looked up at the
+            image's path relative to ``source`` with suffix ``.png``, then by file stem alone.
+        verify: decode every file up front (:meth:`scan`), dropping unreadable ones.
+        max_retries: how many replacement images to try after unreadable files before giving up.
+        pattern: only files whose name matches this shell pattern (folders only), e.g. ``"*.color.jpg"``.
+
+    Unreadable files met while loading are skipped: logged as a warning naming the file, added to
+    ``dataset.skipped`` (per process; each DataLoader worker keeps its own), and another image
+    takes their place.
+    """
+
+    def __init__(
+        self,
+        source: str | os.PathLike,
+        size: Sequence[int] = (240, 320),
+        pairs: Sequence[tuple[int, int]] | str | os.PathLike | None = None,
+        length: int | None = None,
+        seed: int = 0,
+        random_crop: bool = True,
+        masks: str | os.PathLike | None = None,
+        verify: bool = False,
+        max_retries: int = 10,
+        pattern: str | None = None,
+    ) -> None:
+        self.source = Path(source)
+        self.size = (int(size[0]), int(size[1]))
+        self.seed = int(seed)
+        self.epoch = 0
+        self.random_crop = random_crop
+        self.max_retries = int(max_retries)
+        self.skipped: set[str] = set()
+        self.paths: list[Path] = find_images(self.source, pattern=pattern)
+        self.pairs: list[tuple[int, int]] | None = None
+        if pairs is not None:
+            self.pairs = self._resolve_pairs(pairs)
+        self.mask_paths: list[Path] | None = None
+        self.masks_dir = Path(masks) if masks is not None else None
+        if self.masks_dir is not None:
+            self.mask_paths = self._find_masks(self.masks_dir)
+        if verify:
+            self.scan()
+        self._check_enough_images()
+        default_length = len(self.pairs) if self.pairs is not None else len(self.paths)
+        self.length = int(length) if length is not None else default_length
+        if self.length < 1:
+            raise ValueError(f"length must be >= 1, got {self.length}")
+
+    # ----------------------------------------------------------------------------- setup
+    def _check_enough_images(self) -> None:
+        if len(self.paths) < 2:
+            found = f": {self.paths[0]}" if self.paths else ""
+            raise ValueError(
+                f"found {len(self.paths)} usable image(s) in {self.source}{found}; "
+                "training pairs need at least two different images"
+            )
+        if self.pairs is not None and not self.pairs:
+            raise ValueError(f"no usable pairs left for {self.source}")
+
+    def _resolve_pairs(self, pairs) -> list[tuple[int, int]]:
+        if isinstance(pairs, (str, os.PathLike)):
+            lookup = {p.resolve(): i for i, p in enumerate(self.paths)}
+            index_pairs = []
+            for pa, pb in read_pair_list(pairs):
+                ij = []
+                for p in (pa, pb):
+                    if not p.is_file():
+                        raise FileNotFoundError(f"{pairs}: listed image not found: {p}")
+                    key = p.resolve()
+                    if key not in lookup:  # allow pair lists reaching outside `source`
+                        lookup[key] = len(self.paths)
+                        self.paths.append(p)
+                    ij.append(lookup[key])
+                index_pairs.append(tuple(ij))
+        else:
+            index_pairs = [(int(i), int(j)) for i, j in pairs]
+        n = len(self.paths)
+        for k, (i, j) in enumerate(index_pairs):
+            if not (0 <= i < n and 0 <= j < n):
+                raise ValueError(f"pair {k} = {(i, j)} is out of range for {n} images")
+            if i == j:
+                raise ValueError(f"pair {k} lists the same image twice ({self.paths[i]}); pairs need different images")
+        if not index_pairs:
+            raise ValueError("the pair list is empty")
+        return index_pairs
+
+    def _find_masks(self, folder: Path) -> list[Path]:
+        if not folder.is_dir():
+            raise FileNotFoundError(f"mask folder not found: {folder}")
+        by_stem: dict[str, Path] = {}
+        for p in sorted(folder.rglob("*")):
+            if p.suffix.lower() == ".png":
+                by_stem.setdefault(p.stem, p)
+        out, missing = [], []
+        for path in self.paths:
+            try:
+                rel = path.relative_to(self.source) if self.source.is_dir() else Path(path.name)
+            except ValueError:
+                rel = Path(path.name)
+            candidate = (folder / rel).with_suffix(".png")
+            found = candidate if candidate.is_file() else by_stem.get(path.stem)
+            (out if found is not None else missing).append(found if found is not None else path)
+        if missing:
+            shown = ", ".join(str(p) for p in missing[:5]) + (", ..." if len(missing) > 5 else "")
+            raise FileNotFoundError(f"no mask (<stem>.png) in {folder} for {len(missing)} image(s): {shown}")
+        return out
+
+    def scan(self, num_threads: int = 4) -> int:
+        """Decode every image (and mask) now; drop unreadable ones. Returns how many were dropped."""
+
+        def check(i: int) -> str | None:
+            try:
+                load_image(self.paths[i])
+                if self.mask_paths is not None:
+                    load_mask(self.mask_paths[i])
+            except ImageReadError as err:
+                return str(err)
+            return None
+
+        with ThreadPoolExecutor(max_workers=max(1, num_threads)) as pool:
+            problems = list(pool.map(check, range(len(self.paths))))
+        bad = [i for i, p in enumerate(problems) if p is not None]
+        for i in bad:
+            logger.warning("skipping unreadable image: %s", problems[i])
+            self.skipped.add(str(self.paths[i]))
+        if bad:
+            keep = [i for i in range(len(self.paths)) if problems[i] is None]
+            remap = {old: new for new, old in enumerate(keep)}
+            self.paths = [self.paths[i] for i in keep]
+            if self.mask_paths is not None:
+                self.mask_paths = [self.mask_paths[i] for i in keep]
+            if self.pairs is not None:
+                self.pairs = [(remap[i], remap[j]) for i, j in self.pairs if i in remap and j in remap]
+            logger.warning("%d of %d images unreadable in %s", len(bad), len(problems), self.source)
+        self._check_enough_images()
+        return len(bad)
+
+    # ----------------------------------------------------------------------------- items
+    def set_epoch(self, epoch: int) -> None:
+        """Select the epoch whose random draws ``__getitem__`` makes (B choice, crop positions)."""
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return self.length
+
+    @property
+    def num_skipped(self) -> int:
+        """Unreadable files met so far in this process."""
+        return len(self.skipped)
+
+    def _load(self, index: int, rng: np.random.Generator) -> dict[str, torch.Tensor]:
+        image = load_image(self.paths[index])
+        mask = load_mask(self.mask_paths[index]) if self.mask_paths is not None else None
+        if mask is not None and mask.shape != image.shape[:2]:
+            raise ImageReadError(
+                self.mask_paths[index], f"mask size {mask.shape} differs from image size {image.shape[:2]}"
+            )
+        plan = plan_resize(image.shape[:2], self.size, "random_crop" if self.random_crop else "crop", rng)
+        out = {"image": to_tensor(apply_resize(image, plan))}
+        if mask is not None:
+            out["mask"] = (to_tensor(apply_resize(mask, plan, interpolation="nearest")) > 0.5).float()
+        return out
+
+    def _skip(self, index: int, err: ImageReadError) -> None:
+        """Record image ``index`` as unusable (its file, or its mask, is unreadable)."""
+        path = str(self.paths[index])
+        if path not in self.skipped:
+            logger.warning("skipping unreadable image (%d so far): %s", len(self.skipped) + 1, err)
+        self.skipped.add(path)
+
+    def _usable(self, index: int) -> bool:
+        return str(self.paths[index]) not in self.skipped
+
+    def _draw_pair(self, item: int, rng: np.random.Generator, attempt: int) -> tuple[int, int]:
+        n = len(self.paths)
+        if self.pairs is not None:
+            # a pair with an unreadable image is replaced by another random pair
+            return self.pairs[item % len(self.pairs) if attempt == 0 else int(rng.integers(len(self.pairs)))]
+        i = item % n
+        if not self._usable(i):
+            i = int(rng.integers(n))
+        j = (i + int(rng.integers(1, n))) % n  # uniform over the other n - 1 images
+        return i, j
+
+    def __getitem__(self, item: int) -> dict[str, Any]:
+        if not 0 <= item < self.length:
+            raise IndexError(f"index {item} out of range for dataset of length {self.length}")
+        rng = np.random.default_rng([self.seed, self.epoch, item])
+        loaded: dict[int, dict[str, torch.Tensor]] = {}
+        last_error = None
+        for attempt in range(self.max_retries + 1):
+            i, j = self._draw_pair(item, rng, attempt)
+            for index in (i, j):
+                if index in loaded or not self._usable(index):
+                    continue
+                try:
+                    loaded[index] = self._load(index, rng)
+                except ImageReadError as err:
+                    self._skip(index, err)
+                    last_error = err
+            if i not in loaded or j not in loaded:
+                continue
+            a, b = loaded[i], loaded[j]
+            out: dict[str, Any] = {
+                "image_a": a["image"],
+                "image_b": b["image"],
+                "index_a": i,
+                "index_b": j,
+                "path_a": str(self.paths[i]),
+                "path_b": str(self.paths[j]),
+            }
+            if "mask" in a:
+                out["mask_a"], out["mask_b"] = a["mask"], b["mask"]
+            return out
+        raise RuntimeError(
+            f"item {item}: no readable pair after {self.max_retries + 1} tries "
+            f"({len(self.skipped)} unreadable files so far; last: {last_error})"
+        )

@@ -1,0 +1,308 @@
+"""Robust image loading, image lists and aspect-preserving resizing.
+
+* :func:`load_image` reads any common file (grayscale, palette, RGBA, 16-bit, CMYK, EXIF-rotated)
+  into ``uint8 (H, W, 3)`` RGB, or raises :class:`ImageReadError` naming the file.
+* :func:`find_images` lists the images of a folder (recursively) or of a list file.
+* :func:`resize_to` scales an image to cover ``(H, W)`` and crops it, and can return the ``3 x 3``
+  map from original to output pixels so points and masks follow the same geometry.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import os
+import warnings
+from pathlib import Path
+from typing import NamedTuple, Sequence
+
+import cv2
+import numpy as np
+import torch
+from PIL import Image, ImageOps, UnidentifiedImageError
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
+RESIZE_MODES = ("crop", "random_crop", "stretch")
+
+
+class ImageReadError(ValueError):
+    """An image file that cannot be read (missing, not an image, corrupt or truncated)."""
+
+    def __init__(self, path: str | os.PathLike, reason: str) -> None:
+        self.path = Path(path)
+        self.reason = reason
+        super().__init__(f"cannot read image {self.path}: {reason}")
+
+    def __reduce__(self):  # picklable across DataLoader worker processes
+        return (type(self), (self.path, self.reason))
+
+
+def _open(path: Path) -> Image.Image:
+    """Open and fully decode ``path`` with PIL (decoding is what detects truncation)."""
+    if not path.is_file():
+        raise ImageReadError(path, "no such file")
+    try:
+        with warnings.catch_warnings():
+            # PIL warns (DecompressionBombWarning) or reports EXIF problems as warnings; errors stay errors.
+            warnings.simplefilter("ignore")
+            img = Image.open(path)
+            img.load()
+            return ImageOps.exif_transpose(img)
+    except UnidentifiedImageError:
+        raise ImageReadError(path, "not a recognised image format (corrupt or not an image)") from None
+    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
+        raise ImageReadError(path, f"corrupt or truncated file ({err})") from err
+
+
+def _to_uint8(array: np.ndarray) -> np.ndarray:
+    """Scale integer / float arrays of any depth to ``uint8``."""
+    if array.dtype == np.uint8:
+        return array
+    if array.dtype == np.bool_:
+        return array.astype(np.uint8) * 255
+    if np.issubdtype(array.dtype, np.integer):
+        # 16-bit data (uint16, PIL's "I;16" / "I"): full range 0..65535 -> 0..255.
+        return np.clip(np.round(array.astype(np.float64) / 257.0), 0, 255).astype(np.uint8)
+    # float data: [0, 1] when it fits there, otherwise taken as [0, 255]
+    array = np.nan_to_num(array.astype(np.float64))
+    scale = 255.0 if array.max(initial=0.0) <= 1.0 else 1.0
+    return np.clip(np.round(array * scale), 0, 255).astype(np.uint8)
+
+
+def load_image(path: str | os.PathLike) -> np.ndarray:
+    """Read an image file as RGB.
+
+    Conversions: grayscale (``1``, ``L``, 16-bit ``I;16``/``I``, float ``F``) is repeated to three
+    channels; 16-bit values are scaled by 1/257 to 8 bit; palette images are expanded through
+    their palette; images with alpha (``RGBA``, ``LA``, palette transparency) are composited on
+    **black** (colour times alpha), matching the black fill of the augmentation; ``CMYK`` and
+    other colour spaces are converted by PIL; EXIF orientation is applied.
+
+    Args:
+        path: the image file.
+
+    Returns:
+        ``uint8`` array ``(H, W, 3)``, RGB, C-contiguous.
+
+    Raises:
+        ImageReadError: missing, unreadable, corrupt or truncated file (the message names it).
+    """
+    path = Path(path)
+    img = _open(path)
+    try:
+        mode = img.mode
+        if mode == "P" or mode == "PA":
+            img = img.convert("RGBA" if ("transparency" in img.info or mode == "PA") else "RGB")
+            mode = img.mode
+        if mode in ("RGBA", "LA", "RGBa", "La"):
+            rgba = np.asarray(img.convert("RGBA"), dtype=np.float32)
+            rgb = rgba[..., :3] * (rgba[..., 3:] / 255.0)
+            out = np.round(rgb).astype(np.uint8)
+        elif mode == "RGB":
+            out = np.asarray(img)
+        elif mode in ("1", "L") or mode.startswith("I") or mode == "F":
+            gray = _to_uint8(np.asarray(img))
+            out = np.repeat(gray[..., None], 3, axis=-1)
+        else:  # CMYK, YCbCr, LAB, HSV, ...
+            out = np.asarray(img.convert("RGB"))
+    except (OSError, ValueError) as err:
+        raise ImageReadError(path, f"cannot convert mode {img.mode!r} to RGB ({err})") from err
+    if out.ndim != 3 or out.shape[2] != 3 or out.size == 0:
+        raise ImageReadError(path, f"unexpected decoded shape {out.shape} (mode {img.mode!r})")
+    return np.ascontiguousarray(out, dtype=np.uint8)
+
+
+def load_mask(path: str | os.PathLike) -> np.ndarray:
+    """Read a mask file as ``float32 (H, W)`` in [0, 1] (foreground where > 0.5).
+
+    Palette (index) masks: any non-zero index is foreground. Otherwise the image is read as
+    grayscale (RGB is converted with PIL's luminance), 16-bit scaled to [0, 1]; an alpha channel
+    is ignored.
+    """
+    path = Path(path)
+    img = _open(path)
+    if img.mode == "P":
+        return (np.asarray(img) > 0).astype(np.float32)
+    if img.mode in ("1", "L") or img.mode.startswith("I") or img.mode == "F":
+        return _to_uint8(np.asarray(img)).astype(np.float32) / 255.0
+    return np.asarray(img.convert("L"), dtype=np.float32) / 255.0
+
+
+def _read_list_file(path: Path) -> list[Path]:
+    base = path.parent
+    out, missing = [], []
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError as err:
+        raise ValueError(f"{path}: not a text list of image paths ({err})") from err
+    for number, line in enumerate(text.splitlines(), start=1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        item = Path(line)
+        item = item if item.is_absolute() else base / item
+        (out if item.is_file() else missing).append(item if item.is_file() else f"{path}:{number}: {item}")
+    if missing:
+        shown = "\n  ".join(map(str, missing[:10])) + ("\n  ..." if len(missing) > 10 else "")
+        raise FileNotFoundError(f"{len(missing)} listed image(s) not found:\n  {shown}")
+    if not out:
+        raise ValueError(f"found 0 images in list file {path} (no non-comment lines)")
+    return out
+
+
+def find_images(source: str | os.PathLike, pattern: str | None = None) -> list[Path]:
+    """The images of a folder (recursive) or of a list file.
+
+    Args:
+        source: a folder: every file ending in one of ``IMAGE_EXTENSIONS`` (case-insensitive)
+            below it, skipping hidden files and folders (names starting with ``.``), sorted by path
+            (deterministic). Or a text file listing one image path per line, relative to the list
+            file's folder (absolute paths allowed); blank lines and ``#`` comments are skipped; order
+            kept.
+        pattern: for folders only, a shell pattern the file *name* must match as well, e.g.
+            ``"*.color.jpg"`` to skip the depth maps of an RGB-D folder (``fnmatch``, case-sensitive).
+
+    Raises:
+        FileNotFoundError: ``source`` (or a listed file) does not exist.
+        ValueError: no images found.
+    """
+    source = Path(source)
+    if not source.exists():
+        raise FileNotFoundError(f"image source not found: {source}")
+    if source.is_file():
+        if source.suffix.lower() in IMAGE_EXTENSIONS:
+            raise ValueError(f"{source} is an image, not a folder or a list file of image paths")
+        return _read_list_file(source)
+    found = []
+    for dirpath, dirnames, filenames in os.walk(source, followlinks=True):
+        dirnames[:] = [d for d in dirnames if not d.startswith(".")]
+        found += [
+            Path(dirpath) / f
+            for f in filenames
+            if not f.startswith(".")
+            and f.lower().endswith(IMAGE_EXTENSIONS)
+            and (pattern is None or fnmatch.fnmatchcase(f, pattern))
+        ]
+    if not found:
+        matching = f" matching {pattern!r}" if pattern is not None else ""
+        raise ValueError(
+            f"found 0 images in {source} (looked for {', '.join(IMAGE_EXTENSIONS)}{matching}, recursively)"
+        )
+    return sorted(found, key=lambda p: p.relative_to(source).as_posix())
+
+
+class ResizePlan(NamedTuple):
+    """How an image of ``in_size`` becomes ``out_size``: resize to ``scaled_size``, then crop.
+
+    All sizes are ``(H, W)``; ``offset = (top, left)`` of the crop in the scaled image.
+    """
+
+    in_size: tuple[int, int]
+    scaled_size: tuple[int, int]
+    offset: tuple[int, int]
+    out_size: tuple[int, int]
+
+    def matrix(self) -> np.ndarray:
+        """``3 x 3`` float64 map from original to output pixels (pixel-centre aware)."""
+        sy = self.scaled_size[0] / self.in_size[0]
+        sx = self.scaled_size[1] / self.in_size[1]
+        return np.array(
+            [
+                [sx, 0.0, 0.5 * sx - 0.5 - self.offset[1]],
+                [0.0, sy, 0.5 * sy - 0.5 - self.offset[0]],
+                [0.0, 0.0, 1.0],
+            ]
+        )
+
+
+def plan_resize(
+    in_size: Sequence[int],
+    size: Sequence[int],
+    mode: str = "crop",
+    rng: np.random.Generator | None = None,
+) -> ResizePlan:
+    """Plan a resize of an image of ``in_size = (h, w)`` to ``size = (H, W)``.
+
+    Modes: ``"crop"``: keep the aspect ratio, scale so the image covers ``H x W`` (smaller images
+    are upscaled), crop the centre; ``"random_crop"``: the same with a random crop position drawn
+    from ``rng``; ``"stretch"``: resize to ``H x W`` ignoring the aspect ratio.
+    """
+    if mode not in RESIZE_MODES:
+        raise ValueError(f"resize mode must be one of {RESIZE_MODES}, got {mode!r}")
+    h, w = int(in_size[0]), int(in_size[1])
+    oh, ow = int(size[0]), int(size[1])
+    if min(h, w, oh, ow) < 1:
+        raise ValueError(f"sizes must be positive, got image {(h, w)} and target {(oh, ow)}")
+    if mode == "stretch":
+        return ResizePlan((h, w), (oh, ow), (0, 0), (oh, ow))
+    scale = max(oh / h, ow / w)
+    # round, but never below the target (float error must not leave a row missing)
+    sh, sw = max(oh, round(h * scale)), max(ow, round(w * scale))
+    if mode == "random_crop":
+        rng = rng if rng is not None else np.random.default_rng()
+        top, left = int(rng.integers(0, sh - oh + 1)), int(rng.integers(0, sw - ow + 1))
+    else:
+        top, left = (sh - oh) // 2, (sw - ow) // 2
+    return ResizePlan((h, w), (sh, sw), (top, left), (oh, ow))
+
+
+def apply_resize(image: np.ndarray, plan: ResizePlan, interpolation: str = "auto") -> np.ndarray:
+    """Apply a :class:`ResizePlan` to an ``(h, w)`` or ``(h, w, C)`` array.
+
+    ``interpolation``: ``"auto"`` (area averaging when shrinking, bilinear when enlarging) or
+    ``"nearest"`` (for label / binary masks).
+    """
+    if tuple(image.shape[:2]) != plan.in_size:
+        raise ValueError(f"image of size {image.shape[:2]} does not match the plan's input size {plan.in_size}")
+    sh, sw = plan.scaled_size
+    if interpolation == "nearest":
+        flag = cv2.INTER_NEAREST_EXACT
+    elif interpolation == "auto":
+        flag = cv2.INTER_AREA if sh * sw < plan.in_size[0] * plan.in_size[1] else cv2.INTER_LINEAR
+    else:
+        raise ValueError(f"interpolation must be 'auto' or 'nearest', got {interpolation!r}")
+    scaled = image if (sh, sw) == plan.in_size else cv2.resize(image, (sw, sh), interpolation=flag)
+    if image.ndim == 3 and scaled.ndim == 2:  # cv2 drops a single channel axis
+        scaled = scaled[..., None]
+    top, left = plan.offset
+    oh, ow = plan.out_size
+    return np.ascontiguousarray(scaled[top : top + oh, left : left + ow])
+
+
+def resize_to(
+    image: np.ndarray,
+    size: Sequence[int] = (240, 320),
+    mode: str = "crop",
+    rng: np.random.Generator | None = None,
+    return_transform: bool = False,
+    interpolation: str = "auto",
+):
+    """Resize an image to ``size = (H, W)`` keeping its aspect ratio (see :func:`plan_resize`).
+
+    Args:
+        image: ``(h, w, C)`` or ``(h, w)`` array.
+        size: target ``(H, W)``.
+        mode: ``"crop"`` (centre crop), ``"random_crop"`` (crop position from ``rng``) or ``"stretch"``.
+        return_transform: also return the ``3 x 3`` map from original to output pixels.
+        interpolation: ``"auto"`` or ``"nearest"`` (see :func:`apply_resize`).
+
+    Returns:
+        The resized array ``(H, W[, C])``, or ``(array, matrix)`` with ``return_transform``.
+    """
+    plan = plan_resize(image.shape[:2], size, mode, rng)
+    out = apply_resize(image, plan, interpolation)
+    return (out, plan.matrix()) if return_transform else out
+
+
+def to_tensor(image: np.ndarray) -> torch.Tensor:
+    """``uint8 (H, W, C)`` (or ``(H, W)``, or float in [0, 1]) array -> ``float32 (C, H, W)`` in [0, 1]."""
+    array = np.asarray(image)
+    if array.ndim == 2:
+        array = array[..., None]
+    if array.ndim != 3:
+        raise ValueError(f"expected an (H, W, C) or (H, W) array, got shape {array.shape}")
+    tensor = torch.from_numpy(np.ascontiguousarray(array)).permute(2, 0, 1)
+    if array.dtype == np.uint8:
+        return tensor.float().div_(255.0)
+    if array.dtype == np.bool_:
+        return tensor.float()
+    return tensor.float()
