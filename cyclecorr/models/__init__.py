@@ -1,0 +1,56 @@
+"""Descriptor models: backbone registry, the descriptor network, checkpoints.
+
+    from cyclecorr.models import create_model, save_model, load_model
+    net = create_model("efficientnet_lite0", dim=64)      # ImageNet backbone, offline
+    desc = net(images)                                     # B, 64, ceil(H/8), ceil(W/8)
+    save_model(net, "model.safetensors"); net2 = load_model("model.safetensors")
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from cyclecorr.models.backbones import Backbone, create_backbone, list_backbones, register_backbone
+from cyclecorr.models.checkpoint import load_model, read_checkpoint_info, save_model
+from cyclecorr.models.descriptor import DescriptorNet, upsample_descriptors
+
+
+def list_models() -> list[str]:
+    """Backbone names :func:`create_model` accepts (plus ``timm:<name>`` for any timm model)."""
+    return list_backbones()
+
+
+def create_model(
+    backbone: str = "efficientnet_lite0",
+    dim: int = 64,
+    pretrained: bool | str = True,
+    weights: str | Path | None = None,
+    **conf: Any,
+) -> DescriptorNet:
+    """Build a :class:`DescriptorNet`.
+
+    Args:
+        backbone: a name from :func:`list_models` or ``timm:<name>``.
+        dim: descriptor dimension ``D``.
+        pretrained: load the backbone's ImageNet weights (a clear ``RuntimeError`` when they
+            cannot be obtained).
+        weights: local weights file for the backbone.
+        conf: further ``DescriptorNet.default_conf`` keys (``head``, ``backbone_options``).
+    """
+    return DescriptorNet({"backbone": backbone, "dim": dim, **conf}, pretrained=pretrained, weights=weights)
+
+
+__all__ = [
+    "Backbone",
+    "DescriptorNet",
+    "create_backbone",
+    "create_model",
+    "list_backbones",
+    "list_models",
+    "load_model",
+    "read_checkpoint_info",
+    "register_backbone",
+    "save_model",
+    "upsample_descriptors",
+]

@@ -1,0 +1,166 @@
+"""Descriptor checkpoints: one ``.safetensors`` file with the model configuration in its metadata.
+
+Format ``cyclecorr-descriptor`` version 1:
+
+* ``model.safetensors``: the ``DescriptorNet`` state dict; its header metadata holds
+  ``format``, ``format_version``, ``cyclecorr_version``, ``config`` (JSON) and ``extra`` (JSON).
+* ``model.json`` beside it: the same information as readable JSON, for people and tools; loading
+  reads only the ``.safetensors`` file.
+
+Loading needs only :mod:`cyclecorr.models` (no training code) and never unpickles anything.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+
+FORMAT_NAME = "cyclecorr-descriptor"
+FORMAT_VERSION = 1
+DEFAULT_FILENAME = "model.safetensors"
+
+
+def _version() -> str:
+    from cyclecorr import __version__
+
+    return __version__
+
+
+def _resolve(path: str | Path, for_writing: bool) -> Path:
+    path = Path(path)
+    if path.is_dir() or (for_writing and path.suffix == ""):
+        return path / DEFAULT_FILENAME
+    return path
+
+
+def save_model(model: torch.nn.Module, path: str | Path, extra: Mapping[str, Any] | None = None) -> Path:
+    """Write ``model`` (a ``DescriptorNet``) to ``path`` and its config to ``path.with_suffix('.json')``.
+
+    Args:
+        model: the network; its ``config`` must rebuild it.
+        path: a ``.safetensors`` file, or a directory (``model.safetensors`` is written inside,
+            the directory is created when needed).
+        extra: JSON-serialisable information to keep alongside (training step, loss, ...).
+
+    Returns:
+        The path of the written ``.safetensors`` file.
+    """
+    from safetensors.torch import save_file
+
+    model = getattr(model, "_orig_mod", model)  # torch.compile wraps the module; save the original
+    config = getattr(model, "config", None)
+    if not isinstance(config, Mapping):
+        raise TypeError(f"save_model: {type(model).__name__} has no config dict; expected a DescriptorNet")
+    path = _resolve(path, for_writing=True)
+    if path.suffix != ".safetensors":
+        raise ValueError(f"save_model: {path}: the file name must end in .safetensors")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    info = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "cyclecorr_version": _version(),
+        "config": dict(config),
+        "extra": dict(extra or {}),
+    }
+    metadata = {
+        "format": FORMAT_NAME,
+        "format_version": str(FORMAT_VERSION),
+        "cyclecorr_version": info["cyclecorr_version"],
+        "config": json.dumps(info["config"], sort_keys=True),
+        "extra": json.dumps(info["extra"], sort_keys=True),
+    }
+    # clone: safetensors refuses tensors that share storage, and wants contiguous CPU memory.
+    tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
+    save_file(tensors, str(path), metadata=metadata)
+    path.with_suffix(".json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def read_checkpoint_info(path: str | Path) -> dict[str, Any]:
+    """Read and check the metadata of a checkpoint without loading its tensors.
+
+    Returns ``{"format", "format_version", "cyclecorr_version", "config", "extra", "path"}``.
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` (naming the file) for
+    anything that is not a cyclecorr descriptor checkpoint.
+    """
+    from safetensors import safe_open
+
+    path = _resolve(path, for_writing=False)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            metadata = f.metadata()
+    except Exception as e:  # noqa: BLE001 - safetensors raises its own error types
+        raise ValueError(f"{path}: not a safetensors file ({type(e).__name__}: {e})") from e
+    if not metadata or "format" not in metadata:
+        raise ValueError(
+            f"{path}: safetensors file without cyclecorr metadata (no 'format' entry); "
+            f"it is not a {FORMAT_NAME} checkpoint written by cyclecorr.models.save_model"
+        )
+    if metadata["format"] != FORMAT_NAME:
+        raise ValueError(f"{path}: format is {metadata['format']!r}, expected {FORMAT_NAME!r}")
+    try:
+        version = int(metadata.get("format_version", ""))
+    except ValueError as e:
+        raise ValueError(f"{path}: bad format_version {metadata.get('format_version')!r}") from e
+    if version > FORMAT_VERSION:
+        raise ValueError(
+            f"{path}: format version {version} is newer than this cyclecorr ({_version()}) reads "
+            f"(<= {FORMAT_VERSION}); upgrade cyclecorr"
+        )
+    try:
+        config = json.loads(metadata["config"])
+        extra = json.loads(metadata.get("extra", "{}"))
+    except (KeyError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: missing or invalid 'config' JSON in the metadata ({e})") from e
+    if not isinstance(config, dict):
+        raise ValueError(f"{path}: 'config' in the metadata is not a JSON object")
+    return {
+        "format": metadata["format"],
+        "format_version": version,
+        "cyclecorr_version": metadata.get("cyclecorr_version"),
+        "config": config,
+        "extra": extra,
+        "path": str(path),
+    }
+
+
+def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
+    """Load a ``DescriptorNet`` saved by :func:`save_model`, in eval mode.
+
+    Args:
+        path: the ``.safetensors`` file, or a directory holding ``model.safetensors``.
+        map_location: device for the model.
+
+    The network is rebuilt from the stored config with ``pretrained=False`` and every tensor must
+    match (strict): missing, unexpected or mis-shaped tensors raise ``ValueError``.
+    """
+    from safetensors.torch import load_file
+
+    from cyclecorr.models.descriptor import DescriptorNet
+
+    info = read_checkpoint_info(path)
+    path = Path(info["path"])
+    try:
+        model = DescriptorNet(info["config"], pretrained=False)
+    except Exception as e:  # noqa: BLE001 - bad config in a file
+        raise ValueError(f"{path}: cannot build the model from its config {info['config']} ({e})") from e
+    state = load_file(str(path), device="cpu")
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    shapes = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
+    if missing or unexpected or shapes:
+        def show(keys: list[str]) -> str:
+            return ", ".join(keys[:5]) + (f" ... ({len(keys)} in all)" if len(keys) > 5 else "")
+
+        problems = [f"missing tensors: {show(missing)}" if missing else "",
+                    f"unexpected tensors: {show(unexpected)}" if unexpected else "",
+                    f"tensors of other shapes: {show(shapes)}" if shapes else ""]
+        raise ValueError(f"{path}: tensors do not match the model config; " + "; ".join(p for p in problems if p))
+    model.load_state_dict(state, strict=True)
+    return model.to(map_location).eval()
