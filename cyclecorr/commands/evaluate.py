@@ -1,0 +1,128 @@
+"""``cyclecorr evaluate``: keypoint-matching benchmark of one or more methods on one dataset."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+HELP = "evaluate descriptor methods on annotated keypoints (PCK, AUC, normalised error; json/csv/md/png report)"
+
+
+def _key_value(text: str) -> tuple[str, object]:
+    import yaml
+
+    if "=" not in text:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    key, value = text.split("=", 1)
+    try:
+        parsed = yaml.safe_load(value) if value else None
+    except yaml.YAMLError:
+        parsed = value
+    return key.strip(), parsed
+
+
+def _method_options(pairs: list[tuple[str, object]], method: str) -> dict:
+    """Options for ``method``: plain ``KEY`` ones apply to every method, ``METHOD.KEY`` to one."""
+    out = {}
+    for key, value in pairs:
+        target, dot, name = key.rpartition(".")
+        if not dot:
+            out[key.replace("-", "_")] = value
+        elif target == method:
+            out[name.replace("-", "_")] = value
+    return out
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, type=Path, help="dataset file or folder")
+    parser.add_argument(
+        "--format", required=True, choices=["coco", "hpatches", "oxford", "pairs", "rgbd"], help="dataset format"
+    )
+    parser.add_argument(
+        "--method", required=True, action="append", metavar="NAME_OR_CKPT",
+        help="method name (sift, xfeat, imagenet-<backbone>, dinov2-vits14, ...) or checkpoint path; repeatable",
+    )
+    parser.add_argument("--out", required=True, type=Path, help="output folder for results.{json,csv,md} and pck.png")
+    parser.add_argument("--resize", type=int, default=None, metavar="N",
+                        help="run methods on images with long side N (errors stay in dataset pixels)")
+    parser.add_argument("--max-pairs", type=int, default=None, metavar="N", help="seeded random sample of N pairs")
+    parser.add_argument("--seed", type=int, default=0, help="seed for pair sampling and random query points")
+    parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
+    parser.add_argument("--data-opt", action="append", type=_key_value, default=[], metavar="KEY=VALUE",
+                        help="dataset loader option, e.g. grid_step=16, resize=640, min_visibility=1; repeatable")
+    parser.add_argument("--method-opt", action="append", type=_key_value, default=[], metavar="KEY=VALUE",
+                        help="method option: KEY=VALUE for every --method, METHOD.KEY=VALUE for one "
+                             "(e.g. sift.grid_step=2, dinov2-vitb14.weights=/models/dinov2-base); repeatable")
+    parser.add_argument("--cache-mb", type=int, default=2048, help="memory budget of the descriptor cache")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--quiet", action="store_true", help="do not print each skipped item")
+
+
+def run(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from cyclecorr.eval.datasets import load_dataset, loader_class
+    from cyclecorr.eval.matching import evaluate
+    from cyclecorr.eval.methods import create_method
+    from cyclecorr.eval.report import FILES, rich_table, write_report
+
+    console = Console()
+    if not console.is_terminal:  # pipes and logs: do not squeeze the table to 80 columns
+        console = Console(width=160)
+    logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING, format="%(message)s", stream=sys.stderr)
+    data_opts = {key.replace("-", "_"): value for key, value in args.data_opt}
+    known = getattr(loader_class(args.format), "default_conf", {})
+    # loaders that sample (pairs, query points) get the seed; those that can cap pairs before the
+    # expensive part (e.g. RGB-D reprojection) get --max-pairs, the others are capped afterwards
+    if "seed" in known:
+        data_opts.setdefault("seed", args.seed)
+    if "max_pairs" in known and args.max_pairs is not None:
+        data_opts.setdefault("max_pairs", args.max_pairs)
+    dataset = load_dataset(args.format, args.data, **data_opts)
+    dataset.limit_pairs(args.max_pairs, args.seed)
+    console.print(f"{dataset!r}")
+    if not dataset.pairs:
+        raise ValueError(f"{args.data}: no usable pair ({dict(dataset.skipped.counts)})")
+
+    results, failed = [], {}
+    for name in args.method:
+        try:
+            method = create_method(name, args.device, **_method_options(args.method_opt, name))
+        except (ValueError, KeyError, FileNotFoundError, RuntimeError, TypeError) as err:
+            # one bad method does not stop the comparison; it is listed in the report
+            console.print(f"[red]method {name}: skipped: {err}[/red]")
+            failed[name] = str(err)
+            continue
+        try:
+            result = evaluate(
+                method, dataset, resize=args.resize, cache_bytes=args.cache_mb * 1024**2, progress=not args.no_progress
+            )
+        except (RuntimeError, ValueError) as err:  # e.g. out of memory, a describer returning bad shapes
+            console.print(f"[red]method {name}: failed during the evaluation: {err}[/red]")
+            failed[name] = f"failed during the evaluation: {err}"
+            continue
+        t = result.timing
+        console.print(
+            f"{result.method}: {result.metrics['num_pairs']} pairs, {result.metrics['num_keypoints']} keypoints, "
+            f"{t['total']:.1f} s ({t['describe']:.1f} s in {t['describe_calls']} describe calls, "
+            f"{100 * t['fraction_outside_describe']:.0f}% outside)"
+        )
+        results.append(result)
+    if not results:
+        raise ValueError(f"no method could be evaluated: {failed}")
+    title = f"{dataset.name} ({args.format})"
+    paths = write_report(
+        results, args.out, title=title, failed=failed,
+        extra={"data": str(args.data), "format": args.format, "failed_methods": failed,
+               "command": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items() if not k.startswith("_")}},
+    )
+    console.print(rich_table(results, title))
+    if len(dataset.skipped) or any(len(r.skipped) for r in results):
+        counts = {}
+        for r in results:
+            counts.update({k: max(v, counts.get(k, 0)) for k, v in r.skipped.counts.items()})
+        console.print("skipped: " + ", ".join(f"{k}: {v}" for k, v in sorted(counts.items())))
+    console.print("wrote " + ", ".join(str(paths[k]) for k in FILES))
+    return 0 if not failed else 3

@@ -1,0 +1,250 @@
+"""The evaluation dataset interface: images, pairs of corresponding points, skipped items.
+
+Every loader (COCO keypoints, homography sequences, correspondence lists, RGB-D frames) produces
+the same three things:
+
+* ``images``: ``ImageRecord`` (id, path, original size) for every usable image;
+* ``pairs``: ``PairRecord`` (source id, target id, ``points_source (N, 2)``,
+  ``points_target (N, 2)``), points ``(x, y)`` in pixels of the images as ``load_image`` returns
+  them, ``(0, 0)`` the centre of the top-left pixel (``docs/conventions.md``);
+* ``skipped``: a ``SkipLog`` of what was left out and why (missing files, malformed entries,
+  keypoints outside the image, pairs without a common visible keypoint, ...).
+
+``load_image(image_id)`` returns ``uint8 (H, W, 3)`` RGB. Loaders only check cheap things when
+they are built (files exist, header sizes); a file that turns out unreadable when it is loaded is
+skipped by the evaluation, which records it in the same log.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+logger = logging.getLogger("cyclecorr.eval")
+
+
+class ImageReadError(OSError):
+    """An image file that cannot be read or decoded (fallback when ``cyclecorr.data.images`` is
+    unavailable; the evaluation treats both the same)."""
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read an image file as ``uint8 (H, W, 3)`` RGB.
+
+    Uses ``cyclecorr.data.images.load_image`` (robust loading, EXIF orientation, grey/alpha
+    handling) when that module is present, otherwise PIL.
+
+    Raises:
+        ImageReadError (or ``cyclecorr.data.images.ImageReadError``): unreadable file, naming it.
+    """
+    path = Path(path)
+    try:
+        from cyclecorr.data.images import load_image
+    except ImportError:
+        load_image = None
+    if load_image is not None:
+        image = load_image(path)
+        image = np.asarray(image)
+        if image.dtype != np.uint8:  # tolerate a float [0, 1] return type
+            image = np.clip(np.round(image * 255.0), 0, 255).astype(np.uint8)
+        return image
+    from PIL import Image, UnidentifiedImageError
+
+    if not path.is_file():
+        raise ImageReadError(f"image file not found: {path}")
+    try:
+        with Image.open(path) as pil:
+            return np.asarray(pil.convert("RGB"))
+    except (UnidentifiedImageError, OSError, ValueError) as err:
+        raise ImageReadError(f"cannot read image {path}: {err}") from err
+
+
+def read_image_size(path: str | Path) -> tuple[int, int]:
+    """``(H, W)`` of an image from its header (no full decode).
+
+    Raises:
+        ImageReadError: missing or unreadable file, naming it.
+    """
+    from PIL import Image, UnidentifiedImageError
+
+    path = Path(path)
+    if not path.is_file():
+        raise ImageReadError(f"image file not found: {path}")
+    try:
+        with Image.open(path) as pil:
+            width, height = pil.size
+            if pil.getexif().get(0x0112) in (5, 6, 7, 8):  # EXIF rotation by 90 degrees: loading transposes
+                width, height = height, width
+    except (UnidentifiedImageError, OSError, ValueError) as err:
+        raise ImageReadError(f"cannot read image {path}: {err}") from err
+    return int(height), int(width)
+
+
+def image_read_errors() -> tuple[type[BaseException], ...]:
+    """The exception types that mean "this image file is bad" (skip it, keep going)."""
+    try:
+        from cyclecorr.data.images import ImageReadError as DataImageReadError
+    except ImportError:
+        return (ImageReadError,)
+    return (ImageReadError, DataImageReadError)
+
+
+@dataclass(frozen=True)
+class ImageRecord:
+    """One image: ``id`` (unique in the dataset), ``path`` and ``size = (H, W)`` in pixels of the
+    image ``load_image`` returns (after a loader-level resize, if any)."""
+
+    id: str
+    path: Path
+    size: tuple[int, int]
+
+
+@dataclass
+class PairRecord:
+    """Corresponding points in two images.
+
+    Attributes:
+        source: id of the image the query points are in.
+        target: id of the image they are to be found in.
+        points_source: ``(N, 2)`` float ``(x, y)`` in source pixels.
+        points_target: ``(N, 2)`` float ``(x, y)`` in target pixels (ground truth).
+        object_id: identity of the annotated object, where the format has one.
+        name: a readable label (used in messages and per-pair results).
+    """
+
+    source: str
+    target: str
+    points_source: np.ndarray
+    points_target: np.ndarray
+    object_id: str | None = None
+    name: str | None = None
+
+    def __post_init__(self) -> None:
+        self.points_source = np.asarray(self.points_source, dtype=np.float64).reshape(-1, 2)
+        self.points_target = np.asarray(self.points_target, dtype=np.float64).reshape(-1, 2)
+        if len(self.points_source) != len(self.points_target):
+            raise ValueError(
+                f"pair {self.label}: {len(self.points_source)} source points but "
+                f"{len(self.points_target)} target points"
+            )
+
+    @property
+    def label(self) -> str:
+        return self.name or f"{self.source} -> {self.target}" + (f" [{self.object_id}]" if self.object_id else "")
+
+    def __len__(self) -> int:
+        return len(self.points_source)
+
+
+@dataclass
+class SkipLog:
+    """Items left out of an evaluation, with reasons.
+
+    ``counts[reason]`` counts skipped things (images, pairs, annotations or keypoints, as the
+    reason says); ``items`` keeps one ``{"reason", "item", "message", "count"}`` entry per
+    occurrence so that a report can name each one.
+    """
+
+    counts: Counter = field(default_factory=Counter)
+    items: list[dict] = field(default_factory=list)
+
+    def add(self, reason: str, item: str, message: str = "", count: int = 1) -> None:
+        """Record ``count`` skipped things of kind ``reason`` at ``item`` and log a warning."""
+        if count <= 0:
+            return
+        self.counts[reason] += count
+        self.items.append({"reason": reason, "item": str(item), "message": message, "count": int(count)})
+        logger.warning("skipped %s (%s): %s%s", item, reason, message, f" [{count}]" if count > 1 else "")
+
+    def merge(self, other: "SkipLog") -> None:
+        self.counts.update(other.counts)
+        self.items.extend(other.items)
+
+    def __len__(self) -> int:
+        return sum(self.counts.values())
+
+    def to_dict(self) -> dict:
+        return {"counts": dict(sorted(self.counts.items())), "items": list(self.items)}
+
+
+class EvalDataset:
+    """Base class of evaluation datasets (see the module docstring for the interface).
+
+    Subclasses fill ``images``, ``pairs`` and ``skipped`` in ``__init__`` and may override
+    ``load_image`` (e.g. to resize). ``name`` identifies the dataset in reports, ``conf`` holds
+    the options it was built with.
+    """
+
+    name: str = "dataset"
+
+    def __init__(self) -> None:
+        self.images: list[ImageRecord] = []
+        self.pairs: list[PairRecord] = []
+        self.skipped = SkipLog()
+        self.conf: dict = {}
+        self._by_id: dict[str, ImageRecord] | None = None
+
+    def image(self, image_id: str) -> ImageRecord:
+        """The record of ``image_id`` (``KeyError`` naming it if unknown)."""
+        if self._by_id is None or len(self._by_id) != len(self.images):
+            self._by_id = {record.id: record for record in self.images}
+        try:
+            return self._by_id[image_id]
+        except KeyError:
+            raise KeyError(f"{self.name}: unknown image id {image_id!r}") from None
+
+    def load_image(self, image_id: str) -> np.ndarray:
+        """``uint8 (H, W, 3)`` RGB of ``image_id``; raises an image read error for a bad file or
+        one whose size differs from the recorded ``size``."""
+        record = self.image(image_id)
+        image = read_image(record.path)
+        if tuple(image.shape[:2]) != tuple(record.size):
+            raise ImageReadError(
+                f"{record.path}: image is {image.shape[1]}x{image.shape[0]} but the dataset says "
+                f"{record.size[1]}x{record.size[0]} (width x height)"
+            )
+        return image
+
+    def limit_pairs(self, max_pairs: int | None, seed: int = 0) -> None:
+        """Keep a seeded random sample of at most ``max_pairs`` pairs (in their original order)
+        and drop images no pair uses."""
+        if max_pairs is None or len(self.pairs) <= max_pairs:
+            return
+        if max_pairs < 1:
+            raise ValueError(f"max_pairs must be positive, got {max_pairs}")
+        keep = np.sort(np.random.default_rng(seed).choice(len(self.pairs), size=max_pairs, replace=False))
+        self.pairs = [self.pairs[i] for i in keep]
+        used = {p.source for p in self.pairs} | {p.target for p in self.pairs}
+        self.images = [record for record in self.images if record.id in used]
+
+    @property
+    def num_points(self) -> int:
+        return int(sum(len(p) for p in self.pairs))
+
+    def summary(self) -> dict:
+        """Counts for reports: images, pairs, points, skipped."""
+        return {
+            "name": self.name,
+            "images": len(self.images),
+            "pairs": len(self.pairs),
+            "points": self.num_points,
+            "skipped": dict(sorted(self.skipped.counts.items())),
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}({self.name!r}: {len(self.images)} images, {len(self.pairs)} pairs, "
+            f"{self.num_points} points, {len(self.skipped)} skipped)"
+        )
+
+
+def inside_image(points: np.ndarray, size: tuple[int, int], margin: float = 0.5) -> np.ndarray:
+    """``(N,)`` bool: points ``(N, 2)`` within an ``(H, W)`` image, i.e. ``-margin <= x <=
+    W - 1 + margin`` (with the default ``0.5`` exactly the pixel area) and likewise for ``y``."""
+    h, w = size
+    x, y = points[:, 0], points[:, 1]
+    return np.isfinite(points).all(1) & (x >= -margin) & (x <= w - 1 + margin) & (y >= -margin) & (y <= h - 1 + margin)

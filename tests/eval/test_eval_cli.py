@@ -1,0 +1,64 @@
+"""``cyclecorr evaluate`` end to end on a tiny fixture, and the report formats."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import pytest
+
+from cyclecorr.cli import main
+from cyclecorr.eval.report import format_cell, format_number
+
+from eval_helpers import write_shift_sequence
+
+
+def test_format_numbers():
+    assert format_number(0.1) == ".100"
+    assert format_number(1.0) == "1.000"
+    assert format_number(float("nan")) == "n/a"
+    assert format_cell({"mean": 0.0191, "std": 0.135}) == ".019±.135"
+
+
+def test_evaluate_command_writes_all_outputs(tmp_path, capsys):
+    data = tmp_path / "seqs"
+    write_shift_sequence(data / "v_a", shift=(4, 2), size=(48, 64), blur=2.0)
+    write_shift_sequence(data / "v_b", shift=(1, 5), size=(48, 64), blur=2.0)
+    (data / "v_b" / "H_1_3").write_text("garbage")
+    out = tmp_path / "out"
+    rc = main([
+        "evaluate", "--data", str(data), "--format", "hpatches", "--method", "sift", "--method", "no-such-method",
+        "--out", str(out), "--data-opt", "grid_step=9", "--method-opt", "sift.grid_step=2", "--method-opt", "no-such-method.x=1", "--no-progress", "--quiet",
+    ])
+    assert rc == 3  # one method could not be built: reported, the others evaluated
+    printed = capsys.readouterr().out
+    assert "no-such-method" in printed and "PCK@3" in printed and "sift" in printed
+    for name in ("results.json", "results.csv", "results.md", "pck.png"):
+        assert (out / name).stat().st_size > 0
+    assert (out / "pck.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    report = json.loads((out / "results.json").read_text())
+    assert list(report["failed_methods"]) == ["no-such-method"]
+    (sift,) = report["methods"]
+    assert sift["method"] == "sift"
+    assert sift["metrics"]["num_pairs"] == 3  # v_a 1->2, 1->3, v_b 1->2
+    assert sift["skipped"]["counts"] == {"malformed homography": 1}
+    assert sift["dataset"]["points"] == sift["metrics"]["num_keypoints"]
+    assert 0 <= sift["timing"]["fraction_outside_describe"] <= 1
+    assert len(sift["metrics"]["pck_curve"]) == 50
+    assert sift["config"]["dataset"]["grid_step"] == 9
+    # smooth noise under a pure shift: SIFT on a 2 px grid finds most points within 3 px
+    assert sift["metrics"]["keypoints"]["pck@3"]["mean"] > 0.5
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert [r["level"] for r in rows] == ["keypoints", "per_pair"]
+    assert float(rows[0]["pck@3_mean"]) == pytest.approx(sift["metrics"]["keypoints"]["pck@3"]["mean"], abs=1e-5)
+    md = (out / "results.md").read_text()
+    assert "| PCK@3 | PCK@5 | PCK@10 | PCK@25 | PCK@50 | AUC@[1..50] | Norm. mean pixel error |" in md
+    assert "| sift | " in md
+    assert "Not evaluated: `no-such-method`" in md
+
+
+def test_evaluate_command_user_errors(tmp_path, capsys):
+    rc = main(["evaluate", "--data", str(tmp_path / "none"), "--format", "hpatches", "--method", "sift",
+               "--out", str(tmp_path / "o"), "--no-progress"])
+    assert rc == 1
+    assert "not found" in capsys.readouterr().err
