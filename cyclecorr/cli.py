@@ -14,7 +14,12 @@ import sys
 # name -> module; the order is the order in ``cyclecorr --help``.
 COMMANDS = {
     "train": "cyclecorr.commands.train",
+    "prepare": "cyclecorr.commands.prepare",
+    "viz": "cyclecorr.commands.viz",
+    "grasp": "cyclecorr.commands.grasp",
+    "view": "cyclecorr.commands.view",
     "evaluate": "cyclecorr.commands.evaluate",
+    "sim": "cyclecorr.commands.sim",
 }
 
 

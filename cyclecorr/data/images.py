@@ -114,7 +114,7 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
 def load_mask(path: str | os.PathLike) -> np.ndarray:
     """Read a mask file as ``float32 (H, W)`` in [0, 1] (foreground where > 0.5).
 
-    Palette (index) masks: any non-zero index is foreground. Otherwise the image is read as
+    Palette (index) masks and 0/1-valued masks: any non-zero value is foreground. Otherwise the image is read as
     grayscale (RGB is converted with PIL's luminance), 16-bit scaled to [0, 1]; an alpha channel
     is ignored.
     """
@@ -123,7 +123,10 @@ def load_mask(path: str | os.PathLike) -> np.ndarray:
     if img.mode == "P":
         return (np.asarray(img) > 0).astype(np.float32)
     if img.mode in ("1", "L") or img.mode.startswith("I") or img.mode == "F":
-        return _to_uint8(np.asarray(img)).astype(np.float32) / 255.0
+        arr = np.asarray(img)
+        if img.mode != "1" and np.issubdtype(arr.dtype, np.integer) and arr.max() <= 1:
+            return (arr > 0).astype(np.float32)  # a 0/1 mask (not 0/255)
+        return _to_uint8(arr).astype(np.float32) / 255.0
     return np.asarray(img.convert("L"), dtype=np.float32) / 255.0
 
 

@@ -40,6 +40,10 @@ DEFAULT_CONF: dict[str, Any] = {
     },
     "augment": {},  # PairAugmentation conf overrides (cyclecorr.geometry.augment)
     "sampling": {"num_points": 500, "foreground_fraction": 0.0},
+    # Static backgrounds (docs/foreground.md): with masks (data.masks), replace the background of
+    # A^ and of B, each independently with this probability, by random textures or by shifted
+    # copies of other images of the batch.
+    "background": {"randomize": 0.0, "replacement": "textures"},  # textures | shifted
     "optim": {"lr": 3.0e-5, "weight_decay": 0.01},
     "trainer": {
         "batch_size": 4,

@@ -24,6 +24,7 @@ import lightning.pytorch as pl
 import torch
 from kornia.augmentation import ColorJitter
 
+from cyclecorr.foreground.randomize import randomize_background, shifted_replacements
 from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
 from cyclecorr.losses import create_loss
 from cyclecorr.losses.base import masked_mean
@@ -68,11 +69,17 @@ class DescriptorTrainer(pl.LightningModule):
     def unordered_inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Augment, sample points, describe: the loss inputs for identical / cycle / combined."""
         image_a, image_b = batch["image_a"], batch["image_b"]
-        mask_a = batch.get("mask_a")
+        mask_a, mask_b = batch.get("mask_a"), batch.get("mask_b")
         with torch.no_grad():
             a = self.jitter_a(image_a)
             view_ahat = self.augment(image_a, mask_a)
-            b = self.augment(image_b).image
+            view_b = self.augment(image_b, mask_b)
+            ahat, b = view_ahat.image, view_b.image
+            p = self.conf["background"]["randomize"]
+            if p > 0 and mask_a is not None and mask_b is not None:
+                # Position in a static scene must stop being a shortcut: new backgrounds for A^, B.
+                ahat = self.new_background(ahat, view_ahat.mask, p)
+                b = self.new_background(b, view_b.mask, p)
             sample = sample_keypoints(
                 view_ahat,
                 self.conf["sampling"]["num_points"],
@@ -80,7 +87,7 @@ class DescriptorTrainer(pl.LightningModule):
                 foreground_fraction=self.conf["sampling"]["foreground_fraction"] if mask_a is not None else 0.0,
             )
         n = image_a.shape[0]
-        desc = self.model(torch.cat([a, view_ahat.image, b]))
+        desc = self.model(torch.cat([a, ahat, b]))
         return {
             "desc_a": desc[:n],
             "desc_ahat": desc[n : 2 * n],
@@ -91,6 +98,13 @@ class DescriptorTrainer(pl.LightningModule):
             "on_foreground": sample.on_foreground if mask_a is not None else None,
             "image_size": tuple(image_a.shape[-2:]),
         }
+
+    def new_background(self, images: torch.Tensor, masks: torch.Tensor, probability: float) -> torch.Tensor:
+        kind = self.conf["background"]["replacement"]
+        if kind not in ("textures", "shifted"):
+            raise ValueError(f"background.replacement must be textures or shifted, got {kind!r}")
+        replacements = shifted_replacements(images) if kind == "shifted" else None
+        return randomize_background(images, masks, replacements, probability=probability)
 
     def supervised_inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         n = batch["image_a"].shape[0]

@@ -6,11 +6,13 @@ Output folder layout (``conf["out"]``)::
     checkpoints/last.ckpt     latest training state (weights, optimizer, step): resume point
     checkpoints/step=*.ckpt   the checkpoint written every ``trainer.checkpoint_every`` steps
     model.safetensors(.json)  the descriptor network alone (loads without training code)
-    tb/                       TensorBoard logs        csv/  the same scalars as CSV
+    tb/                       TensorBoard logs
+    csv/version_N/metrics.csv the same scalars as CSV, one folder per (re)start
 """
 
 from __future__ import annotations
 
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -48,7 +50,7 @@ def build_dataset(conf: dict[str, Any]):
         from cyclecorr.data.rgbd import RGBDCorrespondenceDataset
 
         return RGBDCorrespondenceDataset(
-            d["root"], size=size, gaps=tuple(d["rgbd"]["gaps"]), num_points=d["rgbd"]["points"], length=length,
+            d["root"], size=size, gap_range=tuple(d["rgbd"]["gaps"]), num_points=d["rgbd"]["points"], length=length,
             seed=t["seed"],
         )
     raise ValueError(f"unknown data.kind {d['kind']!r}; choose unordered, correspondences or rgbd")
@@ -61,6 +63,29 @@ def check_loss_matches_data(conf: dict[str, Any]) -> None:
             f"loss {conf['loss']['name']!r} does not fit data.kind {conf['data']['kind']!r}: the distributional "
             "loss needs correspondences (kind correspondences or rgbd); the other losses need unordered images"
         )
+
+
+def report_camera(dataset, conf: dict[str, Any]) -> dict[str, Any] | None:
+    """Say at training start whether the set looks fixed-camera, and what that implies."""
+    paths = getattr(dataset, "paths", None)
+    if conf["data"]["kind"] != "unordered" or not paths:
+        return None
+    from cyclecorr.foreground import camera_report
+
+    report = camera_report(paths)
+    verdict = "fixed camera" if report["fixed_camera"] else "moving camera"
+    log.info(
+        "%d images; %s (stability %.2f, shift %.4f of the image size)", len(paths), verdict,
+        report["stability"], report["shift"],
+    )
+    if report["fixed_camera"] and not conf["data"]["masks"]:
+        log.warning(
+            "a fixed camera and no foreground masks: most sampled points will lie on the static background, "
+            "which the losses can solve by encoding image position (docs/foreground.md). Consider "
+            "`cyclecorr prepare --masks auto` and then --masks DIR --foreground-fraction 0.8 "
+            "--set background.randomize=0.5"
+        )
+    return report
 
 
 def load_initial_weights(module: DescriptorTrainer, path: str) -> None:
@@ -137,6 +162,7 @@ def train(conf: dict[str, Any], resume: str | None = "auto", extra_callbacks: li
             raise FileNotFoundError(f"resume checkpoint {ckpt_path} does not exist")
 
     dataset = build_dataset(conf)
+    camera = report_camera(dataset, conf)
     loader = torch.utils.data.DataLoader(
         dataset,
         batch_size=t["batch_size"],
@@ -152,6 +178,9 @@ def train(conf: dict[str, Any], resume: str | None = "auto", extra_callbacks: li
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "config.yaml", "w") as f:
         yaml.safe_dump(conf, f, sort_keys=False)
+    if camera is not None:
+        with open(out / "camera.json", "w") as f:
+            json.dump(camera, f, indent=2)
 
     callbacks: list[Callback] = [
         ModelCheckpoint(
@@ -177,7 +206,8 @@ def train(conf: dict[str, Any], resume: str | None = "auto", extra_callbacks: li
         devices=t["devices"],
         num_nodes=t["num_nodes"],
         strategy=t["strategy"],
-        logger=[TensorBoardLogger(out, name="tb", version=""), CSVLogger(out, name="csv", version="")],
+        # CSV: one version_N folder per start, so a resumed run never overwrites earlier logs.
+        logger=[TensorBoardLogger(out, name="tb", version=""), CSVLogger(out, name="csv")],
         log_every_n_steps=t["log_every"],
         callbacks=callbacks,
         enable_progress_bar=bool(t["progress_bar"]),
@@ -186,4 +216,6 @@ def train(conf: dict[str, Any], resume: str | None = "auto", extra_callbacks: li
     if ckpt_path is not None:
         log.info("resuming from %s", ckpt_path)
     trainer.fit(module, loader, ckpt_path=ckpt_path, weights_only=True)
+    # The interval checkpoints miss the final steps: save the end state too (all ranks must call).
+    trainer.save_checkpoint(ckpt_dir / "last.ckpt")
     return out / "model.safetensors"

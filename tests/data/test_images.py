@@ -235,3 +235,17 @@ def test_image_read_error_pickles():
 
     err = pickle.loads(pickle.dumps(ImageReadError("/x/y.png", "truncated")))
     assert isinstance(err, ImageReadError) and err.path == Path("/x/y.png") and "y.png: truncated" in str(err)
+
+
+def test_load_mask_accepts_zero_one_masks(tmp_path):
+    import numpy as np
+    from PIL import Image
+
+    from cyclecorr.data.images import load_mask
+
+    m = np.zeros((6, 8), np.uint8)
+    m[2:4, 3:6] = 1
+    Image.fromarray(m).save(tmp_path / "m01.png")
+    Image.fromarray(m * 255).save(tmp_path / "m255.png")
+    assert np.array_equal(load_mask(tmp_path / "m01.png"), m.astype(np.float32))
+    assert np.array_equal(load_mask(tmp_path / "m255.png"), m.astype(np.float32))

@@ -30,8 +30,11 @@ def tiny_conf(data: Path, out: Path, **sets) -> dict:
 
 
 def read_metrics(out: Path) -> list[dict[str, str]]:
-    with open(out / "csv" / "metrics.csv") as f:
-        return list(csv.DictReader(f))
+    rows = []
+    for path in sorted((out / "csv").glob("version_*/metrics.csv")):
+        with open(path) as f:
+            rows += list(csv.DictReader(f))
+    return rows
 
 
 def column(rows, key):
@@ -97,6 +100,8 @@ def test_killed_run_resumes_at_its_last_checkpoint(photo_folder, tmp_path):
             assert torch.equal(record.start_weights[key[len("model."):]], value), key
     final = torch.load(tmp_path / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert final["global_step"] == 5
+    # The logs of both segments survive the restart.
+    assert len(list((tmp_path / "csv").glob("version_*/metrics.csv"))) == 2
 
 
 def test_non_finite_loss_skips_the_step(photo_folder, tmp_path, monkeypatch):
@@ -146,3 +151,28 @@ def test_ddp_on_cpu_with_two_processes(photo_folder, tmp_path):
     assert (tmp_path / "model.safetensors").exists()
     final = torch.load(tmp_path / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
     assert final["global_step"] == 3
+
+
+def test_foreground_sampling_and_background_randomisation_in_training(photo_folder, tmp_path):
+    """With masks: the configured share of points on the foreground, and fg diagnostics logged."""
+    import numpy as np
+    from PIL import Image
+
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for img in photo_folder.glob("*.png"):
+        w, h = Image.open(img).size
+        m = np.zeros((h, w), np.uint8)
+        m[h // 3 : h // 2, w // 3 : w // 2] = 255  # a small foreground region (~3% of the image)
+        Image.fromarray(m).save(masks / img.name)
+    conf = tiny_conf(photo_folder, tmp_path / "run", **{
+        "loss.name": "cycle+identical", "trainer.max_steps": 3, "sampling.foreground_fraction": 0.8,
+        "background.randomize": 1.0,
+    })
+    conf["data"]["masks"] = str(masks)
+    train(conf, resume=None)
+    rows = read_metrics(tmp_path / "run")
+    sampled = column(rows, "train/fg/sampled_fraction")
+    assert sampled and all(s >= 0.75 for s in sampled)  # 80% drawn on foreground (+ a few by chance)
+    assert column(rows, "train/fg/kept_fraction") and column(rows, "train/fg/variance_fg")
+    assert column(rows, "train/cycle/kept_fraction") and column(rows, "train/identical/error")
