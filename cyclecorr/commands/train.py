@@ -13,7 +13,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loss", choices=["cycle", "identical", "cycle+identical", "distributional"], help="default: cycle")
     p.add_argument("--config", default=None, help="preset (paper, cpu) or a YAML file; default: built-in paper defaults")
     p.add_argument("--out", help="output folder (checkpoints, logs, model.safetensors)")
-    p.add_argument("--kind", choices=["unordered", "correspondences", "rgbd"], help="data kind (default unordered)")
+    p.add_argument("--kind", choices=["unordered", "correspondences", "rgbd", "collage"], help="data kind (default unordered)")
     p.add_argument("--backbone", help="backbone name (see cyclecorr.models.list_backbones())")
     p.add_argument("--init", help="start from this model (weights only): .safetensors or training .ckpt")
     p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"), help="training resolution")

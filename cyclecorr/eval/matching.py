@@ -14,6 +14,13 @@ those come from a cache bounded in bytes (LRU, ``cache_bytes``); a descriptor im
 be evicted is recomputed, and ``timing["describe_calls"]`` shows it. Datasets list sources before
 their targets where they can (homography sequences do), so there nothing waits in the cache.
 
+**Strided methods** (those with ``describe_coarse``: trained checkpoints, ImageNet backbones,
+DINOv2, XFeat) are matched against their full-resolution descriptor image *implicitly*
+(``argmax_match_upsampled``): the full-resolution map is the bilinear upsampling of the coarse one,
+re-normalised, so its similarities are the upsampled coarse similarities divided by a per-pixel
+norm. The matches are those of the explicit map at a fraction of the cost (``implicit_upsampling``
+turns it off).
+
 **Resize.** ``resize=N`` runs the method on images whose long side is ``N`` pixels (OpenCV area
 interpolation); query points are scaled into it and predictions scaled back
 (``x_orig = (x + 0.5) / s - 0.5``), so errors stay in the dataset's pixels.
@@ -33,7 +40,12 @@ import torch
 from cyclecorr.eval.datasets.base import EvalDataset, SkipLog, image_read_errors
 from cyclecorr.eval.methods import is_dense
 from cyclecorr.eval.metrics import pixel_errors, summarize
-from cyclecorr.ops.correspondence import argmax_match, sample_descriptors
+from cyclecorr.ops.correspondence import (
+    argmax_match,
+    argmax_match_upsampled,
+    sample_descriptors,
+    upsampled_inverse_norm,
+)
 from cyclecorr.utils import merge_conf
 
 default_conf = {
@@ -41,7 +53,19 @@ default_conf = {
     "cache_bytes": 2 * 1024**3,  # LRU budget for descriptor images kept for later pairs
     "max_elements": 2**25,  # similarities alive at once in argmax_match
     "progress": True,  # rich progress bar over images and pairs
+    "implicit_upsampling": True,  # strided methods: match the full-resolution map without building it
 }
+
+
+@dataclass
+class CoarseFeatures:
+    """A strided method's descriptors: unit map ``(1, D, h, w)`` of stride ``stride`` standing for
+    ``normalize(upsample(desc))`` at ``size`` ``(H, W)``; ``inverse_norm`` ``(1, 1, H, W)``."""
+
+    desc: torch.Tensor
+    stride: int
+    size: tuple[int, int]
+    inverse_norm: torch.Tensor
 
 
 @dataclass
@@ -157,6 +181,7 @@ class _Run:
     def __init__(self, method, dataset: EvalDataset, conf: dict) -> None:
         self.method, self.dataset, self.conf = method, dataset, conf
         self.dense = is_dense(method)
+        self.coarse = self.dense and conf["implicit_upsampling"] and hasattr(method, "describe_coarse")
         self.device = getattr(method, "device", torch.device("cpu"))
         self.cache = _LRU(conf["cache_bytes"])
         self.skipped = SkipLog()
@@ -215,7 +240,11 @@ class _Run:
             image = self.load(image_id)
             if image is None:
                 return None
-        if self.dense:
+        if self.coarse:
+            desc, stride = self._timed(self.method.describe_coarse, image)
+            size = tuple(image.shape[-2:])
+            feats = CoarseFeatures(desc, stride, size, upsampled_inverse_norm(desc, size, stride))
+        elif self.dense:
             feats = self._timed(self.method.describe, image)
             if feats.dim() != 4 or feats.shape[0] != 1 or tuple(feats.shape[-2:]) != tuple(image.shape[-2:]):
                 raise ValueError(
@@ -274,7 +303,10 @@ class _Run:
             stacked = torch.from_numpy(np.concatenate(points)).float()
             if self.dense:  # one sampling call for all pairs of this source image
                 start = time.perf_counter()
-                desc = sample_descriptors(feats, stacked.to(feats.device)[None], stride=1)[0]
+                if self.coarse:  # bilinear sampling of the coarse map = the full map's value there
+                    desc = sample_descriptors(feats.desc, stacked.to(feats.desc.device)[None], stride=feats.stride)[0]
+                else:
+                    desc = sample_descriptors(feats, stacked.to(feats.device)[None], stride=1)[0]
                 self.timing["match"] += time.perf_counter() - start
             else:
                 desc = self._timed(self.method.describe_at, image, stacked).float()
@@ -310,7 +342,13 @@ class _Run:
         pair = self.dataset.pairs[index]
         queries = self.queries.pop(index)
         start = time.perf_counter()
-        if self.dense:
+        if self.coarse:
+            points, _ = argmax_match_upsampled(
+                queries[None].to(feats.desc.dtype), feats.desc, feats.size, feats.stride, feats.inverse_norm,
+                max_elements=self.conf["max_elements"],
+            )
+            points = points[0]
+        elif self.dense:
             points, _ = argmax_match(queries[None].to(feats.dtype), feats, stride=1, max_elements=self.conf["max_elements"])
             points = points[0]
         else:

@@ -113,6 +113,13 @@ class StridedDescriber:
         feats = self.features(image)
         return _upsample(feats, image.shape[-2:], self.stride)
 
+    @torch.inference_mode()
+    def describe_coarse(self, image: torch.Tensor) -> tuple[torch.Tensor, int]:
+        """The unit stride-``s`` map whose upsampling ``describe`` returns, and ``s``."""
+        _check_image(image, self.name)
+        feats = self.features(image.to(self.device, torch.float32))
+        return F.normalize(feats.float(), dim=1), self.stride
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.name!r}, device={self.device})"
 
@@ -132,6 +139,12 @@ class CheckpointDescriber:
     def describe(self, image: torch.Tensor) -> torch.Tensor:
         _check_image(image, self.name)
         return self.model.describe(image.to(self.device, torch.float32), upsample=True).float()
+
+    @torch.inference_mode()
+    def describe_coarse(self, image: torch.Tensor) -> tuple[torch.Tensor, int]:
+        """The model's unit stride-8 map (``describe`` is its upsampling) and the stride."""
+        _check_image(image, self.name)
+        return self.model(image.to(self.device, torch.float32)).float(), self.model.stride
 
 
 class BackboneDescriber(StridedDescriber):

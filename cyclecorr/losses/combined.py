@@ -12,7 +12,11 @@ from cyclecorr.utils import merge_conf
 
 
 class CombinedLoss(nn.Module):
-    default_conf = {"weight_identical": 0.1, "cycle": {}, "identical": {}}
+    default_conf = {
+        "weight_identical": 0.1,
+        "cycle": CycleLoss.default_conf,
+        "identical": IdenticalViewLoss.default_conf,
+    }
     required_data_keys = CycleLoss.required_data_keys
 
     def __init__(self, conf: dict | None = None, stride: int = 8):

@@ -15,6 +15,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from cyclecorr.ops.correspondence import upsample_bilinear
+
 from cyclecorr.models.backbones import Backbone, check_images, create_backbone
 from cyclecorr.utils import merge_conf
 
@@ -140,5 +142,4 @@ def upsample_descriptors(desc: torch.Tensor, size: tuple[int, int] | torch.Size,
         raise ValueError(
             f"upsample_descriptors: a {h}x{w} stride-{stride} map does not belong to a {H}x{W} image"
         )
-    up = F.interpolate(desc, scale_factor=float(stride), mode="bilinear", align_corners=False)
-    return l2_normalize(up[..., :H, :W], dim=1)
+    return l2_normalize(upsample_bilinear(desc, (H, W), stride), dim=1)

@@ -3,6 +3,7 @@
 from cyclecorr.ops.correspondence import (
     MatchDistribution,
     argmax_match,
+    argmax_match_upsampled,
     cell_centers,
     cell_to_pixel,
     expected_descriptor,
@@ -12,12 +13,15 @@ from cyclecorr.ops.correspondence import (
     sample_descriptors,
     similarity_heatmap,
     spatial_expectation,
+    upsample_bilinear,
+    upsampled_inverse_norm,
     variance_in_unit,
 )
 
 __all__ = [
     "MatchDistribution",
     "argmax_match",
+    "argmax_match_upsampled",
     "cell_centers",
     "cell_to_pixel",
     "expected_descriptor",
@@ -27,5 +31,7 @@ __all__ = [
     "sample_descriptors",
     "similarity_heatmap",
     "spatial_expectation",
+    "upsample_bilinear",
+    "upsampled_inverse_norm",
     "variance_in_unit",
 ]

@@ -209,3 +209,60 @@ def argmax_match(
     index = torch.cat(indices, 1) if indices else torch.zeros(b, 0, dtype=torch.long, device=desc.device)
     cells = torch.stack([index % w, index // w], dim=-1).to(torch.float32)
     return cell_to_pixel(cells, stride), score.float()
+
+
+def upsample_bilinear(maps: torch.Tensor, size: tuple[int, int], stride: int) -> torch.Tensor:
+    """Bilinear upsampling of a stride-``stride`` map ``(B, C, h, w)`` to ``(B, C, H, W)`` that puts
+    cell ``j`` at pixel ``stride * j + (stride - 1) / 2`` (exact integer factor, then crop)."""
+    h, w = size
+    up = F.interpolate(maps, scale_factor=float(stride), mode="bilinear", align_corners=False)
+    return up[..., :h, :w]
+
+
+def upsampled_inverse_norm(desc: torch.Tensor, size: tuple[int, int], stride: int) -> torch.Tensor:
+    """``1 / ||upsample(desc)||`` per pixel, ``(B, 1, H, W)``: what re-normalising a bilinearly
+    upsampled unit descriptor map divides by."""
+    up = upsample_bilinear(desc.float(), size, stride)
+    return up.norm(dim=1, keepdim=True).clamp(min=1e-12).reciprocal()
+
+
+def argmax_match_upsampled(
+    queries: torch.Tensor,
+    desc: torch.Tensor,
+    size: tuple[int, int],
+    stride: int,
+    inverse_norm: torch.Tensor | None = None,
+    max_elements: int = 2**25,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``argmax_match`` over the *full-resolution* map ``normalize(upsample(desc))`` without
+    building it: upsampling is linear, so the similarity at every pixel is the upsampled
+    coarse similarity divided by the norm of the upsampled descriptors. Costs ``N D h w + N H W``
+    instead of ``N D H W`` and gives the same matches.
+
+    Args:
+        queries: ``(B, N, D)`` unit descriptors.
+        desc: ``(B, D, h, w)`` unit descriptor map of stride ``stride``.
+        size: ``(H, W)`` of the full-resolution image.
+        inverse_norm: ``upsampled_inverse_norm(desc, size, stride)`` when already computed.
+
+    Returns:
+        points ``(B, N, 2)`` in input pixels and their cosine similarity ``(B, N)``.
+    """
+    check_shape("queries", queries, (None, None, None))
+    check_shape("desc", desc, (queries.shape[0], queries.shape[2], None, None))
+    b, _, h, w = desc.shape
+    big_h, big_w = size
+    inv = upsampled_inverse_norm(desc, size, stride) if inverse_norm is None else inverse_norm
+    n = queries.shape[1]
+    chunk = max(1, max_elements // max(b * big_h * big_w, 1))
+    scores, indices = [], []
+    for start in range(0, n, chunk):  # chunks of queries, not a loop per keypoint
+        sim = similarity_heatmap(queries[:, start : start + chunk].to(desc.dtype), desc).float()
+        full = upsample_bilinear(sim, size, stride) * inv
+        s, i = full.flatten(2).max(dim=-1)
+        scores.append(s)
+        indices.append(i)
+    score = torch.cat(scores, 1) if scores else queries.new_zeros(b, 0)
+    index = torch.cat(indices, 1) if indices else torch.zeros(b, 0, dtype=torch.long, device=desc.device)
+    points = torch.stack([index % big_w, index // big_w], dim=-1).to(torch.float32)
+    return points, score.float()

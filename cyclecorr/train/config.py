@@ -31,12 +31,14 @@ DEFAULT_CONF: dict[str, Any] = {
     },
     "data": {
         "root": None,  # folder of images or a text file listing them
-        "kind": "unordered",  # unordered | correspondences | rgbd
+        "kind": "unordered",  # unordered | correspondences | rgbd | collage
         "size": [480, 640],  # training resolution (H, W): keep aspect, scale to cover, crop
         "pairs": None,  # optional pair list file (unordered kind)
         "masks": None,  # optional folder of foreground masks (same file stems)
         "num_workers": 2,
         "rgbd": {"gaps": [1, 10], "points": 500},
+        # conf: CollageDataset.default_conf overrides as one mapping (None: its defaults)
+        "collage": {"points": 500, "backgrounds": None, "conf": None},
     },
     "augment": {},  # PairAugmentation conf overrides (cyclecorr.geometry.augment)
     "sampling": {"num_points": 500, "foreground_fraction": 0.0},

@@ -53,7 +53,15 @@ def build_dataset(conf: dict[str, Any]):
             d["root"], size=size, gap_range=tuple(d["rgbd"]["gaps"]), num_points=d["rgbd"]["points"], length=length,
             seed=t["seed"],
         )
-    raise ValueError(f"unknown data.kind {d['kind']!r}; choose unordered, correspondences or rgbd")
+    if d["kind"] == "collage":
+        from cyclecorr.data.collage import CollageDataset
+
+        c = d["collage"]
+        return CollageDataset(
+            d["root"], size=size, num_points=c["points"], length=length, seed=t["seed"],
+            backgrounds=c["backgrounds"], conf=c["conf"],
+        )
+    raise ValueError(f"unknown data.kind {d['kind']!r}; choose unordered, correspondences, rgbd or collage")
 
 
 def check_loss_matches_data(conf: dict[str, Any]) -> None:
@@ -61,7 +69,7 @@ def check_loss_matches_data(conf: dict[str, Any]) -> None:
     if supervised != (conf["data"]["kind"] != "unordered"):
         raise ValueError(
             f"loss {conf['loss']['name']!r} does not fit data.kind {conf['data']['kind']!r}: the distributional "
-            "loss needs correspondences (kind correspondences or rgbd); the other losses need unordered images"
+            "loss needs correspondences (kind correspondences, rgbd or collage); the other losses need unordered images"
         )
 
 

@@ -124,3 +124,23 @@ def test_bad_describer_output_is_an_error(tmp_path):
     ds = two_image_dataset(tmp_path, image, image, np.zeros((1, 2)), np.zeros((1, 2)))
     with pytest.raises(ValueError, match=r"describe\(\) must return \(1, D, 16, 16\)"):
         evaluate(Wrong(), ds, progress=False)
+
+
+def test_implicit_upsampling_matches_the_explicit_full_resolution_map(tmp_path):
+    """Strided methods: matching without building the full map gives the explicit map's results."""
+    import torch
+
+    from cyclecorr.eval.methods import create_method
+    from cyclecorr.models import create_model, save_model
+
+    torch.manual_seed(0)
+    save_model(create_model("efficientnet_lite0", pretrained=True), tmp_path / "m.safetensors")
+    seq = write_shift_sequence(tmp_path / "v_shift", shift=(7, 3), size=(72, 100), steps=2)
+    ds = load_dataset("hpatches", seq, grid_step=9, border=4)
+    method = create_method(str(tmp_path / "m.safetensors"))
+    fast = evaluate(method, ds, progress=False)
+    slow = evaluate(method, ds, progress=False, implicit_upsampling=False)
+    errors_fast, errors_slow = np.concatenate(fast.errors), np.concatenate(slow.errors)
+    assert np.mean(np.isclose(errors_fast, errors_slow)) > 0.97  # rare float ties aside
+    for key in ("pck@3", "pck@10", "auc"):
+        assert abs(fast.metrics["keypoints"][key]["mean"] - slow.metrics["keypoints"][key]["mean"]) < 0.03

@@ -156,6 +156,9 @@ def test_combined_is_cycle_plus_lambda_identical():
     cyc, ident = CycleLoss()(data), IdenticalViewLoss()(data)
     assert torch.allclose(comb.loss, cyc.loss + 0.1 * ident.loss)
     assert "cycle/kept_fraction" in comb.diagnostics and "identical/error" in comb.diagnostics
+    # Sub-loss options pass through.
+    half = CombinedLoss({"weight_identical": 0.5, "cycle": {"quantile": 1.0}, "identical": {"temperature": 0.1}})(data)
+    assert half.diagnostics["cycle/kept_fraction"] == 1.0
 
 
 def test_distributional_sum_and_mean_and_registry():

@@ -117,3 +117,22 @@ def test_gradients_flow_through_expectation():
     dist.mean.sum().backward()
     assert desc.grad is not None and torch.isfinite(desc.grad).all()
     assert math.isfinite(float(dist.var.sum().detach()))
+
+
+@pytest.mark.parametrize("size", [(48, 64), (45, 61)])
+def test_upsampled_argmax_equals_full_resolution_argmax(size):
+    """Matching over the implicit full-resolution map gives the same matches and scores as
+    building normalize(upsample(desc)) and running argmax_match on it."""
+    h, w = (size[0] + 7) // 8, (size[1] + 7) // 8
+    desc = unique_descriptors(h, w, d=16)
+    full = F.normalize(C.upsample_bilinear(desc, size, 8), dim=1)
+    q = F.normalize(torch.randn(1, 40, 16, generator=torch.Generator().manual_seed(3)), dim=-1)
+    ref_pts, ref_score = C.argmax_match(q, full, stride=1)
+    pts, score = C.argmax_match_upsampled(q, desc, size, 8, max_elements=5000)
+    assert torch.allclose(score, ref_score, atol=1e-5)
+    assert (pts == ref_pts).all(-1).float().mean() > 0.97  # rare float ties may pick a neighbour
+    # Queries sampled at pixels equal the full map's values there.
+    px = torch.tensor([[[0.0, 0.0], [13.0, 7.0], [size[1] - 1.0, size[0] - 1.0]]])
+    a = C.sample_descriptors(desc, px, stride=8)
+    b = C.sample_descriptors(full, px, stride=1)
+    assert torch.allclose(a, b, atol=1e-5)
