@@ -176,3 +176,23 @@ def test_foreground_sampling_and_background_randomisation_in_training(photo_fold
     assert sampled and all(s >= 0.75 for s in sampled)  # 80% drawn on foreground (+ a few by chance)
     assert column(rows, "train/fg/kept_fraction") and column(rows, "train/fg/variance_fg")
     assert column(rows, "train/cycle/kept_fraction") and column(rows, "train/identical/error")
+
+
+def test_supervised_training_on_collage_scenes(photo_folder, tmp_path):
+    """The collage baseline trains through the same entry point (distributional loss)."""
+    import numpy as np
+    from PIL import Image
+
+    root = tmp_path / "objects"
+    (root / "images").mkdir(parents=True)
+    (root / "masks").mkdir()
+    for img in sorted(photo_folder.glob("*.png"))[:4]:
+        w, h = Image.open(img).size
+        m = np.zeros((h, w), np.uint8)
+        m[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4] = 255
+        Image.open(img).save(root / "images" / img.name)
+        Image.fromarray(m).save(root / "masks" / img.name)
+    conf = tiny_conf(root, tmp_path / "run", **{"loss.name": "distributional", "data.kind": "collage", "trainer.max_steps": 2})
+    train(conf, resume=None)
+    errors = column(read_metrics(tmp_path / "run"), "train/error")
+    assert errors and all(np.isfinite(errors))
