@@ -35,6 +35,7 @@ DEFAULT_CONF: dict[str, Any] = {
         "size": [480, 640],  # training resolution (H, W): keep aspect, scale to cover, crop
         "pairs": None,  # optional pair list file (unordered kind)
         "masks": None,  # optional folder of foreground masks (same file stems)
+        "verify": True,  # decode every image at start: unreadable files are skipped and counted
         "num_workers": 2,
         "rgbd": {"gaps": [1, 10], "points": 500},
         # conf: CollageDataset.default_conf overrides as one mapping (None: its defaults)

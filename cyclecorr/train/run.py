@@ -40,7 +40,7 @@ def build_dataset(conf: dict[str, Any]):
         from cyclecorr.data.folder import UnorderedImageDataset
 
         return UnorderedImageDataset(
-            d["root"], size=size, pairs=d["pairs"], length=length, seed=t["seed"], masks=d["masks"]
+            d["root"], size=size, pairs=d["pairs"], length=length, seed=t["seed"], masks=d["masks"], verify=d["verify"]
         )
     if d["kind"] == "correspondences":
         from cyclecorr.data.pairs import CorrespondenceDataset
@@ -132,13 +132,16 @@ class ExportModel(Callback):
 
 
 class CountSkippedImages(Callback):
-    """Logs how many unreadable images the dataset skipped."""
+    """Logs how many unreadable images the dataset skipped (found by the start-up scan, plus those
+    met later in this process)."""
 
-    def on_train_epoch_end(self, trainer, module) -> None:
-        dataset = trainer.train_dataloader.dataset if trainer.train_dataloader is not None else None
-        skipped = getattr(dataset, "skipped", None)
-        if skipped is not None:
-            module.log("train/skipped_images", float(len(skipped)), sync_dist=False)
+    def __init__(self, dataset):
+        self.dataset = dataset
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
+        skipped = getattr(self.dataset, "skipped", None)
+        if skipped is not None and trainer.global_step % max(1, trainer.log_every_n_steps) == 0:
+            module.log("train/skipped_images", float(len(skipped)), on_step=True, sync_dist=False)
 
 
 def precision_for(conf: dict[str, Any]) -> str:
@@ -199,7 +202,7 @@ def train(conf: dict[str, Any], resume: str | None = "auto", extra_callbacks: li
             save_top_k=1,
         ),
         ExportModel(out / "model.safetensors"),
-        CountSkippedImages(),
+        CountSkippedImages(dataset),
     ]
     if t["progress_bar"]:
         callbacks.append(TQDMProgressBar(refresh_rate=max(1, t["log_every"])))

@@ -124,6 +124,19 @@ def test_non_finite_loss_skips_the_step(photo_folder, tmp_path, monkeypatch):
     assert max(skipped) == 1
 
 
+def test_corrupt_images_are_skipped_and_counted(tmp_path, photo_folder, caplog):
+    import shutil
+
+    data = tmp_path / "data"
+    shutil.copytree(photo_folder, data)
+    (data / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")
+    conf = tiny_conf(data, tmp_path / "run", **{"trainer.max_steps": 2})
+    with caplog.at_level("WARNING"):
+        train(conf, resume=None)
+    assert "broken.jpg" in caplog.text
+    assert max(column(read_metrics(tmp_path / "run"), "train/skipped_images")) == 1
+
+
 def test_bad_data_gives_clear_errors(tmp_path, photo_folder):
     empty = tmp_path / "empty"
     empty.mkdir()
