@@ -187,7 +187,7 @@ class _Run:
         self.skipped = SkipLog()
         self.bad: set[str] = set()
         self.scales: dict[str, tuple[float, float]] = {}
-        self.timing = {"describe": 0.0, "load": 0.0, "match": 0.0, "describe_calls": 0}
+        self.timing = {"describe": 0.0, "load": 0.0, "normalize": 0.0, "match": 0.0, "describe_calls": 0}
 
     # -- images and descriptors ----------------------------------------------------------------
     def load(self, image_id: str) -> torch.Tensor | None:
@@ -243,7 +243,9 @@ class _Run:
         if self.coarse:
             desc, stride = self._timed(self.method.describe_coarse, image)
             size = tuple(image.shape[-2:])
+            start = time.perf_counter()
             feats = CoarseFeatures(desc, stride, size, upsampled_inverse_norm(desc, size, stride))
+            self.timing["normalize"] += time.perf_counter() - start
         elif self.dense:
             feats = self._timed(self.method.describe, image)
             if feats.dim() != 4 or feats.shape[0] != 1 or tuple(feats.shape[-2:]) != tuple(image.shape[-2:]):
