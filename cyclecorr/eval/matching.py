@@ -121,7 +121,10 @@ class _LRU:
         return self.items[key][0]
 
     def put(self, key: str, value: Any) -> None:
-        tensors = value if isinstance(value, tuple) else (value,)
+        if isinstance(value, CoarseFeatures):
+            tensors = (value.desc, value.inverse_norm)
+        else:
+            tensors = value if isinstance(value, tuple) else (value,)
         size = sum(t.numel() * t.element_size() for t in tensors)
         if key in self.items:
             self.bytes -= self.items.pop(key)[1]

@@ -144,3 +144,19 @@ def test_implicit_upsampling_matches_the_explicit_full_resolution_map(tmp_path):
     assert np.mean(np.isclose(errors_fast, errors_slow)) > 0.97  # rare float ties aside
     for key in ("pck@3", "pck@10", "auc"):
         assert abs(fast.metrics["keypoints"][key]["mean"] - slow.metrics["keypoints"][key]["mean"]) < 0.03
+
+
+def test_implicit_upsampling_with_cached_targets(all_pairs_coco, tmp_path):
+    """COCO all-pairs: targets visited before their source come from the cache (coarse form)."""
+    import torch
+
+    from cyclecorr.eval.methods import create_method
+    from cyclecorr.models import create_model, save_model
+
+    torch.manual_seed(0)
+    save_model(create_model("efficientnet_lite0", pretrained=True), tmp_path / "m.safetensors")
+    method = create_method(str(tmp_path / "m.safetensors"))
+    ds = all_pairs_coco
+    result = evaluate(method, ds, progress=False)
+    assert result.metrics["num_pairs"] == len(ds.pairs)
+    assert result.timing["describe_calls"] == len(ds.images)
