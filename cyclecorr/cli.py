@@ -20,6 +20,7 @@ COMMANDS = {
     "view": "cyclecorr.commands.view",
     "evaluate": "cyclecorr.commands.evaluate",
     "sim": "cyclecorr.commands.sim",
+    "demo": "cyclecorr.commands.demo",
 }
 
 
