@@ -54,7 +54,7 @@ def import_pybullet():
     try:
         import pybullet
     except ImportError as err:
-        raise ImportError("cyclecorr.sim needs pybullet: pip install pybullet (or cyclecorr[sim])") from err
+        raise ImportError("cyclecorr.sim needs pybullet: pip install pybullet") from err
     return pybullet
 
 
