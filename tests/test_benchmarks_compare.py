@@ -1,0 +1,62 @@
+"""benchmarks/compare.py: the README section logic, and the smallest configuration end to end."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import resource
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "compare.py"
+
+
+def load_compare():
+    spec = importlib.util.spec_from_file_location("benchmarks_compare", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_readme_section_replaced_between_markers_only(tmp_path):
+    compare = load_compare()
+    readme = tmp_path / "README.md"
+    compare.update_readme(readme, "sim", "### Sim\nfirst")  # creates the file with both marker pairs
+    text = readme.read_text()
+    assert compare.SPEED_BEGIN in text and compare.SPEED_END in text and compare.BEGIN in text
+    # another script fills the speed section; our edits must leave it and everything else alone
+    text = text.replace(compare.SPEED_END, "speed table\n" + compare.SPEED_END) + "\nfooter\n"
+    readme.write_text(text)
+    compare.update_readme(readme, "static", "### Static\nS")
+    compare.update_readme(readme, "sim", "### Sim\nsecond")
+    out = readme.read_text()
+    assert out.count("### Sim") == 1 and "second" in out and "first" not in out
+    assert "### Static" in out and "speed table" in out and out.rstrip().endswith("footer")
+    inside = out.split(compare.BEGIN, 1)[1].split(compare.END, 1)[0]
+    assert "### Sim" in inside and "### Static" in inside and "speed table" not in inside
+
+
+def test_smoke_end_to_end(tmp_path):
+    pytest.importorskip("pybullet")
+    compare = load_compare()
+    before = resource.getrusage(resource.RUSAGE_SELF)
+    readme = tmp_path / "README.md"
+    assert compare.main(["smoke", "--results", str(tmp_path / "results"), "--readme", str(readme)]) == 0
+    after = resource.getrusage(resource.RUSAGE_SELF)
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+    summary = json.loads((tmp_path / "results" / "smoke" / "summary.json").read_text())
+    assert set(summary["methods"]) == {"ImageNet features (untrained)", "identical view", "CCL"}
+    for name, m in summary["methods"].items():
+        pcks = [m[f"pck@{k}"]["mean"] for k in (3, 5, 10, 25, 50)]
+        assert all(0.0 <= p <= 1.0 for p in pcks), name
+        assert pcks == sorted(pcks), f"{name}: PCK must grow with the threshold, got {pcks}"
+        assert 0.0 <= m["auc"]["mean"] <= 1.0 and m["norm_error"]["mean"] >= 0.0
+    # CCL starts from the IV weights (fresh optimizer), as the paper's two phases
+    assert summary["runs"]["CCL"]["init"] == summary["runs"]["identical view"]["model"]
+    text = readme.read_text()
+    assert "<!-- compare:section smoke -->" in text and "benchmarks/compare.py smoke" in text
+    assert "| ImageNet features (untrained) |" in text
+    assert cpu < 60, f"the smoke configuration took {cpu:.0f} s of CPU"
