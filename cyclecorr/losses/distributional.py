@@ -68,4 +68,5 @@ class DistributionalLoss(nn.Module):
                 "variance": float(masked_mean(var.sum(-1) / self.stride**2, valid)),
                 "valid_fraction": float(valid.float().mean()),
             }
-        return LossOutput(loss, diagnostics)
+        per_point = {"errors": errors.detach(), "variance": (var.sum(-1) / self.stride**2).detach(), "keep": valid}
+        return LossOutput(loss, diagnostics, per_point)

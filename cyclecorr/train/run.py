@@ -151,14 +151,24 @@ def precision_for(conf: dict[str, Any]) -> str:
     return "16-mixed" if torch.cuda.is_available() and conf["trainer"]["accelerator"] in ("auto", "gpu", "cuda") else "32-true"
 
 
-def train(conf: dict[str, Any], resume: str | None = "auto", extra_callbacks: list[Callback] | None = None) -> Path:
+def train(
+    conf: dict[str, Any],
+    resume: str | None = "auto",
+    extra_callbacks: list[Callback] | None = None,
+    dataset: torch.utils.data.Dataset | None = None,
+) -> Path:
     """Train as configured; returns the path of the exported ``model.safetensors``.
+
+    ``dataset``: train on this dataset instead of the one ``conf["data"]`` describes (items as the
+    built-in datasets yield them: ``image_a``, ``image_b`` and, for the distributional loss,
+    ``points_a``, ``points_b``, ``valid``).
 
     ``resume``: ``"auto"`` continues from ``OUT/checkpoints/last.ckpt`` when it exists (a killed run
     started again with the same command goes on from its last checkpoint), a path resumes from that
     training checkpoint, ``None`` starts anew.
     """
-    check_loss_matches_data(conf)
+    if dataset is None:
+        check_loss_matches_data(conf)
     t = conf["trainer"]
     out = Path(conf["out"])
     ckpt_dir = out / "checkpoints"
@@ -172,7 +182,8 @@ def train(conf: dict[str, Any], resume: str | None = "auto", extra_callbacks: li
         if not ckpt_path.exists():
             raise FileNotFoundError(f"resume checkpoint {ckpt_path} does not exist")
 
-    dataset = build_dataset(conf)
+    if dataset is None:
+        dataset = build_dataset(conf)
     camera = report_camera(dataset, conf)
     loader = torch.utils.data.DataLoader(
         dataset,

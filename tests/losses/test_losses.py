@@ -175,3 +175,13 @@ def test_distributional_sum_and_mean_and_registry():
         CycleLoss({"quantil": 0.3})
     with pytest.raises(KeyError, match="needs data keys"):
         CycleLoss()({"desc_a": a})
+
+
+def test_distributional_reports_per_point_values():
+    a, ahat, _ = views(batch=1)
+    pa = points_in_overlap(n=10, batch=1)
+    valid = torch.ones(1, 10, dtype=torch.bool)
+    valid[0, :3] = False
+    out = DistributionalLoss()({"desc_a": a, "desc_b": ahat, "points_a": pa, "points_b": pa, "valid": valid})
+    assert torch.equal(out.per_point["keep"], valid)
+    assert out.per_point["variance"].shape == (1, 10) and not out.per_point["variance"].requires_grad
