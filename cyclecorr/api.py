@@ -151,8 +151,9 @@ def track(
         bad = pts[outside][:3].tolist()
         raise ValueError(f"reference_points: {int(outside.sum())} point(s) outside the {w}x{h} reference image, e.g. {bad}")
     pts = pts.to(model.device).unsqueeze(0)
-    ref_full = model.describe(ref)
-    queries = sample_descriptors(ref_full, pts, stride=1)
+    ref_coarse, _ = model.describe_coarse(ref)
+    # Bilinear sampling of the stride-8 map equals the upsampled map's value at the point.
+    queries = sample_descriptors(ref_coarse, pts, stride=model.stride)
     results = []
     for i, target in enumerate(target_images):  # one forward per target image, never per point
         tgt = as_image_tensor(target, f"target_images[{i}]")

@@ -157,4 +157,5 @@ class DescriptorTrainer(pl.LightningModule):
     def configure_optimizers(self):
         o = self.conf["optim"]
         params = [p for p in self.model.parameters() if p.requires_grad]
-        return torch.optim.AdamW(params, lr=o["lr"], weight_decay=o["weight_decay"])
+        # The fused kernel (CPU and CUDA) is several times faster than the per-tensor loop.
+        return torch.optim.AdamW(params, lr=o["lr"], weight_decay=o["weight_decay"], fused=True)
