@@ -6,7 +6,6 @@ are not packages, so test module names must be unique.)
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import pytest
@@ -14,37 +13,8 @@ import torch
 
 from cyclecorr.data.rgbd import RGBDCorrespondenceDataset, RGBDFolder, parse_frames, scale_points, write_rgbd_frame
 
-H, W, F = 120, 160, 200.0
-K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1.0]])
-N_W = np.array([0.1, -0.2, -1.0]) / np.linalg.norm([0.1, -0.2, -1.0])  # world plane n . X = D_W
-D_W = -2.0
+from synthetic_plane import H, K, W, camera, plane_homography, render
 
-
-def camera(i: int) -> np.ndarray:
-    """Camera-to-world pose of frame ``i``: sliding right and turning slowly."""
-    a = math.radians(0.6 * i)
-    T = np.eye(4)
-    T[:3, :3] = [[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]]
-    T[:3, 3] = [0.02 * i, -0.005 * i, 0.01 * i]
-    return T
-
-
-def render(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Depth (metres) and colour of the textured plane seen from camera-to-world pose ``T``."""
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
-    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T
-    R, t = T[:3, :3], T[:3, 3]
-    depth = (D_W - N_W @ t) / (rays @ (R.T @ N_W))
-    X = (rays * depth[..., None]) @ R.T + t  # world points: the texture is glued to the plane
-    freq = np.array([[7.0, 3.0, 0.0], [-4.0, 6.0, 0.0], [5.0, 5.0, 1.0]])
-    color = 0.5 + 0.4 * np.sin(2 * np.pi * X @ freq.T)
-    return depth, color
-
-
-def plane_homography(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
-    rel = np.linalg.inv(T_b) @ T_a
-    n_a, d_a = T_a[:3, :3].T @ N_W, D_W - N_W @ T_a[:3, 3]
-    return K @ (rel[:3, :3] + np.outer(rel[:3, 3], n_a) / d_a) @ np.linalg.inv(K)
 
 
 def apply_h(Hm: np.ndarray, points: np.ndarray) -> np.ndarray:
