@@ -42,7 +42,9 @@ DEFAULT_CONF: dict[str, Any] = {
         "collage": {"points": 500, "backgrounds": None, "conf": None},
     },
     "augment": {},  # PairAugmentation conf overrides (cyclecorr.geometry.augment)
-    "sampling": {"num_points": 500, "foreground_fraction": 0.0},
+    # foreground_fraction applies only when masks exist (data.masks): 0.8 as measured in
+    # METHOD_NOTES item 8 and benchmarks/README.md (static regime).
+    "sampling": {"num_points": 500, "foreground_fraction": 0.8},
     # Static backgrounds (docs/foreground.md): with masks (data.masks), replace the background of
     # A^ and of B, each independently with this probability, by random textures or by shifted
     # copies of other images of the batch.

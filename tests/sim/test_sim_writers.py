@@ -216,3 +216,11 @@ def test_builtin_assets_without_robosuite(monkeypatch):
     assert len(found) >= 6 and all(a.source == "pybullet_data" for a in found)
     assert all(a.mesh.is_file() and a.texture.is_file() for a in found)
     assert sim_assets.texture_images() and sim_assets.distractor_meshes()
+
+
+def test_benchmark_pixel_origin_is_read_from_the_file(benchmark):
+    coco = pytest.importorskip("cyclecorr.eval.datasets.coco")
+    auto = coco.COCOKeypoints(benchmark)
+    explicit = coco.COCOKeypoints(benchmark, pixel_origin="center")
+    assert auto.conf["pixel_origin"] == "center"
+    assert all((a.points_source == b.points_source).all() for a, b in zip(auto.pairs, explicit.pairs))

@@ -53,7 +53,8 @@ class COCOKeypoints(EvalDataset):
             ``min_visibility``: 1 or 2;
             ``objects``: keep only these objects (category names or ids, or identity strings);
             ``max_pairs`` / ``seed``: seeded random sample of the pairs;
-            ``pixel_origin``: ``"corner" | "center"``;
+            ``pixel_origin``: ``"corner" | "center" | "auto"`` (auto: the file's ``info.pixel_origin``
+            when it has one, as `cyclecorr sim benchmark` writes, else ``"corner"``);
             ``min_points``: pairs with fewer common visible keypoints are skipped.
     """
 
@@ -64,7 +65,7 @@ class COCOKeypoints(EvalDataset):
         "objects": None,
         "max_pairs": None,
         "seed": 0,
-        "pixel_origin": "corner",
+        "pixel_origin": "auto",
         "min_points": 1,
     }
 
@@ -75,11 +76,14 @@ class COCOKeypoints(EvalDataset):
             raise ValueError(f"identity must be 'auto', 'category' or 'track', got {conf['identity']!r}")
         if conf["min_visibility"] not in (1, 2):
             raise ValueError(f"min_visibility must be 1 or 2, got {conf['min_visibility']!r}")
-        if conf["pixel_origin"] not in ("corner", "center"):
-            raise ValueError(f"pixel_origin must be 'corner' or 'center', got {conf['pixel_origin']!r}")
+        if conf["pixel_origin"] not in ("corner", "center", "auto"):
+            raise ValueError(f"pixel_origin must be 'corner', 'center' or 'auto', got {conf['pixel_origin']!r}")
         self.path = _find_json(Path(path))
         self.name = self.path.stem
         data = _read_json(self.path)
+        if conf["pixel_origin"] == "auto":
+            info = data.get("info") if isinstance(data.get("info"), dict) else {}
+            conf["pixel_origin"] = "center" if info.get("pixel_origin") == "center" else "corner"
         self._roots = [Path(conf["image_root"])] if conf["image_root"] else [self.path.parent, self.path.parent / "images"]
 
         categories = {c.get("id"): c for c in data.get("categories", []) if isinstance(c, dict)}
