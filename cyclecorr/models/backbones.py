@@ -216,23 +216,33 @@ def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
     return sd
 
 
+def state_dict_differences(
+    own: dict[str, torch.Tensor], other: dict[str, torch.Tensor]
+) -> tuple[list[str], list[str], list[str]]:
+    """Keys of ``own`` missing from ``other``, keys of ``other`` not in ``own``, and
+    ``"key: file (shape) vs model (shape)"`` for shared keys whose shapes differ (all sorted)."""
+    missing = sorted(set(own) - set(other))
+    unexpected = sorted(set(other) - set(own))
+    shapes = sorted(
+        f"{k}: file {tuple(other[k].shape)} vs model {tuple(own[k].shape)}"
+        for k in set(own) & set(other)
+        if own[k].shape != other[k].shape
+    )
+    return missing, unexpected, shapes
+
+
+def short_list(keys: list[str], limit: int = 8) -> str:
+    """The first ``limit`` keys, comma-separated, with the total when there are more."""
+    return ", ".join(keys[:limit]) + (f" ... ({len(keys)} in all)" if len(keys) > limit else "")
+
+
 def load_strict(module: nn.Module, state_dict: dict[str, torch.Tensor], source: str) -> None:
     """``load_state_dict(strict=True)`` with an error that lists every missing / unexpected / mis-shaped key."""
-    own = module.state_dict()
-    missing = sorted(set(own) - set(state_dict))
-    unexpected = sorted(set(state_dict) - set(own))
-    shapes = sorted(
-        f"{k}: file {tuple(state_dict[k].shape)} vs model {tuple(own[k].shape)}"
-        for k in set(own) & set(state_dict)
-        if own[k].shape != state_dict[k].shape
-    )
+    missing, unexpected, shapes = state_dict_differences(module.state_dict(), state_dict)
     if missing or unexpected or shapes:
-        def show(keys: list[str]) -> str:
-            return ", ".join(keys[:8]) + (f" ... ({len(keys)} in all)" if len(keys) > 8 else "")
-
-        parts = [f"{len(missing)} missing: {show(missing)}" if missing else "",
-                 f"{len(unexpected)} unexpected: {show(unexpected)}" if unexpected else "",
-                 f"{len(shapes)} with other shapes: {show(shapes)}" if shapes else ""]
+        parts = [f"{len(missing)} missing: {short_list(missing)}" if missing else "",
+                 f"{len(unexpected)} unexpected: {short_list(unexpected)}" if unexpected else "",
+                 f"{len(shapes)} with other shapes: {short_list(shapes)}" if shapes else ""]
         raise RuntimeError(f"{source}: weights do not fit {type(module).__name__}; " + "; ".join(p for p in parts if p))
     module.load_state_dict(state_dict, strict=True)
 

@@ -141,6 +141,7 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
     """
     from safetensors.torch import load_file
 
+    from cyclecorr.models.backbones import short_list, state_dict_differences
     from cyclecorr.models.descriptor import DescriptorNet
 
     info = read_checkpoint_info(path)
@@ -150,17 +151,11 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
     except Exception as e:  # noqa: BLE001 - bad config in a file
         raise ValueError(f"{path}: cannot build the model from its config {info['config']} ({e})") from e
     state = load_file(str(path), device="cpu")
-    own = model.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    shapes = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
+    missing, unexpected, shapes = state_dict_differences(model.state_dict(), state)
     if missing or unexpected or shapes:
-        def show(keys: list[str]) -> str:
-            return ", ".join(keys[:5]) + (f" ... ({len(keys)} in all)" if len(keys) > 5 else "")
-
-        problems = [f"missing tensors: {show(missing)}" if missing else "",
-                    f"unexpected tensors: {show(unexpected)}" if unexpected else "",
-                    f"tensors of other shapes: {show(shapes)}" if shapes else ""]
+        problems = [f"missing tensors: {short_list(missing, 5)}" if missing else "",
+                    f"unexpected tensors: {short_list(unexpected, 5)}" if unexpected else "",
+                    f"tensors of other shapes: {short_list(shapes, 5)}" if shapes else ""]
         raise ValueError(f"{path}: tensors do not match the model config; " + "; ".join(p for p in problems if p))
     model.load_state_dict(state, strict=True)
     return model.to(map_location).eval()
