@@ -371,14 +371,10 @@ def collage_dataset(rgbd_root: Path, a: argparse.Namespace):
 # -- evaluation and report ----------------------------------------------------------------------
 def evaluate_all(methods: dict[str, str], dataset, resize: int | None = None) -> list:
     from cyclecorr.eval import create_method, evaluate
-    from cyclecorr.eval import matching
 
-    # Work-around: the LRU cache cannot size the implicit-upsampling features (CoarseFeatures has no
-    # numel); the explicit full-resolution path gives the same nearest neighbours and is cheap here.
-    opts = {"implicit_upsampling": False} if "implicit_upsampling" in matching.default_conf else {}
     results = []
     for label, name in methods.items():
-        r = evaluate(create_method(name), dataset, resize=resize, progress=False, **opts)
+        r = evaluate(create_method(name), dataset, resize=resize, progress=False)
         r.method = label
         results.append(r)
         m = r.metrics["keypoints"]

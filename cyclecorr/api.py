@@ -20,8 +20,9 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from cyclecorr.models import DescriptorNet, load_model, upsample_descriptors
-from cyclecorr.ops.correspondence import argmax_match, match_distribution, sample_descriptors
+from cyclecorr.models import DescriptorNet, load_model
+from cyclecorr.ops.coarse_to_fine import argmax_match_coarse_to_fine
+from cyclecorr.ops.correspondence import match_distribution, sample_descriptors
 
 
 def as_image_tensor(image: Any, name: str = "image") -> torch.Tensor:
@@ -158,8 +159,8 @@ def track(
     for i, target in enumerate(target_images):  # one forward per target image, never per point
         tgt = as_image_tensor(target, f"target_images[{i}]")
         coarse, size = model.describe_coarse(tgt)
-        full = upsample_descriptors(coarse, size, model.stride)
-        best, score = argmax_match(queries, full, stride=1)
+        # exact nearest neighbour over the full-resolution map without building it
+        best, score = argmax_match_coarse_to_fine(queries, coarse, size, model.stride)
         dist = match_distribution(queries, coarse, stride=model.stride, temperature=temperature)
         results.append((best[0], dist.var[0].sum(-1), score[0]))
     if not results:

@@ -15,11 +15,13 @@ be evicted is recomputed, and ``timing["describe_calls"]`` shows it. Datasets li
 their targets where they can (homography sequences do), so there nothing waits in the cache.
 
 **Strided methods** (those with ``describe_coarse``: trained checkpoints, ImageNet backbones,
-DINOv2, XFeat) are matched against their full-resolution descriptor image *implicitly*
-(``argmax_match_upsampled``): the full-resolution map is the bilinear upsampling of the coarse one,
-re-normalised, so its similarities are the upsampled coarse similarities divided by a per-pixel
-norm. The matches are those of the explicit map at a fraction of the cost (``implicit_upsampling``
-turns it off).
+DINOv2, XFeat) are matched against their full-resolution descriptor image without building it: the
+full-resolution map is the bilinear upsampling of the coarse one, re-normalised, so its
+similarities are the upsampled coarse similarities divided by a per-pixel norm. ``search`` picks
+how: ``"coarse_to_fine"`` (default; ``cyclecorr.ops.coarse_to_fine``: bounds per stride cell,
+exact values only where the best pixel can be), ``"implicit"`` (every pixel,
+``argmax_match_upsampled``) or ``"explicit"`` (builds the full map, ``argmax_match``). All three
+give the same matches up to floating-point ties; they differ in time.
 
 **Resize.** ``resize=N`` runs the method on images whose long side is ``N`` pixels (OpenCV area
 interpolation); query points are scaled into it and predictions scaled back
@@ -40,32 +42,39 @@ import torch
 from cyclecorr.eval.datasets.base import EvalDataset, SkipLog, image_read_errors
 from cyclecorr.eval.methods import is_dense
 from cyclecorr.eval.metrics import pixel_errors, summarize
-from cyclecorr.ops.correspondence import (
-    argmax_match,
-    argmax_match_upsampled,
-    sample_descriptors,
-    upsampled_inverse_norm,
-)
+from cyclecorr.ops.coarse_to_fine import CellBounds, argmax_match_coarse_to_fine, cell_bounds
+from cyclecorr.ops.correspondence import argmax_match, argmax_match_upsampled, sample_descriptors
 from cyclecorr.utils import merge_conf
+
+SEARCHES = ("coarse_to_fine", "implicit", "explicit")
 
 default_conf = {
     "resize": None,  # long side in pixels for the method's input (errors stay in dataset pixels)
     "cache_bytes": 2 * 1024**3,  # LRU budget for descriptor images kept for later pairs
     "max_elements": 2**25,  # similarities alive at once in argmax_match
     "progress": True,  # rich progress bar over images and pairs
-    "implicit_upsampling": True,  # strided methods: match the full-resolution map without building it
+    "search": "coarse_to_fine",  # strided methods: coarse_to_fine | implicit | explicit (same matches)
 }
 
 
 @dataclass
 class CoarseFeatures:
     """A strided method's descriptors: unit map ``(1, D, h, w)`` of stride ``stride`` standing for
-    ``normalize(upsample(desc))`` at ``size`` ``(H, W)``; ``inverse_norm`` ``(1, 1, H, W)``."""
+    ``normalize(upsample(desc))`` at ``size`` ``(H, W)``; ``tables`` the search's per-image bounds
+    (``cyclecorr.ops.coarse_to_fine.cell_bounds``, which hold ``inverse_norm (1, 1, H, W)``)."""
 
     desc: torch.Tensor
     stride: int
     size: tuple[int, int]
-    inverse_norm: torch.Tensor
+    tables: CellBounds
+
+    @property
+    def inverse_norm(self) -> torch.Tensor:
+        return self.tables.inverse_norm
+
+    def tensors(self) -> tuple[torch.Tensor, ...]:
+        t = self.tables
+        return (self.desc, t.inverse_norm, t.cell_inverse_norm, t.inv_max)
 
 
 @dataclass
@@ -122,7 +131,7 @@ class _LRU:
 
     def put(self, key: str, value: Any) -> None:
         if isinstance(value, CoarseFeatures):
-            tensors = (value.desc, value.inverse_norm)
+            tensors = value.tensors()
         else:
             tensors = value if isinstance(value, tuple) else (value,)
         size = sum(t.numel() * t.element_size() for t in tensors)
@@ -184,7 +193,9 @@ class _Run:
     def __init__(self, method, dataset: EvalDataset, conf: dict) -> None:
         self.method, self.dataset, self.conf = method, dataset, conf
         self.dense = is_dense(method)
-        self.coarse = self.dense and conf["implicit_upsampling"] and hasattr(method, "describe_coarse")
+        if conf["search"] not in SEARCHES:
+            raise ValueError(f"search={conf['search']!r}: choose one of {SEARCHES}")
+        self.coarse = self.dense and conf["search"] != "explicit" and hasattr(method, "describe_coarse")
         self.device = getattr(method, "device", torch.device("cpu"))
         self.cache = _LRU(conf["cache_bytes"])
         self.skipped = SkipLog()
@@ -247,7 +258,7 @@ class _Run:
             desc, stride = self._timed(self.method.describe_coarse, image)
             size = tuple(image.shape[-2:])
             start = time.perf_counter()
-            feats = CoarseFeatures(desc, stride, size, upsampled_inverse_norm(desc, size, stride))
+            feats = CoarseFeatures(desc, stride, size, cell_bounds(desc, size, stride))
             self.timing["normalize"] += time.perf_counter() - start
         elif self.dense:
             feats = self._timed(self.method.describe, image)
@@ -347,7 +358,16 @@ class _Run:
         pair = self.dataset.pairs[index]
         queries = self.queries.pop(index)
         start = time.perf_counter()
-        if self.coarse:
+        stats: dict = {}
+        if self.coarse and self.conf["search"] == "coarse_to_fine":
+            points, _ = argmax_match_coarse_to_fine(
+                queries[None].to(feats.desc.dtype), feats.desc, feats.size, feats.stride, feats.tables,
+                max_elements=self.conf["max_elements"], stats=stats,
+            )
+            for key, value in stats.items():
+                self.timing[f"search_{key}"] = self.timing.get(f"search_{key}", 0) + value
+            points = points[0]
+        elif self.coarse:
             points, _ = argmax_match_upsampled(
                 queries[None].to(feats.desc.dtype), feats.desc, feats.size, feats.stride, feats.inverse_norm,
                 max_elements=self.conf["max_elements"],
@@ -375,7 +395,7 @@ def evaluate(method, dataset: EvalDataset, conf: dict | None = None, **kwargs: A
         method: a dense or sparse describer.
         dataset: an ``EvalDataset``.
         conf / kwargs: options of ``default_conf`` (``resize``, ``cache_bytes``, ``max_elements``,
-            ``progress``).
+            ``progress``, ``search``).
 
     Returns:
         An ``EvalResult``; pairs whose images could not be read are skipped and listed in its

@@ -219,11 +219,49 @@ def upsample_bilinear(maps: torch.Tensor, size: tuple[int, int], stride: int) ->
     return up[..., :h, :w]
 
 
+def bilinear_cell_keys(n: int, size: int, stride: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Along one axis of ``upsample_bilinear``: which pair of coarse positions each output pixel
+    interpolates between, and with which weight.
+
+    With the coarse axis padded by one replicated position on each side (``n + 2`` positions),
+    output pixel ``x`` is ``(1 - weight[x]) * padded[key[x]] + weight[x] * padded[key[x] + 1]``,
+    ``key`` in ``[0, n]``: key 0 and key ``n`` are the borders, where both neighbours are the same
+    edge cell (PyTorch clamps there). Returns ``key (size,)`` long and ``weight (size,)`` float32.
+    """
+    # PyTorch (align_corners=False, scale_factor=stride): source = (x + 0.5) / s - 0.5, clamped at 0.
+    src = (torch.arange(size, dtype=torch.float64, device=device) + 0.5) / stride - 0.5
+    key = (src.floor().long() + 1).clamp(0, n)
+    weight = (src.clamp(0, n - 1) - (key - 1).clamp(0, n - 1)).clamp(0, 1)
+    return key, weight.float()
+
+
 def upsampled_inverse_norm(desc: torch.Tensor, size: tuple[int, int], stride: int) -> torch.Tensor:
     """``1 / ||upsample(desc)||`` per pixel, ``(B, 1, H, W)``: what re-normalising a bilinearly
-    upsampled unit descriptor map divides by."""
-    up = upsample_bilinear(desc.float(), size, stride)
-    return up.norm(dim=1, keepdim=True).clamp(min=1e-12).reciprocal()
+    upsampled unit descriptor map divides by.
+
+    Computed without the ``(B, D, H, W)`` upsampled map: the upsampled descriptor at a pixel is
+    ``sum_i c_i d_i`` over the four coarse corners of its cell, so its squared norm is
+    ``sum_ij c_i c_j <d_i, d_j>``, from ten dot-product maps of the ``(h + 1) x (w + 1)`` cells."""
+    b, _, h, w = desc.shape
+    big_h, big_w = size
+    d = F.pad(desc.float(), (1, 1, 1, 1), mode="replicate")  # (B, D, h+2, w+2)
+    corners = [d[..., :-1, :-1], d[..., :-1, 1:], d[..., 1:, :-1], d[..., 1:, 1:]]  # 00, 01, 10, 11
+    pairs = [(i, j) for i in range(4) for j in range(i, 4)]
+    gram = torch.stack([(corners[i] * corners[j]).sum(1) for i, j in pairs], 1)  # (B, 10, h+1, w+1)
+    ky, wy = bilinear_cell_keys(h, big_h, stride, desc.device)
+    kx, wx = bilinear_cell_keys(w, big_w, stride, desc.device)
+    # c_i = a_y(i) a_x(i): corners 0, 1 are the upper row, 0, 2 the left column, so each product
+    # c_i c_j separates into a row factor and a column factor; the column sum is one matmul.
+    ay = torch.stack([1 - wy, 1 - wy, wy, wy])  # (4, H)
+    ax = torch.stack([1 - wx, wx, 1 - wx, wx])  # (4, W)
+    factor = torch.tensor([1.0 if i == j else 2.0 for i, j in pairs], device=desc.device)
+    row = torch.stack([ay[i] * ay[j] for i, j in pairs]) * factor[:, None]  # (10, H)
+    col = torch.stack([ax[i] * ax[j] for i, j in pairs])  # (10, W)
+    t = gram[:, :, ky] * row[None, :, :, None]  # (B, 10, H, w+1)
+    spread = torch.zeros(len(pairs), w + 1, big_w, device=desc.device)
+    spread[:, kx, torch.arange(big_w, device=desc.device)] = col  # column factor at its cell
+    sq = t.permute(0, 2, 1, 3).reshape(b, big_h, -1) @ spread.reshape(-1, big_w)  # (B, H, W)
+    return sq.clamp(min=1e-24).rsqrt()[:, None]
 
 
 def argmax_match_upsampled(

@@ -126,7 +126,8 @@ def test_bad_describer_output_is_an_error(tmp_path):
         evaluate(Wrong(), ds, progress=False)
 
 
-def test_implicit_upsampling_matches_the_explicit_full_resolution_map(tmp_path):
+@pytest.mark.parametrize("search", ["coarse_to_fine", "implicit"])
+def test_searches_match_the_explicit_full_resolution_map(tmp_path, search):
     """Strided methods: matching without building the full map gives the explicit map's results."""
     import torch
 
@@ -138,12 +139,18 @@ def test_implicit_upsampling_matches_the_explicit_full_resolution_map(tmp_path):
     seq = write_shift_sequence(tmp_path / "v_shift", shift=(7, 3), size=(72, 100), steps=2)
     ds = load_dataset("hpatches", seq, grid_step=9, border=4)
     method = create_method(str(tmp_path / "m.safetensors"))
-    fast = evaluate(method, ds, progress=False)
-    slow = evaluate(method, ds, progress=False, implicit_upsampling=False)
+    fast = evaluate(method, ds, progress=False, search=search)
+    slow = evaluate(method, ds, progress=False, search="explicit")
     errors_fast, errors_slow = np.concatenate(fast.errors), np.concatenate(slow.errors)
     assert np.mean(np.isclose(errors_fast, errors_slow)) > 0.97  # rare float ties aside
     for key in ("pck@3", "pck@10", "auc"):
         assert abs(fast.metrics["keypoints"][key]["mean"] - slow.metrics["keypoints"][key]["mean"]) < 0.03
+    if search == "coarse_to_fine":
+        assert fast.timing["search_queries"] == ds.num_points
+        # 72x100 at stride 8: (9 + 1) x (13 + 1) = 140 cells; the search evaluates a few of them
+        assert fast.timing["search_cells"] < ds.num_points * 140 / 4
+    with pytest.raises(ValueError, match="search='nearest'"):
+        evaluate(method, ds, progress=False, search="nearest")
 
 
 def test_implicit_upsampling_with_cached_targets(all_pairs_coco, tmp_path):
