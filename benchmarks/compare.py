@@ -251,13 +251,52 @@ def deep_merge(a: dict[str, Any], b: dict[str, Any] | None) -> dict[str, Any]:
 
 # -- training -----------------------------------------------------------------------------------
 def base_overrides(a: argparse.Namespace, steps: int) -> dict[str, Any]:
-    return {
+    base = {
         "data": {"size": list(a.size), "num_workers": 0},
         "sampling": {"num_points": a.points},
         "optim": {"lr": a.lr},
         "trainer": {"batch_size": a.batch, "batches_per_epoch": steps, "epochs": 1, "max_steps": steps,
                     "checkpoint_every": max(steps, 1), "log_every": 1, "progress_bar": False, "seed": a.seed},
     }
+    return deep_merge(base, global_sets(a))
+
+
+def global_sets(a: argparse.Namespace) -> dict[str, Any]:
+    """``--set key.sub=value`` options: applied to every training of the invocation."""
+    return parse_variant("sets:" + ",".join(getattr(a, "set", None) or []))[2]
+
+
+def pca_start(run_dir: Path, train_dir: Path, a: argparse.Namespace) -> dict[str, Any] | None:
+    """With ``--set model.head_init=pca``: the network as training starts it (ImageNet backbone,
+    head = PCA of its features on the first training batches), saved untrained: the row that tells
+    "64 dimensions" apart from "training"."""
+    sets = global_sets(a)
+    if sets.get("model", {}).get("head_init") != "pca":
+        return None
+    done = run_dir / "done.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    import lightning.pytorch as pl
+    import torch
+
+    from cyclecorr.models import save_model
+    from cyclecorr.train.config import build_config
+    from cyclecorr.train.module import DescriptorTrainer
+    from cyclecorr.train.run import build_dataset, init_head
+
+    conf = build_config("cpu", [deep_merge(base_overrides(a, max(a.steps, 1)), {"data": {"root": str(train_dir), "kind": "unordered"},
+                                                                   "loss": {"name": "identical"}})])
+    pl.seed_everything(a.seed, workers=True)
+    loader = torch.utils.data.DataLoader(build_dataset(conf), batch_size=a.batch, shuffle=True, drop_last=True)
+    module = DescriptorTrainer(conf)
+    info = init_head(module, loader, conf)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    model = run_dir / "model.safetensors"
+    save_model(module.model, model)
+    record = {"model": str(model), "loss": "none (untrained)", "steps": 0, "init": None, "wall_s": 0.0, "cpu_s": 0.0,
+              "diagnostics": {}, "pca": info}
+    done.write_text(json.dumps(record, indent=2))
+    return record
 
 
 @contextlib.contextmanager
@@ -475,8 +514,10 @@ def display_path(path: Path) -> str:
 
 
 def settings_line(a: argparse.Namespace) -> str:
+    sets = getattr(a, "set", None) or []
     return (f"EfficientNet-Lite0 (ImageNet init), {a.size[0]}x{a.size[1]}, batch {a.batch}, N={a.points}, "
-            f"AdamW lr {a.lr:g}, IV/supervised {a.steps} steps, CCL phases {a.ccl_steps} steps, seed {a.seed}. "
+            f"AdamW lr {a.lr:g}, IV/supervised {a.steps} steps, CCL phases {a.ccl_steps} steps, seed {a.seed}"
+            + (", every training with " + ", ".join(f"`{x}`" for x in sets) if sets else "") + ". "
             f"**Very short CPU runs**: read the numbers as a smoke-level comparison, not as the paper's result.")
 
 
@@ -499,7 +540,10 @@ def run_sim(a: argparse.Namespace) -> str:
             except Exception as exc:  # the baseline is optional: report why it is missing
                 notes.append(f"collage-supervised not run: {type(exc).__name__}: {exc}")
     test = cross_scene_coco(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
-    results = evaluate_all({"ImageNet features (untrained)": IMAGENET, **{k: r["model"] for k, r in records.items()}}, test)
+    start = pca_start(runs / "pca_start", dd / "train", a)
+    untrained = {"ImageNet features, PCA head to 64-D (untrained)": start["model"]} if start else {}
+    results = evaluate_all({"ImageNet features (untrained)": IMAGENET, **untrained,
+                            **{k: r["model"] for k, r in records.items()}}, test)
     same = unchanged_fraction(dd / "train")
     c = clock()
     table = write_outputs(out, a.name, results, {"clock": c, "runs": records, "sets": sets, "args": vars_of(a),
@@ -532,6 +576,9 @@ def run_static(a: argparse.Namespace) -> str:
     records = {**plain, **remedied}
     test = cross_scene_coco(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
     methods = {"ImageNet features (untrained)": IMAGENET}
+    start = pca_start(runs / "pca_start", train_dir, a)
+    if start:
+        methods["ImageNet features, PCA head to 64-D (untrained)"] = start["model"]
     for k in ("identical view", "CCL", "CCL + identical view"):
         methods[k] = plain[k]["model"]
         methods[k + " + remedies"] = remedied[k + " + remedies"]["model"]
@@ -734,6 +781,8 @@ def parser() -> argparse.ArgumentParser:
         s.add_argument("--results", type=Path, default=RESULTS, help="parent of the results folders")
         s.add_argument("--readme", type=Path, default=README, help="README whose compare section is updated")
         s.add_argument("--no-readme", action="store_true")
+        s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                       help="training config override for every run, e.g. model.head_init=pca (repeatable)")
         s.add_argument("--keep-checkpoints", action="store_true",
                        help="keep the training checkpoints (.ckpt) of every run (default: only model.safetensors)")
 

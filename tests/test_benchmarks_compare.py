@@ -60,3 +60,17 @@ def test_smoke_end_to_end(tmp_path):
     assert "<!-- compare:section smoke -->" in text and "benchmarks/compare.py smoke" in text
     assert "| ImageNet features (untrained) |" in text
     assert cpu < 60, f"the smoke configuration took {cpu:.0f} s of CPU"
+
+
+def test_smoke_with_global_sets_adds_the_untrained_pca_row(tmp_path):
+    """--set applies to every training; head_init=pca adds the untrained PCA-head row."""
+    pytest.importorskip("pybullet")
+    compare = load_compare()
+    args = ["smoke", "--results", str(tmp_path / "results"), "--no-readme",
+            "--set", "model.head_init=pca", "--set", "model.freeze_batchnorm=true"]
+    assert compare.main(args) == 0
+    summary = json.loads((tmp_path / "results" / "smoke" / "summary.json").read_text())
+    assert "ImageNet features, PCA head to 64-D (untrained)" in summary["methods"]
+    for run in ("identical view", "CCL"):
+        config = (Path(summary["runs"][run]["model"]).parent / "config.yaml").read_text()
+        assert "head_init: pca" in config and "freeze_batchnorm: true" in config

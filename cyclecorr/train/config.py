@@ -18,7 +18,19 @@ from cyclecorr.utils import merge_conf
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 DEFAULT_CONF: dict[str, Any] = {
-    "model": {"backbone": "resnet50", "dim": 64, "pretrained": True, "weights": None},
+    "model": {
+        "backbone": "resnet50",
+        "dim": 64,
+        "pretrained": True,
+        "weights": None,
+        # random | pca: the 1x1 head set to the top-D principal components of the backbone's
+        # features on the first training batches (cyclecorr/models/head_init.py); fresh starts only.
+        "head_init": "random",
+        "head_init_batches": 8,
+        # BatchNorm layers in eval mode (statistics fixed): small batches of correlated views
+        # otherwise pull the ImageNet statistics (benchmarks/README.md).
+        "freeze_batchnorm": False,
+    },
     "loss": {
         "name": "cycle",  # cycle | identical | cycle+identical | distributional
         "temperature": 0.03,

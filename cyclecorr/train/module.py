@@ -29,6 +29,7 @@ from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
 from cyclecorr.losses import create_loss
 from cyclecorr.losses.base import masked_mean
 from cyclecorr.models import create_model
+from cyclecorr.models.head_init import freeze_batchnorm
 
 
 def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
@@ -61,6 +62,24 @@ class DescriptorTrainer(pl.LightningModule):
             self.augment = PairAugmentation(conf["augment"])
             self.jitter_a = ColorJitter(brightness=0.2, contrast=0.2, p=1.0)
         self.skipped_steps = 0  # non-finite losses
+
+    # model.freeze_batchnorm: every way into training mode puts the BatchNorm layers back in eval
+    # mode (Lightning does not call train() at the start of fit, so the hooks do it too).
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if mode:
+            self._freeze_batchnorm()
+        return self
+
+    def _freeze_batchnorm(self) -> None:
+        if self.conf["model"].get("freeze_batchnorm"):
+            freeze_batchnorm(self.model)
+
+    def on_train_start(self) -> None:
+        self._freeze_batchnorm()
+
+    def on_train_epoch_start(self) -> None:
+        self._freeze_batchnorm()
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return self.model(images)

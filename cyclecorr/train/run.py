@@ -25,6 +25,7 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from safetensors.torch import load_file
 
 from cyclecorr.models import load_model, save_model
+from cyclecorr.models.head_init import pca_init_head
 from cyclecorr.train.module import DescriptorTrainer
 
 log = logging.getLogger("cyclecorr.train")
@@ -114,6 +115,20 @@ def load_initial_weights(module: DescriptorTrainer, path: str) -> None:
     log.info("initialised the network from %s (fresh optimizer)", p)
 
 
+def init_head(module: DescriptorTrainer, loader, conf: dict[str, Any]) -> dict[str, float]:
+    """``model.head_init``: set the head from the first training batches (fresh starts only: a
+    resumed run or ``init`` weights keep theirs)."""
+    how = conf["model"]["head_init"]
+    if how != "pca":
+        raise ValueError(f"model.head_init must be random or pca, got {how!r}")
+    count = int(conf["model"]["head_init_batches"])
+    images = (batch["image_a"] for _, batch in zip(range(count), loader))
+    info = pca_init_head(module.model, images)
+    log.info("head initialised from PCA of %d feature vectors (%.0f%% of their variance)",
+             int(info["samples"]), 100 * info["explained_variance"])
+    return info
+
+
 class ExportModel(Callback):
     """Writes ``model.safetensors`` next to every training checkpoint and at the end."""
 
@@ -196,6 +211,8 @@ def train(
     module = DescriptorTrainer(conf)
     if conf["init"] and ckpt_path is None:
         load_initial_weights(module, conf["init"])
+    elif ckpt_path is None and conf["model"]["head_init"] != "random":
+        init_head(module, loader, conf)
 
     out.mkdir(parents=True, exist_ok=True)
     with open(out / "config.yaml", "w") as f:

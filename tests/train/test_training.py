@@ -209,3 +209,24 @@ def test_supervised_training_on_collage_scenes(photo_folder, tmp_path):
     train(conf, resume=None)
     errors = column(read_metrics(tmp_path / "run"), "train/error")
     assert errors and all(np.isfinite(errors))
+
+
+def test_pca_head_and_frozen_batchnorm_in_training(photo_folder, tmp_path, caplog):
+    """model.head_init=pca sets the head before step 0; freeze_batchnorm keeps BN statistics."""
+    from cyclecorr.models import create_model
+
+    conf = tiny_conf(photo_folder, tmp_path / "run", **{
+        "model.head_init": "pca", "model.head_init_batches": 2, "model.freeze_batchnorm": "true",
+        "trainer.batches_per_epoch": 3,
+    })
+    reference = create_model("efficientnet_lite0", pretrained=True).state_dict()
+    with caplog.at_level("INFO", logger="cyclecorr.train"):
+        model = load_model(train(conf, resume=None))
+    assert any("head initialised from PCA" in r.getMessage() for r in caplog.records)
+    state = model.state_dict()
+    stats = [k for k in reference if k.endswith(("running_mean", "running_var"))]
+    assert stats and all(torch.equal(state[k], reference[k]) for k in stats)  # frozen
+    weights = [k for k in reference if k.startswith("backbone.") and k.endswith("weight") and "bn" not in k]
+    assert any(not torch.equal(state[k], reference[k]) for k in weights)  # the rest trained
+    with pytest.raises(ValueError, match="head_init must be random or pca"):
+        train(tiny_conf(photo_folder, tmp_path / "bad", **{"model.head_init": "svd"}), resume=None)
