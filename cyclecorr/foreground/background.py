@@ -13,10 +13,15 @@ Whether the camera was fixed is judged on small blurred copies of the frames by 
   i.e. exposure changes), medianed over frames. A fixed camera with small moving objects scores
   close to 1 (one minus the object area); a moving camera turns the median into a smear that
   explains only flat regions, and scores low.
-* **shift**: the median over frames of the global translation between frame and median found by
-  phase correlation, as a fraction of the long side. Stability alone misses small motion (a
-  camera drifting by a pixel or two smears only edges); the static part of a fixed-camera frame
-  aligns with the median to a small fraction of a pixel even when objects cover a third of it.
+* **shift**: how far each frame is translated against the median, by phase correlation in each
+  tile of a 3 x 3 grid; the frame's shift is the median of its nine tile translations (the
+  tiles an object moved through are outvoted by the static ones; a moving camera shifts them
+  all), the set's the median over frames, as a fraction of the long side. Stability alone misses
+  small motion (a camera drifting by a pixel or two smears only edges); the static part of a
+  fixed-camera frame aligns with the median to a small fraction of a pixel. One phase
+  correlation over the whole frame was biased by large moving objects (0.0014 on the
+  simulator's fixed-camera set, whose objects change 21% of the pixels, against 0.0019 for a
+  camera drifting by 0.25% of the image); the tile median gives 0.00001 and 0.0017 there.
 
 A set is fixed-camera when stability is high **and** shift is small.
 """
@@ -33,12 +38,13 @@ from cyclecorr.foreground.io import iter_rgb, resize_to
 
 ImageSource = Sequence[str | Path | np.ndarray] | Iterable[str | Path | np.ndarray]
 
-# Calibrated on synthetic sequences and on 7-Scenes (table in docs/foreground.md): fixed sets with
-# one object covering 1% to 28% of the image scored stability 0.99 to 0.71 and shift <= 0.00066;
-# a photo shifted by at most 0.25% of its size per frame scored shift >= 0.0019; larger motion
-# scored stability <= 0.61 (7-Scenes, 600 frames: 0.10).
+# Calibrated by benchmarks/camera_calibration.py (table in docs/foreground.md): fixed sets with
+# objects covering 1% to 33% of the image scored stability 0.99 to 0.69 and shift <= 0.0002; a
+# camera drifting by at most 0.25% of the image per frame scored shift >= 0.0017, the simulator's
+# jittered camera 0.001; larger motion scored stability <= 0.61 (7-Scenes, 600 frames: 0.10).
 DEFAULT_STABILITY_THRESHOLD = 0.6
-DEFAULT_MAX_SHIFT = 0.00125
+DEFAULT_MAX_SHIFT = 0.0005
+SHIFT_TILES = 3
 
 
 def _subset(images: ImageSource, max_frames: int, size: tuple[int, int] | None, seed: int,
@@ -137,6 +143,21 @@ def frame_stability(stack: np.ndarray, background: np.ndarray, tolerance: float 
     return (dev <= tolerance * 255.0).reshape(stack.shape[0], -1).mean(axis=1)
 
 
+def tiled_shift(stack: np.ndarray, background: np.ndarray, tiles: int = SHIFT_TILES) -> float:
+    """Median over frames of each frame's translation against ``background``, in pixels: per frame
+    the median of the phase-correlation translations of ``tiles x tiles`` tiles."""
+    bg = cv2.cvtColor(background, cv2.COLOR_RGB2GRAY).astype(np.float32)
+    h, w = bg.shape[0] // tiles, bg.shape[1] // tiles
+    window = cv2.createHanningWindow((w, h), cv2.CV_32F)
+    boxes = [(slice(i * h, (i + 1) * h), slice(j * w, (j + 1) * w)) for i in range(tiles) for j in range(tiles)]
+    per_frame = []
+    for frame in stack:
+        gray = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY).astype(np.float32)
+        moves = np.array([cv2.phaseCorrelate(bg[b], gray[b], window)[0] for b in boxes])
+        per_frame.append(np.hypot(*np.median(moves, axis=0)))
+    return float(np.median(per_frame))
+
+
 def camera_report(images: ImageSource, max_frames: int = 50, thumb_size: int = 256,
                   tolerance: float = 0.06, seed: int = 0,
                   threshold: float = DEFAULT_STABILITY_THRESHOLD,
@@ -153,11 +174,7 @@ def camera_report(images: ImageSource, max_frames: int = 50, thumb_size: int = 2
     stack = _thumbnails(images, max_frames, thumb_size, seed)
     background = _median(stack)
     stability = float(np.median(frame_stability(stack, background, tolerance)))
-    gray = [cv2.cvtColor(f, cv2.COLOR_RGB2GRAY).astype(np.float32) for f in stack]
-    bg_gray = cv2.cvtColor(background, cv2.COLOR_RGB2GRAY).astype(np.float32)
-    window = cv2.createHanningWindow((bg_gray.shape[1], bg_gray.shape[0]), cv2.CV_32F)
-    shifts = [np.hypot(*cv2.phaseCorrelate(bg_gray, g, window)[0]) for g in gray]
-    shift = float(np.median(shifts)) / max(bg_gray.shape)
+    shift = tiled_shift(stack, background) / max(background.shape[:2])
     return {
         "fixed_camera": bool(stability >= threshold and shift <= max_shift),
         "stability": round(stability, 4),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from cyclecorr.foreground.background import _subset, camera_report, estimate_background, is_fixed_camera
-from cyclecorr.foreground.synthetic import moving_camera_sequence
+from cyclecorr.foreground.synthetic import moving_camera_sequence, pasted_object_sequence
 from tests.conftest import shared_data
 
 
@@ -70,3 +70,25 @@ def test_sevenscenes_is_a_moving_camera():
     assert not report["fixed_camera"], report
     # even 20 consecutive frames (under a second of slow hand-held motion) are moving
     assert not camera_report(sorted(folder.glob("frame-*.color.jpg"))[:20])["fixed_camera"]
+
+
+def test_large_moving_objects_do_not_look_like_camera_motion(static_photo):
+    """One object covering ~30% of each frame: the tile-median shift stays ~0 (a single global
+    phase correlation was pulled by the object)."""
+    import cv2
+    import skimage.data as skdata
+
+    crop = cv2.resize(skdata.chelsea()[40:260, 90:360], (200, 160))
+    frames, masks, _ = pasted_object_sequence(static_photo, [crop], num_frames=20, seed=3)
+    assert masks.mean() > 0.2
+    report = camera_report(list(frames))
+    assert report["fixed_camera"], report
+    assert report["shift"] < 0.5 * report["max_shift"]
+
+
+def test_sub_pixel_camera_drift_detected_as_moving(static_photo):
+    frames, _ = moving_camera_sequence(static_photo, 20, max_shift=0.0025, max_angle=0.0,
+                                       zoom_range=(1.0, 1.0), seed=2)
+    report = camera_report(list(frames))
+    assert report["stability"] > 0.9  # stability alone would say fixed
+    assert not report["fixed_camera"] and report["shift"] > 2 * report["max_shift"]
