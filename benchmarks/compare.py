@@ -36,6 +36,7 @@ import logging
 import os
 import re
 import resource
+import shutil
 import sys
 import time
 import warnings
@@ -91,7 +92,8 @@ def once(path: Path, make: Callable[[], Any]) -> Any:
 def data_dir(out: Path, a: argparse.Namespace) -> Path:
     """Generated data live in a folder named by the settings that shape them (reused when equal)."""
     jitter = f"-j{a.jitter:g}" if getattr(a, "jitter", 0.0) else ""
-    return out / "data" / f"{a.size[0]}x{a.size[1]}-f{a.train_frames}-t{a.test_scenes}-s{a.seed}{jitter}"
+    scenes = f"-sc{a.train_scenes}" if getattr(a, "train_scenes", 1) > 1 else ""
+    return out / "data" / f"{a.size[0]}x{a.size[1]}-f{a.train_frames}-t{a.test_scenes}-s{a.seed}{jitter}{scenes}"
 
 
 def test_scenes(a: argparse.Namespace) -> int:
@@ -108,8 +110,7 @@ def make_sim_sets(data: Path, a: argparse.Namespace) -> dict[str, Any]:
     from cyclecorr.sim import writers
 
     conf = sim_scene_conf(a.size)
-    train = once(data / "train.json", lambda: writers.generate_unordered(
-        data / "train", a.train_frames, seed=a.seed, scene_conf=conf, jitter=a.jitter, progress=False))
+    train = once(data / "train.json", lambda: unordered_scenes(data / "train", a, conf))
     # Test scenes use another seed than the training frames: new tables, lights and placements.
     bd = bench_dir(data, a)
     bench = once(bd / "bench.json", lambda: writers.generate_benchmark(
@@ -119,6 +120,28 @@ def make_sim_sets(data: Path, a: argparse.Namespace) -> dict[str, Any]:
         rgbd = once(data / "rgbd.json", lambda: writers.generate_multiview(
             data / "rgbd", a.rgbd_views, scenes=a.rgbd_scenes, seed=a.seed + 2000, scene_conf=conf, progress=False))
     return {"train": train, "bench": bench, "rgbd": rgbd}
+
+
+def unordered_scenes(out: Path, a: argparse.Namespace, conf: dict[str, int]) -> dict[str, Any]:
+    """The unordered training set: one scene (fixed camera, objects re-arranged), or with
+    ``--train-scenes K`` the frames split over K scenes (own table, light and camera each),
+    merged into one folder, so B is often another scene than A."""
+    from cyclecorr.sim import writers
+
+    k = max(1, getattr(a, "train_scenes", 1))
+    if k == 1:
+        return writers.generate_unordered(out, a.train_frames, seed=a.seed, scene_conf=conf, jitter=a.jitter,
+                                          progress=False)
+    out.mkdir(parents=True, exist_ok=True)
+    parts = []
+    for i in range(k):
+        part = out.parent / f"{out.name}-scene{i}"
+        n = a.train_frames // k + (1 if i < a.train_frames % k else 0)
+        parts.append(writers.generate_unordered(part, n, seed=a.seed + 100 * i, scene_conf=conf, jitter=a.jitter,
+                                                progress=False))
+        for frame in sorted(part.glob("frame-*.png")):
+            shutil.copy2(frame, out / f"scene{i}-{frame.name}")
+    return {"out": str(out), "scenes": k, "parts": parts}
 
 
 def make_static_sets(data: Path, a: argparse.Namespace) -> dict[str, Any]:
@@ -550,7 +573,9 @@ def run_sim(a: argparse.Namespace) -> str:
                                                  "unchanged_pixel_fraction": same})
     notes.insert(0, f"Test: {len(test.pairs)} cross-scene pairs, {test.num_points} keypoints of the sim benchmark "
                  f"({test_scenes(a)} scenes x 2 views, seed {a.seed + 1000}); training: {a.train_frames} unordered "
-                 f"frames (seed {a.seed}), camera "
+                 f"frames (seed {a.seed}"
+                 + (f", split over {a.train_scenes} scenes with their own table, light and camera" if a.train_scenes > 1 else "")
+                 + "), camera "
                  + (f"jittered by about {a.jitter:g} m per frame" if a.jitter else "fixed (the simulator's default)")
                  + f", {same:.0%} of the pixels unchanged between two random training frames"
                  + (f"; GT-supervised: {a.rgbd_scenes} multi-view scenes x {a.rgbd_views} views, gaps "
@@ -797,6 +822,8 @@ def parser() -> argparse.ArgumentParser:
         s.add_argument("--rgbd-views", type=int, default=30, help="0: no GT-supervised baseline")
         s.add_argument("--gt-gaps", type=int, nargs=2, default=(1, 5))
         s.add_argument("--no-collage", dest="collage", action="store_false")
+        s.add_argument("--train-scenes", type=int, default=1,
+                       help="split the unordered training frames over this many scenes (1: one fixed-camera scene)")
         s.add_argument("--jitter", type=float, default=0.0,
                        help="move the unordered camera by about this many metres per frame (0: one fixed camera)")
         s.set_defaults(func=func)
