@@ -723,8 +723,10 @@ def run_sevenscenes(a: argparse.Namespace) -> str:
     tlo, thi = a.test_range
     test = load_dataset("rgbd", root, gaps=tuple(a.test_gaps), max_pairs=a.max_pairs, frames=range(tlo, thi),
                         seed=a.seed)
-    results = evaluate_all({"ImageNet features (untrained)": IMAGENET, **{k: r["model"] for k, r in records.items()}},
-                           test, resize=max(a.size))
+    start = pca_start(runs / "pca_start", listing, a)
+    untrained = {"ImageNet features, PCA head to 64-D (untrained)": start["model"]} if start else {}
+    results = evaluate_all({"ImageNet features (untrained)": IMAGENET, **untrained,
+                            **{k: r["model"] for k, r in records.items()}}, test, resize=max(a.size))
     c = clock()
     table = write_outputs(out, a.name, results, {"clock": c, "runs": records, "args": vars_of(a)})
     notes = (f"Training: {len(frames)} unordered frames {lo}-{hi - 1} of `../shared/data/sevenscenes` (kitchen); "

@@ -63,14 +63,17 @@ def test_smoke_end_to_end(tmp_path):
 
 
 def test_smoke_with_global_sets_adds_the_untrained_pca_row(tmp_path):
-    """--set applies to every training; head_init=pca adds the untrained PCA-head row."""
+    """--set applies to every training; head_init=pca adds the untrained PCA-head row;
+    --train-scenes splits the unordered frames over several scenes."""
     pytest.importorskip("pybullet")
     compare = load_compare()
     args = ["smoke", "--results", str(tmp_path / "results"), "--no-readme",
-            "--set", "model.head_init=pca", "--set", "model.freeze_batchnorm=true"]
+            "--set", "model.head_init=pca", "--set", "model.freeze_batchnorm=true", "--train-scenes", "2"]
     assert compare.main(args) == 0
     summary = json.loads((tmp_path / "results" / "smoke" / "summary.json").read_text())
     assert "ImageNet features, PCA head to 64-D (untrained)" in summary["methods"]
+    train = Path(summary["sets"]["train"]["out"])
+    assert {p.name.split("-")[0] for p in train.glob("*.png")} == {"scene0", "scene1"}
     for run in ("identical view", "CCL"):
         config = (Path(summary["runs"][run]["model"]).parent / "config.yaml").read_text()
         assert "head_init: pca" in config and "freeze_batchnorm: true" in config
