@@ -750,6 +750,9 @@ def run_generalisation(a: argparse.Namespace) -> str:
         if not summary.exists():
             log.warning("no %s: run `compare.py %s` first; skipped", summary, src)
             continue
+        start = a.results / src / "runs" / "pca_start" / "model.safetensors"
+        if start.exists():
+            methods[f"ImageNet features, PCA head to 64-D (untrained) [{src}]"] = str(start)
         for label, r in json.loads(summary.read_text())["runs"].items():
             methods[f"{label} [{src}]"] = r["model"]
     tables, all_results = [], []
