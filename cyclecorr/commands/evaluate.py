@@ -56,6 +56,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="method option: KEY=VALUE for every --method, METHOD.KEY=VALUE for one "
                              "(e.g. sift.grid_step=2, dinov2-vitb14.weights=/models/dinov2-base); repeatable")
     parser.add_argument("--cache-mb", type=int, default=2048, help="memory budget of the descriptor cache")
+    parser.add_argument("--search", default="coarse_to_fine", choices=["coarse_to_fine", "implicit", "explicit"],
+                        help="nearest-neighbour search of strided methods (same matches; docs/evaluation.md)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--quiet", action="store_true", help="do not print each skipped item")
 
@@ -97,7 +99,8 @@ def run(args: argparse.Namespace) -> int:
             continue
         try:
             result = evaluate(
-                method, dataset, resize=args.resize, cache_bytes=args.cache_mb * 1024**2, progress=not args.no_progress
+                method, dataset, resize=args.resize, cache_bytes=args.cache_mb * 1024**2, progress=not args.no_progress,
+                search=args.search,
             )
         except (RuntimeError, ValueError) as err:  # e.g. out of memory, a describer returning bad shapes
             console.print(f"[red]method {name}: failed during the evaluation: {err}[/red]")

@@ -62,3 +62,19 @@ def test_evaluate_command_user_errors(tmp_path, capsys):
                "--out", str(tmp_path / "o"), "--no-progress"])
     assert rc == 1
     assert "not found" in capsys.readouterr().err
+
+
+def test_evaluate_command_search_option(tmp_path):
+    data = tmp_path / "seqs"
+    write_shift_sequence(data / "v_a", shift=(4, 2), size=(48, 64), blur=2.0)
+    timings = {}
+    for search in ("coarse_to_fine", "implicit"):
+        out = tmp_path / search
+        rc = main(["evaluate", "--data", str(data), "--format", "hpatches", "--method", "imagenet-efficientnet_lite0",
+                   "--out", str(out), "--data-opt", "grid_step=9", "--search", search, "--no-progress", "--quiet"])
+        assert rc == 0
+        (result,) = json.loads((out / "results.json").read_text())["methods"]
+        timings[search] = result["timing"]
+        assert result["config"]["search"] == search
+    assert timings["coarse_to_fine"]["search_queries"] > 0
+    assert "search_queries" not in timings["implicit"]
