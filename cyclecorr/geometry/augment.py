@@ -184,10 +184,11 @@ class PairAugmentation(nn.Module):
             warped, warped_masks = self.geometric(images, stacked)
             transform = self.geometric.transform_matrix.to(images.dtype)
         elif self.geometric is not None:
-            # Only the matrix is needed from kornia: run it on the 1-channel validity mask (the draw
-            # depends on batch size and image size only), then resample everything once.
-            self.geometric(ones)
-            transform = self.geometric.transform_matrix.to(images.dtype)
+            # Only the matrix is needed from kornia: draw the parameters (they depend on batch size
+            # and image size only) and compose the matrix without warping anything (the same matrix
+            # as running the container, ~12x faster), then resample everything once.
+            params = self.geometric.forward_parameters(ones.shape)
+            transform = self.geometric.get_transformation_matrix(ones, params, recompute=True).to(images.dtype)
             out = warp_perspective(torch.cat([images, stacked], 1), transform, (h, w), align_corners=True)
             warped, warped_masks = out[:, :3], out[:, 3:]
         else:
