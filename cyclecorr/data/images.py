@@ -130,17 +130,23 @@ def load_mask(path: str | os.PathLike) -> np.ndarray:
     return np.asarray(img.convert("L"), dtype=np.float32) / 255.0
 
 
-def _read_list_file(path: Path) -> list[Path]:
-    base = path.parent
-    out, missing = [], []
+def text_lines(path: Path, what: str = "text file", error: type[Exception] = ValueError):
+    """Yield ``(line_number, line)`` of the non-empty lines of a text file, ``#`` comments and
+    surrounding blanks removed (1-based numbers); a binary file raises ``error`` naming it."""
     try:
         text = path.read_text()
     except UnicodeDecodeError as err:
-        raise ValueError(f"{path}: not a text list of image paths ({err})") from err
+        raise error(f"{path}: not a {what} ({err})") from err
     for number, line in enumerate(text.splitlines(), start=1):
         line = line.split("#", 1)[0].strip()
-        if not line:
-            continue
+        if line:
+            yield number, line
+
+
+def _read_list_file(path: Path) -> list[Path]:
+    base = path.parent
+    out, missing = [], []
+    for number, line in text_lines(path, "text list of image paths"):
         item = Path(line)
         item = item if item.is_absolute() else base / item
         (out if item.is_file() else missing).append(item if item.is_file() else f"{path}:{number}: {item}")

@@ -21,7 +21,7 @@ import numpy as np
 import torch
 import torch.utils.data
 
-from cyclecorr.data.images import apply_resize, load_image, plan_resize, to_tensor
+from cyclecorr.data.images import apply_resize, load_image, plan_resize, text_lines, to_tensor
 
 
 class CorrespondenceFormatError(ValueError):
@@ -30,14 +30,8 @@ class CorrespondenceFormatError(ValueError):
 
 def _content_lines(path: Path):
     """Yield ``(line_number, fields)`` of non-empty, non-comment lines (1-based numbers)."""
-    try:
-        text = path.read_text()
-    except UnicodeDecodeError as err:
-        raise CorrespondenceFormatError(f"{path}: not a text file ({err})") from err
-    for number, line in enumerate(text.splitlines(), start=1):
-        line = line.split("#", 1)[0].strip()
-        if line:
-            yield number, line.split()
+    for number, line in text_lines(path, "text file", CorrespondenceFormatError):
+        yield number, line.split()
 
 
 def read_correspondences(path: str | Path) -> np.ndarray:
