@@ -68,10 +68,27 @@ def pca_init_head(
     return {"samples": float(len(x)), "explained_variance": explained}
 
 
-def freeze_batchnorm(net: nn.Module) -> int:
-    """Put every BatchNorm layer of ``net`` in eval mode (running statistics fixed; the affine
-    parameters still train). Returns how many layers. Call again after every ``net.train()``."""
+def freeze_batchnorm(net: nn.Module, only_frozen: bool = False) -> int:
+    """Put the BatchNorm layers of ``net`` in eval mode (running statistics fixed; the affine
+    parameters still train): all of them, or with ``only_frozen`` those whose parameters do not
+    train (see :func:`freeze_early_layers`). Returns how many layers. Call again after every
+    ``net.train()``."""
     layers = [m for m in net.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    if only_frozen:
+        layers = [m for m in layers if not any(p.requires_grad for p in m.parameters())]
     for m in layers:
         m.eval()
     return len(layers)
+
+
+def freeze_early_layers(net: nn.Module, fraction: float) -> int:
+    """Stop training the first ``fraction`` of ``net.backbone``'s parameter tensors (in the order
+    the backbone registers them: input side first), so fine-tuning changes only the later layers
+    and the head. Returns how many tensors were frozen."""
+    if not 0.0 <= fraction <= 1.0:
+        raise ValueError(f"frozen fraction must be in [0, 1], got {fraction}")
+    params = list(net.backbone.parameters())
+    count = round(fraction * len(params))
+    for p in params[:count]:
+        p.requires_grad_(False)
+    return count

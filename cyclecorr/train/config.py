@@ -30,6 +30,9 @@ DEFAULT_CONF: dict[str, Any] = {
         # BatchNorm layers in eval mode (statistics fixed): small batches of correlated views
         # otherwise pull the ImageNet statistics (benchmarks/README.md).
         "freeze_batchnorm": False,
+        # Fraction of the backbone's parameter tensors (input side first) that do not train;
+        # their BatchNorm layers are kept in eval mode too. 0: fine-tune everything (the paper).
+        "frozen_fraction": 0.0,
     },
     "loss": {
         "name": "cycle",  # cycle | identical | cycle+identical | distributional

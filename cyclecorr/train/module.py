@@ -29,7 +29,7 @@ from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
 from cyclecorr.losses import create_loss
 from cyclecorr.losses.base import masked_mean
 from cyclecorr.models import create_model
-from cyclecorr.models.head_init import freeze_batchnorm
+from cyclecorr.models.head_init import freeze_batchnorm, freeze_early_layers
 
 
 def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
@@ -55,6 +55,8 @@ class DescriptorTrainer(pl.LightningModule):
         self.conf = conf
         m = conf["model"]
         self.model = create_model(m["backbone"], dim=m["dim"], pretrained=m["pretrained"], weights=m["weights"])
+        if m.get("frozen_fraction"):
+            freeze_early_layers(self.model, float(m["frozen_fraction"]))
         self.loss_name = conf["loss"]["name"]
         self.loss = create_loss(self.loss_name, loss_conf(conf), stride=self.model.stride)
         self.supervised = self.loss_name == "distributional"
@@ -74,6 +76,8 @@ class DescriptorTrainer(pl.LightningModule):
     def _freeze_batchnorm(self) -> None:
         if self.conf["model"].get("freeze_batchnorm"):
             freeze_batchnorm(self.model)
+        elif self.conf["model"].get("frozen_fraction"):
+            freeze_batchnorm(self.model, only_frozen=True)  # frozen layers keep their statistics
 
     def on_train_start(self) -> None:
         self._freeze_batchnorm()

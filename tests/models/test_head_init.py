@@ -50,3 +50,21 @@ def test_frozen_batchnorm_keeps_statistics(net):
     after = net.state_dict()
     assert all(torch.equal(after[k], v) for k, v in before.items())
     assert net.training  # the rest is still in training mode
+
+
+def test_freeze_early_layers_and_their_batchnorm():
+    from cyclecorr.models.head_init import freeze_early_layers
+
+    net = create_model("efficientnet_lite0", dim=8, pretrained=False)
+    params = list(net.backbone.parameters())
+    count = freeze_early_layers(net, 0.5)
+    assert count == round(0.5 * len(params))
+    assert not any(p.requires_grad for p in params[:count]) and all(p.requires_grad for p in params[count:])
+    assert all(p.requires_grad for p in net.head.parameters())
+    net.train()
+    frozen_bn = freeze_batchnorm(net, only_frozen=True)
+    bns = [m for m in net.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    assert 0 < frozen_bn < len(bns)
+    assert sum(not m.training for m in bns) == frozen_bn
+    with pytest.raises(ValueError, match="frozen fraction"):
+        freeze_early_layers(net, 1.5)

@@ -230,3 +230,16 @@ def test_pca_head_and_frozen_batchnorm_in_training(photo_folder, tmp_path, caplo
     assert any(not torch.equal(state[k], reference[k]) for k in weights)  # the rest trained
     with pytest.raises(ValueError, match="head_init must be random or pca"):
         train(tiny_conf(photo_folder, tmp_path / "bad", **{"model.head_init": "svd"}), resume=None)
+
+
+def test_frozen_fraction_keeps_early_layers(photo_folder, tmp_path):
+    from cyclecorr.models import create_model
+
+    conf = tiny_conf(photo_folder, tmp_path / "run", **{"model.frozen_fraction": 0.6, "trainer.batches_per_epoch": 3})
+    reference = create_model("efficientnet_lite0", pretrained=True).state_dict()
+    state = load_model(train(conf, resume=None)).state_dict()
+    names = [k for k, _ in create_model("efficientnet_lite0", pretrained=True).backbone.named_parameters()]
+    count = round(0.6 * len(names))
+    early, late = [f"backbone.{k}" for k in names[:count]], [f"backbone.{k}" for k in names[count:]]
+    assert all(torch.equal(state[k], reference[k]) for k in early)
+    assert any(not torch.equal(state[k], reference[k]) for k in late)
