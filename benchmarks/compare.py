@@ -289,6 +289,15 @@ def global_sets(a: argparse.Namespace) -> dict[str, Any]:
     return parse_variant("sets:" + ",".join(getattr(a, "set", None) or []))[2]
 
 
+PCA_LABEL = "ImageNet features, PCA head to 64-D (untrained)"
+
+
+def untrained_rows(runs: Path, train_dir: Path, a: argparse.Namespace) -> dict[str, str]:
+    """The untrained baselines of a table: ImageNet features, and with ``head_init=pca`` the PCA start."""
+    start = pca_start(runs / "pca_start", train_dir, a)
+    return {"ImageNet features (untrained)": IMAGENET, **({PCA_LABEL: start["model"]} if start else {})}
+
+
 def pca_start(run_dir: Path, train_dir: Path, a: argparse.Namespace) -> dict[str, Any] | None:
     """With ``--set model.head_init=pca``: the network as training starts it (ImageNet backbone,
     head = PCA of its features on the first training batches), saved untrained: the row that tells
@@ -563,10 +572,7 @@ def run_sim(a: argparse.Namespace) -> str:
             except Exception as exc:  # the baseline is optional: report why it is missing
                 notes.append(f"collage-supervised not run: {type(exc).__name__}: {exc}")
     test = cross_scene_coco(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
-    start = pca_start(runs / "pca_start", dd / "train", a)
-    untrained = {"ImageNet features, PCA head to 64-D (untrained)": start["model"]} if start else {}
-    results = evaluate_all({"ImageNet features (untrained)": IMAGENET, **untrained,
-                            **{k: r["model"] for k, r in records.items()}}, test)
+    results = evaluate_all({**untrained_rows(runs, dd / "train", a), **{k: r["model"] for k, r in records.items()}}, test)
     same = unchanged_fraction(dd / "train")
     c = clock()
     table = write_outputs(out, a.name, results, {"clock": c, "runs": records, "sets": sets, "args": vars_of(a),
@@ -600,10 +606,7 @@ def run_static(a: argparse.Namespace) -> str:
     remedied = unordered_suite(runs, train_dir, a, remedy_overrides(dd / "masks_est", a), "_fg", " + remedies")
     records = {**plain, **remedied}
     test = cross_scene_coco(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
-    methods = {"ImageNet features (untrained)": IMAGENET}
-    start = pca_start(runs / "pca_start", train_dir, a)
-    if start:
-        methods["ImageNet features, PCA head to 64-D (untrained)"] = start["model"]
+    methods = untrained_rows(runs, train_dir, a)
     for k in ("identical view", "CCL", "CCL + identical view"):
         methods[k] = plain[k]["model"]
         methods[k + " + remedies"] = remedied[k + " + remedies"]["model"]
@@ -723,10 +726,8 @@ def run_sevenscenes(a: argparse.Namespace) -> str:
     tlo, thi = a.test_range
     test = load_dataset("rgbd", root, gaps=tuple(a.test_gaps), max_pairs=a.max_pairs, frames=range(tlo, thi),
                         seed=a.seed)
-    start = pca_start(runs / "pca_start", listing, a)
-    untrained = {"ImageNet features, PCA head to 64-D (untrained)": start["model"]} if start else {}
-    results = evaluate_all({"ImageNet features (untrained)": IMAGENET, **untrained,
-                            **{k: r["model"] for k, r in records.items()}}, test, resize=max(a.size))
+    results = evaluate_all({**untrained_rows(runs, listing, a), **{k: r["model"] for k, r in records.items()}},
+                           test, resize=max(a.size))
     c = clock()
     table = write_outputs(out, a.name, results, {"clock": c, "runs": records, "args": vars_of(a)})
     notes = (f"Training: {len(frames)} unordered frames {lo}-{hi - 1} of `../shared/data/sevenscenes` (kitchen); "
@@ -752,7 +753,7 @@ def run_generalisation(a: argparse.Namespace) -> str:
             continue
         start = a.results / src / "runs" / "pca_start" / "model.safetensors"
         if start.exists():
-            methods[f"ImageNet features, PCA head to 64-D (untrained) [{src}]"] = str(start)
+            methods[f"{PCA_LABEL} [{src}]"] = str(start)
         for label, r in json.loads(summary.read_text())["runs"].items():
             methods[f"{label} [{src}]"] = r["model"]
     tables, all_results = [], []
