@@ -40,6 +40,7 @@ import shutil
 import sys
 import time
 import warnings
+from collections import defaultdict
 from pathlib import Path
 from typing import Any, Callable
 
@@ -395,7 +396,7 @@ def diagnostics(run_dir: Path) -> dict[str, dict[str, float]]:
 
 def remedy_overrides(mask_dir: Path, a: argparse.Namespace) -> dict[str, Any]:
     return {"data": {"masks": str(mask_dir)}, "sampling": {"foreground_fraction": a.fg_fraction},
-            "background": {"randomize": a.bg_randomize, "replacement": "textures"}}
+            "background": {"randomize": a.bg_randomize, "replacement": "textures", "foreground_cycle": a.fg_cycle}}
 
 
 def unordered_suite(runs: Path, train_dir: Path, a: argparse.Namespace, extra: dict | None = None,
@@ -594,6 +595,44 @@ def run_sim(a: argparse.Namespace) -> str:
     return text
 
 
+def failure_modes(results: list, dataset, annotations_file: Path, tolerance: float = 10.0) -> str:
+    """Where the wrong matches of object keypoints land (issue 7's failure): a markdown table.
+
+    Per keypoint whose prediction is more than ``tolerance`` px off: *old position* when the
+    prediction is within ``tolerance`` of the keypoint's location in the *source* image while the
+    object moved further than that (the static-scene shortcut: the background where the object
+    was); else *same object* / *other object* when it lies in the target's annotated box of the
+    same / of another object (1 px margin); else *background*. Fractions of all evaluated keypoints."""
+    coco = json.loads(Path(annotations_file).read_text())
+    boxes: dict[str, list] = defaultdict(list)
+    for ann in coco["annotations"]:
+        boxes[str(ann["image_id"])].append((str(ann["category_id"]), ann["bbox"]))
+    rows = ["| Method | correct (≤ 10 px) | wrong: old position | wrong: same object | wrong: other object | "
+            "wrong: background |", "|---|---|---|---|---|---|"]
+    for r in results:
+        counts = np.zeros(5)
+        for row, predicted, err in zip(r.pairs, r.predictions, r.errors):
+            pair = dataset.pairs[row["pair_index"]]
+            moved = np.linalg.norm(pair.points_target - pair.points_source, axis=1) > tolerance
+            at_old = np.linalg.norm(predicted - pair.points_source, axis=1) <= tolerance
+            same, other = np.zeros(len(predicted), bool), np.zeros(len(predicted), bool)
+            for category, (x, y, w, h) in boxes[str(pair.target)]:
+                inside = ((predicted[:, 0] >= x - 1) & (predicted[:, 0] <= x + w + 1)
+                          & (predicted[:, 1] >= y - 1) & (predicted[:, 1] <= y + h + 1))
+                if category == str(pair.object_id).partition("/")[0]:
+                    same |= inside
+                else:
+                    other |= inside
+            wrong = err > tolerance
+            old = wrong & moved & at_old
+            same &= wrong & ~old
+            other &= wrong & ~old & ~same
+            counts += [(~wrong).sum(), old.sum(), same.sum(), other.sum(), (wrong & ~old & ~same & ~other).sum()]
+        f = counts / max(counts.sum(), 1)
+        rows.append(f"| {r.method} | " + " | ".join(f"{v:.3f}" for v in f) + " |")
+    return "\n".join(rows)
+
+
 def run_static(a: argparse.Namespace) -> str:
     out = a.results / a.name
     clock = Clock()
@@ -612,9 +651,11 @@ def run_static(a: argparse.Namespace) -> str:
         methods[k + " + remedies"] = remedied[k + " + remedies"]["model"]
     results = evaluate_all(methods, test)
     same = unchanged_fraction(train_dir)
+    failures = failure_modes(results, test, Path(sets["bench"]["annotations_file"]))
     c = clock()
     table = write_outputs(out, a.name, results, {"clock": c, "runs": records, "sets": sets, "masks": masks,
-                                                 "args": vars_of(a), "unchanged_pixel_fraction": same})
+                                                 "args": vars_of(a), "unchanged_pixel_fraction": same,
+                                                 "failure_modes": failures})
     notes = (f"Regime: `cyclecorr sim unordered --top-down --small-objects` ({a.train_frames} frames, mean true "
              f"foreground {sets['train']['mean_foreground_fraction']:.1%} of the image, {same:.0%} of the pixels unchanged "
              f"between two random frames). Test: {len(test.pairs)} pairs "
@@ -624,8 +665,12 @@ def run_static(a: argparse.Namespace) -> str:
              f"{masks.get('stability', float('nan')):.3f}, mean foreground {masks.get('mean_foreground_fraction', float('nan')):.1%}, "
              f"IoU with the simulator's true masks mean {masks.get('iou_mean', float('nan')):.2f} / min "
              f"{masks.get('iou_min', float('nan')):.2f}; the true masks are used only for this IoU), "
-             f"`sampling.foreground_fraction={a.fg_fraction}`, `background.randomize={a.bg_randomize}` (textures). "
-             "With remedies every phase uses them (IV + remedies is the init of CCL + remedies).")
+             f"`sampling.foreground_fraction={a.fg_fraction}`, `background.randomize={a.bg_randomize}` (textures)"
+             + (", `background.foreground_cycle=true`. " if getattr(a, "fg_cycle", False) else ". ")
+             + "With remedies every phase uses them (IV + remedies is the init of CCL + remedies).\n\n"
+             "Where the wrong matches land (fractions of all object keypoints; *old position*: within 10 px of "
+             "the keypoint's place in the source image although the object moved, i.e. the static-scene "
+             "shortcut of issue 7; *same* / *other object*: inside the target's annotated box of that object / of another one):\n\n" + failures)
     text = section_text("Static background (issue 7): fixed top-down camera, small objects", a, c, table, notes, records)
     print(table)
     return text
@@ -841,6 +886,8 @@ def parser() -> argparse.ArgumentParser:
                    help="test arrangements in a separate folder (a larger test set for the same training runs)")
     s.add_argument("--fg-fraction", type=float, default=0.8, help="sampling.foreground_fraction with remedies")
     s.add_argument("--bg-randomize", type=float, default=0.5, help="background.randomize with remedies")
+    s.add_argument("--fg-cycle", action=argparse.BooleanOptionalAction, default=False,
+                   help="background.foreground_cycle with remedies (CCL: foreground points match B's foreground)")
     s.set_defaults(func=run_static)
     s = sub.add_parser("ablation", help="quantile q and variance scaling (needs `sim` first)")
     common(s, 60, 30)

@@ -39,6 +39,35 @@ def test_readme_section_replaced_between_markers_only(tmp_path):
     assert "### Sim" in inside and "### Static" in inside and "speed table" not in inside
 
 
+def test_failure_modes_classifies_each_wrong_match(tmp_path):
+    """One keypoint per category: correct, at its old position, on the same / another object's box,
+    on the background."""
+    import numpy as np
+
+    from cyclecorr.eval.datasets.base import PairRecord
+
+    compare = load_compare()
+    coco = {"annotations": [{"image_id": 2, "category_id": 1, "bbox": [100, 100, 30, 30]},
+                            {"image_id": 2, "category_id": 3, "bbox": [10, 150, 20, 20]}]}
+    ann = tmp_path / "annotations.json"
+    ann.write_text(json.dumps(coco))
+    source = np.array([[20.0, 20.0]] * 5)
+    target = np.array([[110.0, 110.0]] * 5)  # the object moved ~127 px
+    predicted = np.array([[112.0, 111.0], [21.0, 19.0], [128.0, 128.0], [15.0, 160.0], [60.0, 60.0]])
+
+    class Dataset:
+        pairs = [PairRecord("1", "2", source, target, object_id="1")]
+
+    class Result:
+        method = "m"
+        pairs = [{"pair_index": 0}]
+        predictions = [predicted]
+        errors = [np.linalg.norm(predicted - target, axis=1)]
+
+    table = compare.failure_modes([Result()], Dataset(), ann)
+    assert table.splitlines()[-1] == "| m | 0.200 | 0.200 | 0.200 | 0.200 | 0.200 |"
+
+
 def test_smoke_end_to_end(tmp_path):
     pytest.importorskip("pybullet")
     compare = load_compare()

@@ -92,6 +92,8 @@ class EvalResult:
             ``images``, ``fraction_outside_describe``.
         config: the evaluation options.
         errors: per evaluated pair, the ``(N,)`` pixel errors (not in ``to_dict``).
+        predictions: per evaluated pair, the ``(N, 2)`` predicted ``(x, y)`` in target pixels (not
+            in ``to_dict``); ``pairs[i]["pair_index"]`` is the pair's index in ``dataset.pairs``.
     """
 
     method: str
@@ -102,6 +104,7 @@ class EvalResult:
     timing: dict
     config: dict
     errors: list[np.ndarray] = field(default_factory=list, repr=False)
+    predictions: list[np.ndarray] = field(default_factory=list, repr=False)
 
     def to_dict(self) -> dict:
         return {
@@ -405,8 +408,8 @@ def evaluate(method, dataset: EvalDataset, conf: dict | None = None, **kwargs: A
     start = time.perf_counter()
     runner = _Run(method, dataset, conf)
     predictions = runner.run()
-    pair_rows, errors, diagonals = [], [], []
-    for pair, predicted in zip(dataset.pairs, predictions):
+    pair_rows, errors, diagonals, predicted_points = [], [], [], []
+    for index, (pair, predicted) in enumerate(zip(dataset.pairs, predictions)):
         if predicted is None:
             continue
         err = pixel_errors(predicted, pair.points_target)
@@ -416,6 +419,7 @@ def evaluate(method, dataset: EvalDataset, conf: dict | None = None, **kwargs: A
         pair_rows.append(
             {
                 "name": pair.label,
+                "pair_index": index,
                 "source": pair.source,
                 "target": pair.target,
                 "object_id": pair.object_id,
@@ -425,6 +429,7 @@ def evaluate(method, dataset: EvalDataset, conf: dict | None = None, **kwargs: A
             }
         )
         errors.append(err)
+        predicted_points.append(predicted)
         diagonals.append(diagonal)
     total = time.perf_counter() - start
     timing = dict(runner.timing)
@@ -445,4 +450,5 @@ def evaluate(method, dataset: EvalDataset, conf: dict | None = None, **kwargs: A
         timing=timing,
         config={**conf, "dataset": dict(getattr(dataset, "conf", {}) or {})},
         errors=errors,
+        predictions=predicted_points,
     )

@@ -14,6 +14,13 @@ keeps, per image, the ``ceil(q * N_valid)`` points with the smallest ``X_i``; va
 weights each kept error by ``1 / (1 + X_i)``. ``X`` is measured in ``variance_unit`` (stride cells
 squared by default; see docs/conventions.md and METHOD_NOTES item 1).
 
+Foreground cycle (static backgrounds, issue 7; ``docs/foreground.md``): when ``data`` holds
+``foreground_b`` (B's foreground mask at the stride cells) and ``on_foreground`` (which points of A
+lie on A's foreground), step 1 of a foreground point only sees B's foreground cells. A fixed camera
+otherwise lets the cycle close through B's *background* at the object's old position (the same
+static pixels sit there in A^), which rewards descriptors of scene position instead of the object.
+Background points and images whose B shows no foreground keep the whole of B.
+
 ``reduction="mean"`` (default) divides the weighted sum by the number of kept points;
 ``"sum"`` is the paper's equation as written.
 """
@@ -58,6 +65,23 @@ def quantile_keep_mask(x: torch.Tensor, valid: torch.Tensor, quantile: float) ->
     return (ranks < k.unsqueeze(1)) & valid
 
 
+def foreground_cycle_cells(data: dict[str, torch.Tensor], desc_b: torch.Tensor) -> torch.Tensor | None:
+    """``(B, N, h, w)`` bool cells of B that each point may match in step 1, or ``None`` (all).
+
+    Foreground points of A (``data["on_foreground"]``) get B's foreground cells
+    (``data["foreground_b"]``), every other point all cells."""
+    fg_b = data.get("foreground_b")
+    if fg_b is None:
+        return None
+    on_fg = data.get("on_foreground")
+    if on_fg is None:
+        raise KeyError("CycleLoss: foreground_b needs on_foreground (which points of A lie on A's foreground)")
+    b, _, h, w = desc_b.shape
+    check_shape("foreground_b", fg_b, (b, h, w))
+    check_shape("on_foreground", on_fg, tuple(data["points_a"].shape[:2]))
+    return fg_b.bool()[:, None] | ~on_fg.bool()[:, :, None, None]
+
+
 class CycleLoss(nn.Module):
     default_conf = {
         "temperature": 0.03,
@@ -79,7 +103,9 @@ class CycleLoss(nn.Module):
     def forward(self, data: dict[str, torch.Tensor]) -> LossOutput:
         """``data``: ``desc_a``, ``desc_b``, ``desc_ahat`` ``(B, D, h, w)`` unit maps of stride
         ``self.stride``; ``points_a``, ``points_ahat`` ``(B, N, 2)`` input pixels; ``valid``
-        ``(B, N)`` bool; optional ``image_size`` ``(H, W)`` (for ``variance_unit="normalized"``)."""
+        ``(B, N)`` bool; optional ``image_size`` ``(H, W)`` (for ``variance_unit="normalized"``);
+        optional ``foreground_b`` ``(B, h, w)`` bool with ``on_foreground`` ``(B, N)`` bool (the
+        foreground cycle, see the module docstring)."""
         check_data_keys(self, data)
         conf, s = self.conf, self.stride
         desc_a, desc_b, desc_ahat = data["desc_a"], data["desc_b"], data["desc_ahat"]
@@ -89,8 +115,9 @@ class CycleLoss(nn.Module):
         check_shape("valid", valid, tuple(points_a.shape[:2]))
         image_size = tuple(data.get("image_size", (desc_a.shape[-2] * s, desc_a.shape[-1] * s)))
 
+        allowed = foreground_cycle_cells(data, desc_b)
         queries = sample_descriptors(desc_a, points_a, s)
-        to_b = match_distribution(queries, desc_b, s, conf["temperature"])
+        to_b = match_distribution(queries, desc_b, s, conf["temperature"], allowed)
         expected = expected_descriptor(to_b.prob, desc_b)
         to_ahat = match_distribution(expected, desc_ahat, s, conf["temperature"])
         errors = (to_ahat.mean - points_ahat.to(to_ahat.mean.dtype)).norm(dim=-1)
@@ -116,5 +143,8 @@ class CycleLoss(nn.Module):
                 "variance_ahat": float(masked_mean(chi_ahat, valid)),
                 "weight": float(masked_mean(weights, keep)),
             }
+            if allowed is not None:
+                restricted = data["on_foreground"].bool() & data["foreground_b"].flatten(1).any(1, keepdim=True)
+                diagnostics["restricted_fraction"] = float(masked_mean(restricted.float(), valid))
         per_point = {"errors": errors.detach(), "variance": x, "keep": keep, "weights": weights}
         return LossOutput(loss, diagnostics, per_point)

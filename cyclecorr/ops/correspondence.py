@@ -12,6 +12,7 @@ expectation is the predicted location and its variance the (un)certainty.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import torch
@@ -96,12 +97,27 @@ def similarity_heatmap(queries: torch.Tensor, desc: torch.Tensor) -> torch.Tenso
     return sim.reshape(b, queries.shape[1], h, w)
 
 
-def heatmap_softmax(similarity: torch.Tensor, temperature: float = 0.03) -> torch.Tensor:
-    """Temperature softmax over all cells: ``(B, N, h, w) -> (B, N, h, w)``, computed in float32."""
+def heatmap_softmax(
+    similarity: torch.Tensor, temperature: float = 0.03, allowed: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Temperature softmax over the cells: ``(B, N, h, w) -> (B, N, h, w)``, computed in float32.
+
+    Args:
+        similarity: ``(B, N, h, w)`` similarities.
+        temperature: softmax temperature ``tau``.
+        allowed: optional bool mask broadcastable to ``(B, N, h, w)``: cells outside it get
+            probability 0. A row with no allowed cell uses every cell (it is never all zero).
+    """
     if temperature <= 0:
         raise ValueError(f"temperature must be positive, got {temperature}")
     b, n, h, w = similarity.shape
     logits = similarity.float().reshape(b, n, h * w) / temperature
+    if allowed is not None:
+        if allowed.dtype != torch.bool:
+            raise TypeError(f"allowed must be a bool tensor, got {allowed.dtype}")
+        allowed = allowed.expand(b, n, h, w).reshape(b, n, h * w)
+        allowed = allowed | ~allowed.any(dim=-1, keepdim=True)
+        logits = logits.masked_fill(~allowed, -math.inf)
     return torch.softmax(logits, dim=-1).reshape(b, n, h, w)
 
 
@@ -147,11 +163,16 @@ def expected_descriptor(prob: torch.Tensor, desc: torch.Tensor, normalize: bool 
 
 
 def match_distribution(
-    queries: torch.Tensor, desc: torch.Tensor, stride: int = 1, temperature: float = 0.03
+    queries: torch.Tensor,
+    desc: torch.Tensor,
+    stride: int = 1,
+    temperature: float = 0.03,
+    allowed: torch.Tensor | None = None,
 ) -> MatchDistribution:
     """Matching distribution of ``(B, N, D)`` queries over a ``(B, D, h, w)`` map, with its
-    spatial expectation and variance (see ``MatchDistribution``)."""
-    prob = heatmap_softmax(similarity_heatmap(queries, desc), temperature)
+    spatial expectation and variance (see ``MatchDistribution``); ``allowed`` restricts the cells
+    as in :func:`heatmap_softmax`."""
+    prob = heatmap_softmax(similarity_heatmap(queries, desc), temperature, allowed)
     mean, var = spatial_expectation(prob, stride)
     return MatchDistribution(prob, mean, var)
 

@@ -8,11 +8,13 @@ values. Unknown keys are errors.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from cyclecorr.geometry.augment import PairAugmentation
 from cyclecorr.utils import merge_conf
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
@@ -56,14 +58,23 @@ DEFAULT_CONF: dict[str, Any] = {
         # conf: CollageDataset.default_conf overrides as one mapping (None: its defaults)
         "collage": {"points": 500, "backgrounds": None, "conf": None},
     },
-    "augment": {},  # PairAugmentation conf overrides (cyclecorr.geometry.augment)
+    # PairAugmentation.default_conf (cyclecorr/geometry/augment.py), e.g. augment.affine.degrees=180
+    # for top-down recordings, where objects turn freely in the image plane.
+    "augment": json.loads(json.dumps(PairAugmentation.default_conf)),  # tuples -> lists (YAML-safe)
     # foreground_fraction applies only when masks exist (data.masks): 0.8 as measured in
     # METHOD_NOTES item 8 and benchmarks/README.md (static regime).
     "sampling": {"num_points": 500, "foreground_fraction": 0.8},
     # Static backgrounds (docs/foreground.md): with masks (data.masks), replace the background of
     # A^ and of B, each independently with this probability, by random textures or by shifted
     # copies of other images of the batch.
-    "background": {"randomize": 0.0, "replacement": "textures"},  # textures | shifted
+    # foreground_cycle: with masks, a foreground point of A matches only B's foreground cells
+    # (grown by foreground_cycle_dilation cells) in the cycle's first step (cyclecorr/losses/cycle.py).
+    "background": {
+        "randomize": 0.0,
+        "replacement": "textures",  # textures | shifted
+        "foreground_cycle": False,
+        "foreground_cycle_dilation": 1,
+    },
     "optim": {"lr": 3.0e-5, "weight_decay": 0.01},
     "trainer": {
         "batch_size": 4,

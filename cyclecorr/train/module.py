@@ -22,6 +22,7 @@ from typing import Any
 
 import lightning.pytorch as pl
 import torch
+import torch.nn.functional as F
 from kornia.augmentation import ColorJitter
 
 from cyclecorr.foreground.randomize import randomize_background, shifted_replacements
@@ -44,6 +45,15 @@ def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
     if c["name"] == "cycle+identical":
         return {"weight_identical": c["weight_identical"], "cycle": cycle, "identical": identical}
     raise ValueError(f"unknown loss {c['name']!r}; choose cycle, identical, cycle+identical or distributional")
+
+
+def foreground_cells(mask: torch.Tensor, size: tuple[int, int], dilation: int = 1) -> torch.Tensor:
+    """``(B, 1, H, W)`` pixel mask -> ``(B, h, w)`` bool stride cells holding any foreground pixel,
+    grown by ``dilation`` cells (estimated masks miss object borders)."""
+    cells = F.adaptive_max_pool2d((mask > 0.5).float(), tuple(size))
+    if dilation > 0:
+        cells = F.max_pool2d(cells, 2 * dilation + 1, stride=1, padding=dilation)
+    return cells[:, 0] > 0.5
 
 
 class DescriptorTrainer(pl.LightningModule):
@@ -111,7 +121,7 @@ class DescriptorTrainer(pl.LightningModule):
             )
         n = image_a.shape[0]
         desc = self.model(torch.cat([a, ahat, b]))
-        return {
+        data = {
             "desc_a": desc[:n],
             "desc_ahat": desc[n : 2 * n],
             "desc_b": desc[2 * n :],
@@ -121,6 +131,11 @@ class DescriptorTrainer(pl.LightningModule):
             "on_foreground": sample.on_foreground if mask_a is not None else None,
             "image_size": tuple(image_a.shape[-2:]),
         }
+        if self.conf["background"]["foreground_cycle"] and mask_a is not None and view_b.mask is not None:
+            data["foreground_b"] = foreground_cells(
+                view_b.mask, desc.shape[-2:], self.conf["background"]["foreground_cycle_dilation"]
+            )
+        return data
 
     def new_background(self, images: torch.Tensor, masks: torch.Tensor, probability: float) -> torch.Tensor:
         kind = self.conf["background"]["replacement"]

@@ -44,6 +44,8 @@ def test_integer_shift_gives_exact_matches(tmp_path):
     assert result.metrics["num_pairs"] == 3
     assert result.metrics["mean_pixel_error"] == 0.0
     assert result.metrics["keypoints"]["pck@3"]["mean"] == 1.0
+    for row, predicted in zip(result.pairs, result.predictions):  # exact matches are the targets
+        assert np.array_equal(predicted, ds.pairs[row["pair_index"]].points_target)
     # a different shift in the ground truth is measured as that error, exactly
     for p in ds.pairs:
         p.points_target = p.points_target + np.array([3.0, 4.0])

@@ -185,3 +185,42 @@ def test_distributional_reports_per_point_values():
     out = DistributionalLoss()({"desc_a": a, "desc_b": ahat, "points_a": pa, "points_b": pa, "valid": valid})
     assert torch.equal(out.per_point["keep"], valid)
     assert out.per_point["variance"].shape == (1, 10) and not out.per_point["variance"].requires_grad
+
+
+def static_shortcut_views(batch=2, h=6, w=8, d=32, seed=3):
+    """A = A^ (identity warp). B repeats A's descriptors everywhere (the static scene at the same
+    position) except a foreground window in the bottom-right corner that holds other descriptors."""
+    g = torch.Generator().manual_seed(seed)
+    a = F.normalize(torch.randn(batch, d, h, w, generator=g), dim=1)
+    b = a.clone()
+    b[:, :, 4:, 6:] = F.normalize(torch.randn(batch, d, 2, 2, generator=g), dim=1)
+    fg_b = torch.zeros(batch, h, w, dtype=torch.bool)
+    fg_b[:, 4:, 6:] = True
+    points = C.cell_to_pixel(torch.tensor([[0, 0], [1, 2], [3, 1], [2, 3]]).float(), S).expand(batch, -1, -1)
+    valid = torch.ones(batch, 4, dtype=torch.bool)
+    return {"desc_a": a, "desc_ahat": a, "desc_b": b, "points_a": points, "points_ahat": points, "valid": valid,
+            "foreground_b": fg_b}
+
+
+def test_foreground_cycle_closes_the_static_shortcut():
+    """Unrestricted, every point cycles through B's copy of the static scene at its own position
+    (error ~0). With the foreground cycle, foreground points must go through B's foreground."""
+    data = static_shortcut_views()
+    conf = {"quantile_drop": False, "variance_scaling": False}
+    loss = CycleLoss(conf, stride=S)
+    plain = loss({k: v for k, v in data.items() if k != "foreground_b"})
+    assert plain.per_point["errors"].max() < 0.5
+    on_fg = torch.tensor([[True, True, False, False]]).expand(2, -1)
+    out = loss({**data, "on_foreground": on_fg})
+    errors = out.per_point["errors"]
+    assert errors[:, 2:].max() < 0.5  # background points keep the whole of B
+    assert errors[:, :2].min() > 2.0  # the shortcut is gone for foreground points
+    assert out.diagnostics["restricted_fraction"] == pytest.approx(0.5)
+    # No foreground in B: nothing to restrict to, every point keeps all cells.
+    empty = loss({**data, "foreground_b": torch.zeros_like(data["foreground_b"]), "on_foreground": on_fg})
+    assert torch.allclose(empty.per_point["errors"], plain.per_point["errors"])
+    assert empty.diagnostics["restricted_fraction"] == 0.0
+    with pytest.raises(KeyError, match="on_foreground"):
+        loss(data)
+    with pytest.raises(ValueError, match="foreground_b"):
+        loss({**data, "foreground_b": data["foreground_b"][:, :3], "on_foreground": on_fg})

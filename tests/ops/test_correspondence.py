@@ -136,3 +136,25 @@ def test_upsampled_argmax_equals_full_resolution_argmax(size):
     a = C.sample_descriptors(desc, px, stride=8)
     b = C.sample_descriptors(full, px, stride=1)
     assert torch.allclose(a, b, atol=1e-5)
+
+
+def test_heatmap_softmax_restricted_to_allowed_cells():
+    """Cells outside ``allowed`` get probability 0; a row with no allowed cell keeps every cell."""
+    g = torch.Generator().manual_seed(0)
+    sim = torch.rand(2, 3, 4, 5, generator=g) * 2 - 1
+    allowed = torch.zeros(2, 3, 4, 5, dtype=torch.bool)
+    allowed[:, 0, 1:3, 2:4] = True  # row 0: a 2x2 window
+    allowed[:, 1] = True  # row 1: everything
+    # row 2: nothing allowed -> falls back to all cells
+    prob = C.heatmap_softmax(sim, 0.03, allowed)
+    full = C.heatmap_softmax(sim, 0.03)
+    assert torch.allclose(prob.sum((-2, -1)), torch.ones(2, 3))
+    assert prob[:, 0][~allowed[:, 0]].abs().max() == 0
+    window = torch.softmax(sim[:, 0, 1:3, 2:4].reshape(2, -1) / 0.03, -1)
+    assert torch.allclose(prob[:, 0, 1:3, 2:4].reshape(2, -1), window, atol=1e-6)
+    assert torch.allclose(prob[:, 1:], full[:, 1:])
+    # A (B, 1, h, w) mask broadcasts over the queries.
+    expanded = allowed[:, :1].expand(-1, 3, -1, -1).contiguous()
+    assert torch.equal(C.heatmap_softmax(sim, 0.03, allowed[:, :1]), C.heatmap_softmax(sim, 0.03, expanded))
+    with pytest.raises(TypeError, match="bool"):
+        C.heatmap_softmax(sim, 0.03, allowed.float())

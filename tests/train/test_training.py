@@ -167,7 +167,8 @@ def test_ddp_on_cpu_with_two_processes(photo_folder, tmp_path):
 
 
 def test_foreground_sampling_and_background_randomisation_in_training(photo_folder, tmp_path):
-    """With masks: the configured share of points on the foreground, and fg diagnostics logged."""
+    """With masks: the configured share of points on the foreground, fg diagnostics logged, and the
+    foreground cycle restricts the foreground points."""
     import numpy as np
     from PIL import Image
 
@@ -180,7 +181,7 @@ def test_foreground_sampling_and_background_randomisation_in_training(photo_fold
         Image.fromarray(m).save(masks / img.name)
     conf = tiny_conf(photo_folder, tmp_path / "run", **{
         "loss.name": "cycle+identical", "trainer.max_steps": 3, "sampling.foreground_fraction": 0.8,
-        "background.randomize": 1.0,
+        "background.randomize": 1.0, "background.foreground_cycle": True,
     })
     conf["data"]["masks"] = str(masks)
     train(conf, resume=None)
@@ -189,6 +190,20 @@ def test_foreground_sampling_and_background_randomisation_in_training(photo_fold
     assert sampled and all(s >= 0.75 for s in sampled)  # 80% drawn on foreground (+ a few by chance)
     assert column(rows, "train/fg/kept_fraction") and column(rows, "train/fg/variance_fg")
     assert column(rows, "train/cycle/kept_fraction") and column(rows, "train/identical/error")
+    restricted = column(rows, "train/cycle/restricted_fraction")
+    assert restricted and all(0.5 <= r <= 1.0 for r in restricted)  # fg points of A whose B shows foreground
+
+
+def test_foreground_cells_pool_and_dilate():
+    from cyclecorr.train.module import foreground_cells
+
+    mask = torch.zeros(1, 1, 48, 64)
+    mask[0, 0, 17, 30] = 1.0  # one pixel in cell (row 2, col 3) of a stride-8 map
+    cells = foreground_cells(mask, (6, 8), dilation=0)
+    assert cells.shape == (1, 6, 8) and cells.dtype == torch.bool
+    assert cells.sum() == 1 and cells[0, 2, 3]
+    grown = foreground_cells(mask, (6, 8), dilation=1)
+    assert grown.sum() == 9 and grown[0, 1:4, 2:5].all()
 
 
 def test_supervised_training_on_collage_scenes(photo_folder, tmp_path):
@@ -243,3 +258,15 @@ def test_frozen_fraction_keeps_early_layers(photo_folder, tmp_path):
     early, late = [f"backbone.{k}" for k in names[:count]], [f"backbone.{k}" for k in names[count:]]
     assert all(torch.equal(state[k], reference[k]) for k in early)
     assert any(not torch.equal(state[k], reference[k]) for k in late)
+
+
+def test_augmentation_settings_reach_the_pair_augmentation():
+    """augment.* overrides every PairAugmentation setting (and typos are errors)."""
+    from cyclecorr.geometry.augment import PairAugmentation
+
+    conf = build_config("cpu", [parse_override("augment.affine.degrees=180"), parse_override("augment.perspective.p=0")])
+    aug = PairAugmentation(conf["augment"])
+    assert aug.conf["affine"]["degrees"] == 180 and aug.conf["perspective"]["p"] == 0
+    assert aug.conf["affine"]["scale"] == [0.8, 1.2]  # the defaults stay
+    with pytest.raises(KeyError, match="degres"):
+        build_config("cpu", [parse_override("augment.affine.degres=180")])
