@@ -11,7 +11,9 @@ HELP = "train a descriptor network (cycle, identical, cycle+identical or distrib
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", help="folder of images (recursive), an image list file, or an RGB-D / pairs folder")
     p.add_argument("--loss", choices=["cycle", "identical", "cycle+identical", "distributional"], help="default: cycle")
-    p.add_argument("--config", default=None, help="preset (paper, cpu) or a YAML file; default: built-in paper defaults")
+    p.add_argument("--config", action="append", default=None,
+                   help="preset (paper, cpu, fixed-camera) or a YAML file; repeat to layer them (later wins), "
+                        "e.g. --config cpu --config fixed-camera; default: built-in paper defaults")
     p.add_argument("--out", help="output folder (checkpoints, logs, model.safetensors)")
     p.add_argument("--kind", choices=["unordered", "correspondences", "rgbd", "collage"], help="data kind (default unordered)")
     p.add_argument("--backbone", help="backbone name (see cyclecorr.models.list_backbones())")

@@ -2,7 +2,8 @@
 
 A configuration is a nested dict. ``DEFAULT_CONF`` holds the paper's settings; the YAML presets in
 ``cyclecorr/configs/`` (``paper.yaml``: GPU, ResNet-50; ``cpu.yaml``: EfficientNet-Lite0, small
-images, a CPU learning rate) override parts of it, and ``--set key.sub=value`` overrides single
+images, a CPU learning rate; ``fixed-camera.yaml``: the static-background remedies, layered over
+one of the others) override parts of it, and ``--set key.sub=value`` overrides single
 values. Unknown keys are errors.
 """
 
@@ -97,7 +98,7 @@ DEFAULT_CONF: dict[str, Any] = {
     "out": "runs/cyclecorr",
 }
 
-PRESETS = ("paper", "cpu")
+PRESETS = ("paper", "cpu", "fixed-camera")
 
 
 def load_preset(name_or_path: str) -> dict[str, Any]:
@@ -129,9 +130,14 @@ def parse_override(item: str) -> dict[str, Any]:
     return nested(key, yaml.safe_load(value))
 
 
-def build_config(preset: str | None = None, overrides: list[dict[str, Any]] | None = None) -> dict[str, Any]:
-    """Defaults, then the preset, then each override (later wins)."""
-    conf = merge_conf(DEFAULT_CONF, load_preset(preset) if preset else None)
+def build_config(
+    preset: str | list[str] | tuple[str, ...] | None = None, overrides: list[dict[str, Any]] | None = None
+) -> dict[str, Any]:
+    """Defaults, then the preset(s) in order, then each override (later wins)."""
+    presets = [preset] if isinstance(preset, str) else list(preset or [])
+    conf = merge_conf(DEFAULT_CONF, None)
+    for name in presets:
+        conf = merge_conf(conf, load_preset(name))
     for override in overrides or []:
         conf = merge_conf(conf, override)
     return conf

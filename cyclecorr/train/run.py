@@ -91,9 +91,11 @@ def report_camera(dataset, conf: dict[str, Any]) -> dict[str, Any] | None:
         log.warning(
             "a fixed camera and no foreground masks: most sampled points will lie on the static background, "
             "which the losses can solve by encoding image position (docs/foreground.md). Consider "
-            "`cyclecorr prepare --masks auto` and then --masks DIR --foreground-fraction 0.8 "
-            "--set background.randomize=0.5"
+            "`cyclecorr prepare --masks auto` and then --masks DIR --config fixed-camera (after the base preset)"
         )
+    elif report["fixed_camera"] and not conf["background"]["foreground_cycle"]:
+        log.info("fixed camera with masks: `--config fixed-camera` adds the measured static-background settings "
+                 "(foreground cycle, background randomisation, full-rotation augmentation; docs/foreground.md)")
     return report
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -92,3 +93,32 @@ def test_sub_pixel_camera_drift_detected_as_moving(static_photo):
     report = camera_report(list(frames))
     assert report["stability"] > 0.9  # stability alone would say fixed
     assert not report["fixed_camera"] and report["shift"] > 2 * report["max_shift"]
+
+
+def test_training_start_advice_for_a_fixed_camera(fixed_sequence, tmp_path, caplog):
+    """Training says it sees a fixed camera: a warning without masks, the preset hint with masks."""
+    import logging
+    from types import SimpleNamespace
+
+    from cyclecorr.train.config import build_config
+    from cyclecorr.train.run import report_camera
+
+    frames, _, _ = fixed_sequence
+    paths = []
+    for i, frame in enumerate(frames):
+        paths.append(tmp_path / f"f{i:02d}.png")
+        cv2.imwrite(str(paths[-1]), frame[..., ::-1])
+    dataset = SimpleNamespace(paths=paths)
+    with caplog.at_level(logging.INFO, logger="cyclecorr.train"):
+        report = report_camera(dataset, build_config("cpu"))
+    assert report["fixed_camera"]
+    assert any(r.levelno == logging.WARNING and "fixed-camera" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    with_masks = build_config("cpu", [{"data": {"masks": str(tmp_path)}}])
+    with caplog.at_level(logging.INFO, logger="cyclecorr.train"):
+        report_camera(dataset, with_masks)
+    assert any("--config fixed-camera" in r.getMessage() for r in caplog.records)
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="cyclecorr.train"):
+        report_camera(dataset, build_config(["cpu", "fixed-camera"], [{"data": {"masks": str(tmp_path)}}]))
+    assert not any("--config fixed-camera" in r.getMessage() for r in caplog.records)
