@@ -498,7 +498,7 @@ def update_readme(readme: Path, section: str, body: str) -> None:
 def diag_table(records: dict[str, dict[str, Any]]) -> str:
     """Logged training diagnostics (first fifth -> last fifth of the steps)."""
     cols = ["error", "error_all", "kept_fraction", "variance", "weight", "fg/sampled_fraction", "fg/kept_fraction",
-            "fg/variance_fg", "fg/variance_bg"]
+            "fg/variance_fg", "fg/variance_bg", "restricted_fraction"]
 
     def get(d: dict, c: str):  # the combined loss logs its cycle term as cycle/<name>
         return d.get(c) or d.get(f"cycle/{c}")

@@ -3,9 +3,9 @@
 #   cyclecorr train --config cpu --config fixed-camera --masks frames/masks ...
 # Each value is measured in benchmarks/README.md, sections static_*_rot180*.
 sampling: {foreground_fraction: 0.8}
-# New backgrounds for A^ and B, and foreground points of A that may only match B's foreground:
-# position in the static scene stops being a way to close the cycle.
-background: {randomize: 0.5, replacement: textures, foreground_cycle: true}
+# New backgrounds for A^ and B: position in the static scene stops being a way to close the cycle.
+# background.foreground_cycle stays off: it measured slightly worse (docs/foreground.md).
+background: {randomize: 0.5, replacement: textures}
 # Objects turn freely on the table between frames (in-plane for a top-down camera); the default
 # 30 degrees left the trained models below their ImageNet start on the static benchmark.
 augment: {affine: {degrees: 180}}

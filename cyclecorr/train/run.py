@@ -93,9 +93,9 @@ def report_camera(dataset, conf: dict[str, Any]) -> dict[str, Any] | None:
             "which the losses can solve by encoding image position (docs/foreground.md). Consider "
             "`cyclecorr prepare --masks auto` and then --masks DIR --config fixed-camera (after the base preset)"
         )
-    elif report["fixed_camera"] and not conf["background"]["foreground_cycle"]:
+    elif report["fixed_camera"] and not conf["background"]["randomize"]:
         log.info("fixed camera with masks: `--config fixed-camera` adds the measured static-background settings "
-                 "(foreground cycle, background randomisation, full-rotation augmentation; docs/foreground.md)")
+                 "(background randomisation, full-rotation augmentation, PCA head; docs/foreground.md)")
     return report
 
 

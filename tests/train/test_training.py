@@ -276,7 +276,7 @@ def test_presets_layer_in_order():
     """--config cpu --config fixed-camera: the CPU preset with the static-background remedies."""
     conf = build_config(["cpu", "fixed-camera"])
     assert conf["model"]["backbone"] == "efficientnet_lite0" and conf["optim"]["lr"] == 3e-4
-    assert conf["background"]["foreground_cycle"] and conf["background"]["randomize"] == 0.5
+    assert conf["background"]["randomize"] == 0.5 and conf["sampling"]["foreground_fraction"] == 0.8
     assert conf["augment"]["affine"]["degrees"] == 180 and conf["model"]["head_init"] == "pca"
     assert build_config(["fixed-camera", "cpu"])["model"]["backbone"] == "efficientnet_lite0"
     assert build_config("cpu") == build_config(["cpu"])
