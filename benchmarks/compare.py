@@ -346,13 +346,26 @@ def dataset_override(dataset):
         run.build_dataset = original
 
 
+def run_key(conf: dict[str, Any], section: Path) -> str:
+    """What decides a training's result: its configuration without the output folder, with paths
+    inside the results section written relative to it (a section's data are generated from its
+    settings, so a copied run folder is reused in another section with equal settings), and the
+    initial weights named by the key of the run that made them."""
+    c = {k: v for k, v in conf.items() if k != "out"}
+    init = c.get("init")
+    if init and (Path(init).parent / "done.json").exists():
+        c["init"] = "run:" + json.loads((Path(init).parent / "done.json").read_text())["key"]
+    text = json.dumps(c, sort_keys=True, default=str).replace(str(section), "<section>")
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
 def train_model(run_dir: Path, overrides: dict[str, Any], dataset=None) -> dict[str, Any]:
     """Train once (a finished run with the same configuration is reused); returns a record with the
     model path, time and a summary of the logged diagnostics."""
     from cyclecorr.train.config import build_config
     from cyclecorr.train.run import train
     conf = build_config("cpu", [deep_merge(overrides, {"out": str(run_dir)})])
-    key = hashlib.sha1(json.dumps(conf, sort_keys=True, default=str).encode()).hexdigest()[:12]
+    key = run_key(conf, run_dir.parent.parent)
     done = run_dir / "done.json"
     if done.exists():
         record = json.loads(done.read_text())

@@ -68,6 +68,27 @@ def test_failure_modes_classifies_each_wrong_match(tmp_path):
     assert table.splitlines()[-1] == "| m | 0.200 | 0.200 | 0.200 | 0.200 | 0.200 |"
 
 
+def test_run_key_is_independent_of_the_section_folder(tmp_path):
+    """A run copied into another results section with equal settings is reused; different initial
+    weights (another run's key) or settings give another key."""
+    compare = load_compare()
+    one, two = tmp_path / "one", tmp_path / "two"
+
+    def conf(section, init=None, lr=3e-4):
+        return {"data": {"root": str(section / "data" / "train")}, "optim": {"lr": lr},
+                "out": str(section / "runs" / "ccl"), "init": init}
+
+    assert compare.run_key(conf(one), one) == compare.run_key(conf(two), two)
+    assert compare.run_key(conf(one), one) != compare.run_key(conf(one, lr=1e-4), one)
+    for section, key in ((one, "aaa"), (two, "bbb")):
+        (section / "runs" / "iv").mkdir(parents=True)
+        (section / "runs" / "iv" / "done.json").write_text(json.dumps({"key": key}))
+    init_one, init_two = (str(s / "runs" / "iv" / "model.safetensors") for s in (one, two))
+    assert compare.run_key(conf(one, init_one), one) != compare.run_key(conf(two, init_two), two)
+    (two / "runs" / "iv" / "done.json").write_text(json.dumps({"key": "aaa"}))
+    assert compare.run_key(conf(one, init_one), one) == compare.run_key(conf(two, init_two), two)
+
+
 def test_smoke_end_to_end(tmp_path):
     pytest.importorskip("pybullet")
     compare = load_compare()
