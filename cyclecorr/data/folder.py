@@ -204,6 +204,18 @@ class UnorderedImageDataset(Dataset):
         self._check_enough_images()
         return len(bad)
 
+    def keep_images(self, indices: Sequence[int]) -> None:
+        """Keep only the images at ``indices`` (a validation split holds the others out): their
+        masks with them, and only the pairs between kept images."""
+        keep = [int(i) for i in indices]
+        remap = {old: new for new, old in enumerate(keep)}
+        self.paths = [self.paths[i] for i in keep]
+        if self.mask_paths is not None:
+            self.mask_paths = [self.mask_paths[i] for i in keep]
+        if self.pairs is not None:
+            self.pairs = [(remap[i], remap[j]) for i, j in self.pairs if i in remap and j in remap]
+        self._check_enough_images()
+
     # ----------------------------------------------------------------------------- items
     def set_epoch(self, epoch: int) -> None:
         """Select the epoch whose random draws ``__getitem__`` makes (B choice, crop positions)."""

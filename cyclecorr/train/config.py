@@ -76,6 +76,22 @@ DEFAULT_CONF: dict[str, Any] = {
         "foreground_cycle": False,
         "foreground_cycle_dilation": 1,
     },
+    # Validation at step 0 and at every checkpoint (trainer.checkpoint_every); model.safetensors is
+    # the best-scoring model, the start included (cyclecorr/train/validation.py, docs/validation.md).
+    "validation": {
+        "fraction": 0.1,  # share of an unordered set held out (never trained on); 0: no validation split
+        "min_images": 4,  # hold out at least this many (and at least 2 must stay for training)
+        "max_images": 32,  # held-out images scored per validation (cost)
+        "root": None,  # a separate folder of validation images instead of a split
+        "keypoints": None,  # COCO keypoints file: labelled validation (PCK@10, AUC) instead
+        "max_pairs": 100,  # labelled pairs scored per validation
+        "resize": None,  # long side for labelled validation images (None: the training size's)
+        "score": "auto",  # auto | cycle | mutual | identical | fg_to_fg | cycle_fg | ... | pck@10 | auc
+        "radius": 8.0,  # pixels (training size) within which a label-free cycle counts as closed
+        "points": 300,  # points per held-out image
+        "patience": 0,  # early stop after this many validations without improvement (0: never)
+        "save_models": False,  # also keep every validated model in validation/step=N.safetensors
+    },
     "optim": {"lr": 3.0e-5, "weight_decay": 0.01},
     "trainer": {
         "batch_size": 4,

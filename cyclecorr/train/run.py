@@ -5,7 +5,11 @@ Output folder layout (``conf["out"]``)::
     config.yaml               the full configuration of the run
     checkpoints/last.ckpt     latest training state (weights, optimizer, step): resume point
     checkpoints/step=*.ckpt   the checkpoint written every ``trainer.checkpoint_every`` steps
-    model.safetensors(.json)  the descriptor network alone (loads without training code)
+    model.safetensors(.json)  the descriptor network alone (loads without training code): the
+                              best-scoring model by validation, the start included
+    last.safetensors(.json)   the network at the last step
+    split.json                the held-out validation images (never trained on)
+    summary.json              start, best and last validation scores and which model was written
     tb/                       TensorBoard logs
     csv/version_N/metrics.csv the same scalars as CSV, one folder per (re)start
 """
@@ -27,6 +31,7 @@ from safetensors.torch import load_file
 from cyclecorr.models import load_model, save_model
 from cyclecorr.models.head_init import pca_init_head
 from cyclecorr.train.module import DescriptorTrainer
+from cyclecorr.train.validation import build_validation
 
 log = logging.getLogger("cyclecorr.train")
 
@@ -132,14 +137,17 @@ def init_head(module: DescriptorTrainer, loader, conf: dict[str, Any]) -> dict[s
 
 
 class ExportModel(Callback):
-    """Writes ``model.safetensors`` next to every training checkpoint and at the end."""
+    """Writes the network as it is (``last.safetensors``) next to every training checkpoint and at
+    the end; without validation also as ``model.safetensors`` (with validation that file is the
+    best-scoring model, written by :class:`cyclecorr.train.validation.Validation`)."""
 
-    def __init__(self, path: Path):
-        self.path = path
+    def __init__(self, out: Path, also_model: bool):
+        self.paths = [out / "last.safetensors"] + ([out / "model.safetensors"] if also_model else [])
 
     def _export(self, trainer: pl.Trainer, module: DescriptorTrainer) -> None:
         if trainer.is_global_zero:
-            save_model(module.model, self.path)
+            for path in self.paths:
+                save_model(module.model, path, extra={"step": int(trainer.global_step)})
 
     def on_save_checkpoint(self, trainer, module, checkpoint) -> None:
         self._export(trainer, module)
@@ -202,6 +210,7 @@ def train(
     if dataset is None:
         dataset = build_dataset(conf)
     camera = report_camera(dataset, conf)
+    validation = build_validation(conf, dataset, out)  # holds its images out of the dataset
     loader = torch.utils.data.DataLoader(
         dataset,
         batch_size=t["batch_size"],
@@ -231,9 +240,11 @@ def train(
             save_last=True,
             save_top_k=1,
         ),
-        ExportModel(out / "model.safetensors"),
+        ExportModel(out, also_model=validation is None),
         CountSkippedImages(dataset),
     ]
+    if validation is not None:
+        callbacks.insert(0, validation)
     if t["progress_bar"]:
         callbacks.append(TQDMProgressBar(refresh_rate=max(1, t["log_every"])))
     callbacks += extra_callbacks or []
@@ -259,4 +270,11 @@ def train(
     trainer.fit(module, loader, ckpt_path=ckpt_path, weights_only=True)
     # The interval checkpoints miss the final steps: save the end state too (all ranks must call).
     trainer.save_checkpoint(ckpt_dir / "last.ckpt")
+    if validation is None:
+        summary = {"score": None, "written": "last", "model": str(out / "model.safetensors"),
+                   "sentence": f"no validation (validation.fraction 0 or not an unordered set); wrote the last "
+                               f"model (step {trainer.global_step})"}
+        if trainer.is_global_zero:
+            (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        log.info(summary["sentence"])
     return out / "model.safetensors"

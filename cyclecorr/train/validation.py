@@ -1,0 +1,476 @@
+"""Validation during training: held-out images, label-free scores, labelled PCK, the best model.
+
+Unordered training has no labels, and its loss keeps falling while cross-scene matching can get
+worse than the untrained start (docs/validation.md). Every run therefore holds out a share of its
+images (never trained on) and scores the network on them at step 0 and at every checkpoint.
+
+Label-free scores (higher is better, all in [0, 1]), on fixed held-out triplets ``(A, A^, B)``:
+``A`` a held-out image, ``A^`` a fixed augmented copy of it (known map), ``B`` another held-out
+image. Matching is hard (argmax over the stride-8 cells), not the training's soft expectation:
+
+* ``cycle``: A's point -> its nearest cell in B -> that cell's nearest cell in A^ lands within
+  ``radius`` pixels of the point's true place in A^ (the training cycle, made discrete).
+* ``mutual``: the same cycle back into A itself (no augmentation): nearest neighbours that are mutual
+  within ``radius``.
+* ``identical``: A's point -> its nearest cell in A^ within ``radius`` (augmentation invariance).
+* ``fg_to_fg`` (with masks only): the share of A's foreground points whose nearest cell in B is on
+  B's foreground: a static-scene shortcut sends them to the background where the object stood.
+* ``*_fg``: ``cycle``, ``mutual``, ``identical`` over A's foreground points only (with masks).
+
+Labelled validation (``validation.keypoints``, COCO keypoints as ``cyclecorr evaluate`` reads them):
+PCK@10 and AUC of :func:`cyclecorr.eval.evaluate` with the network being trained.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import Callback
+
+from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
+from cyclecorr.models import save_model
+from cyclecorr.ops.correspondence import argmax_match, pixel_to_cell, sample_descriptors
+
+log = logging.getLogger("cyclecorr.train")
+
+LABEL_FREE_SCORES = ("cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg", "identical_fg")
+LABELLED_SCORES = ("pck@10", "auc")
+# The label-free score that selects the model by default (benchmarks/README.md, "Validation").
+DEFAULT_SCORE = "cycle"
+
+
+# -- the split ---------------------------------------------------------------------------------
+def split_holdout(count: int, fraction: float, minimum: int, seed: int) -> tuple[list[int], list[int]]:
+    """Indices ``(train, held_out)`` of ``count`` images, the held-out ones chosen by ``seed``:
+    ``round(fraction * count)`` of them, raised to ``minimum`` where that keeps three quarters for
+    training. ``held_out`` is empty when ``fraction`` is 0 or fewer than two would be held out (a
+    set of fewer than 8 images)."""
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"validation.fraction must be in [0, 1), got {fraction}")
+    n_val = max(int(round(fraction * count)), min(int(minimum), count // 4)) if fraction > 0 else 0
+    if n_val < 2 or count - n_val < 2:
+        return list(range(count)), []
+    rng = np.random.default_rng([int(seed), 7])
+    held = sorted(int(i) for i in rng.choice(count, n_val, replace=False))
+    chosen = set(held)
+    return [i for i in range(count) if i not in chosen], held
+
+
+def write_split(path: Path, train: Sequence[str], held_out: Sequence[str], seed: int, source: str) -> None:
+    """The split as JSON (``source``, ``seed``, ``train``, ``validation`` file lists)."""
+    record = {"source": source, "seed": seed, "train": [str(p) for p in train], "validation": [str(p) for p in held_out]}
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record, indent=1))
+    tmp.replace(path)
+
+
+# -- label-free scores -------------------------------------------------------------------------
+@dataclass
+class Triplets:
+    """Fixed held-out triplets: ``A (V, 3, H, W)``, its augmented copy ``A^``, the index of B per A,
+    points ``(V, N, 2)`` in A and their true places in A^, ``valid (V, N)``, ``foreground (V, N)``
+    (None without masks) and the cell masks of B's foreground ``(V, h, w)`` (None without masks)."""
+
+    images: torch.Tensor
+    augmented: torch.Tensor
+    partner: torch.Tensor
+    points: torch.Tensor
+    points_augmented: torch.Tensor
+    valid: torch.Tensor
+    foreground: torch.Tensor | None
+    masks: torch.Tensor | None
+
+
+def build_triplets(images: torch.Tensor, masks: torch.Tensor | None, augment_conf: dict[str, Any],
+                   num_points: int, seed: int) -> Triplets:
+    """Held-out triplets from ``images (V, 3, H, W)`` (V >= 2) and optional ``masks (V, 1, H, W)``:
+    the augmentation and the points are drawn once, from ``seed``, so every validation of a run
+    (and of a resumed run) scores the same triplets. With masks, half the points lie on the
+    foreground (where there is one)."""
+    if images.shape[0] < 2:
+        raise ValueError(f"validation needs at least 2 held-out images, got {images.shape[0]}")
+    view = PairAugmentation(augment_conf)(images, masks, seed=int(seed))
+    generator = torch.Generator().manual_seed(int(seed) + 1)
+    sample = sample_keypoints(
+        view, num_points, generator=generator, foreground=masks,
+        foreground_fraction=0.5 if masks is not None else 0.0,
+    )
+    v = images.shape[0]
+    partner = (torch.arange(v) + 1) % v  # B: the next held-out image (always another image)
+    return Triplets(images, view.image, partner, sample.points_a, sample.points_b, sample.valid,
+                    sample.on_foreground if masks is not None else None, masks)
+
+
+def _share(hit: torch.Tensor, where: torch.Tensor) -> float:
+    count = where.sum()
+    return float((hit & where).sum() / count) if count > 0 else float("nan")
+
+
+@torch.no_grad()
+def describe_batches(model: torch.nn.Module, images: torch.Tensor, batch: int = 8) -> torch.Tensor:
+    """``model`` over ``images`` in batches, on the model's device: ``(V, D, h, w)`` float32, CPU."""
+    device = next(model.parameters()).device
+    return torch.cat([model(images[i : i + batch].to(device)).float().cpu() for i in range(0, images.shape[0], batch)])
+
+
+@torch.no_grad()
+def label_free_scores(model: torch.nn.Module, triplets: Triplets, radius: float) -> dict[str, float]:
+    """The label-free scores of ``model`` (a ``DescriptorNet``; evaluated in eval mode, its training
+    mode restored) on ``triplets``. Keys: ``LABEL_FREE_SCORES`` that apply (the ``fg`` ones need
+    masks)."""
+    was_training = model.training
+    model.eval()
+    try:
+        desc_a = describe_batches(model, triplets.images)
+        desc_ahat = describe_batches(model, triplets.augmented)
+    finally:
+        model.train(was_training)
+    stride = int(getattr(model, "stride", 8))
+    desc_b = desc_a[triplets.partner]
+    query = sample_descriptors(desc_a, triplets.points, stride)  # V, N, D
+    in_b, _ = argmax_match(query, desc_b, stride)  # V, N, 2 (cell centres of B)
+    # The descriptor of B's matched cell itself (hard matching: no interpolation).
+    cells = pixel_to_cell(in_b, stride).round().long()
+    h, w = desc_b.shape[-2:]
+    flat = desc_b.flatten(2)  # V, D, h*w
+    index = (cells[..., 1].clamp(0, h - 1) * w + cells[..., 0].clamp(0, w - 1))  # V, N
+    back_query = torch.gather(flat, 2, index.unsqueeze(1).expand(-1, flat.shape[1], -1)).transpose(1, 2)
+    cycle_pred, _ = argmax_match(back_query, desc_ahat, stride)
+    mutual_pred, _ = argmax_match(back_query, desc_a, stride)
+    identical_pred, _ = argmax_match(query, desc_ahat, stride)
+
+    valid = triplets.valid.bool()
+    hits = {
+        "cycle": (cycle_pred - triplets.points_augmented).norm(dim=-1) <= radius,
+        "mutual": (mutual_pred - triplets.points).norm(dim=-1) <= radius,
+        "identical": (identical_pred - triplets.points_augmented).norm(dim=-1) <= radius,
+    }
+    scores = {name: _share(hit, valid) for name, hit in hits.items()}
+    if triplets.foreground is not None and triplets.masks is not None:
+        fg = triplets.foreground.bool() & valid
+        for name, hit in hits.items():
+            scores[f"{name}_fg"] = _share(hit, fg)
+        cell_fg = torch.nn.functional.adaptive_max_pool2d(triplets.masks.float(), (h, w))[:, 0] > 0.5
+        b_fg = cell_fg[triplets.partner].flatten(1)  # V, h*w
+        scores["fg_to_fg"] = _share(torch.gather(b_fg, 1, index), fg)
+    return scores
+
+
+# -- labelled scores ---------------------------------------------------------------------------
+class LiveDescriber:
+    """The network being trained as a ``cyclecorr.eval`` method (its stride-8 map, unit length)."""
+
+    def __init__(self, model: torch.nn.Module, name: str = "training") -> None:
+        self.model, self.name = model, name
+        self.device = next(model.parameters()).device
+
+    @torch.no_grad()
+    def describe_coarse(self, image: torch.Tensor) -> tuple[torch.Tensor, int]:
+        return self.model(image.to(self.device, torch.float32)).float().cpu(), int(self.model.stride)
+
+    @torch.no_grad()
+    def describe(self, image: torch.Tensor) -> torch.Tensor:
+        return self.model.describe(image.to(self.device, torch.float32), upsample=True).float().cpu()
+
+
+def labelled_scores(model: torch.nn.Module, dataset, resize: int | None) -> dict[str, float]:
+    """PCK@10 and AUC of ``model`` on a keypoint dataset (``cyclecorr.eval``), eval mode."""
+    from cyclecorr.eval import evaluate
+
+    was_training = model.training
+    model.eval()
+    try:
+        result = evaluate(LiveDescriber(model), dataset, resize=resize, progress=False)
+    finally:
+        model.train(was_training)
+    k = result.metrics["keypoints"]
+    return {"pck@10": float(k["pck@10"]["mean"]), "auc": float(k["auc"]["mean"])}
+
+
+def heatmap_figure(model: torch.nn.Module, dataset, resize: int | None):
+    """A matplotlib figure of one query of the first pair: source point, similarity over the target,
+    the true and the predicted location (logged to TensorBoard with labelled validation)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch.nn.functional as F
+
+    import cv2
+
+    from cyclecorr.data.images import to_tensor
+
+    pair = dataset.pairs[0]
+    src, tgt = dataset.load_image(pair.source), dataset.load_image(pair.target)
+    scale = 1.0
+    if resize:  # as evaluate(resize=...) sees the images
+        scale = resize / max(src.shape[:2])
+        src = cv2.resize(src, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        tgt = cv2.resize(tgt, None, fx=resize / max(tgt.shape[:2]), fy=resize / max(tgt.shape[:2]),
+                         interpolation=cv2.INTER_AREA)
+    point = (torch.as_tensor(pair.points_source[:1], dtype=torch.float32) + 0.5) * scale - 0.5
+    tscale = resize / max(dataset.image(pair.target).size) if resize else 1.0
+    truth = (np.asarray(pair.points_target[0]) + 0.5) * tscale - 0.5
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.no_grad():
+            desc_s = model.describe(to_tensor(src)[None], upsample=True)
+            desc_t = model.describe(to_tensor(tgt)[None], upsample=True)
+    finally:
+        model.train(was_training)
+    q = sample_descriptors(desc_s, point[None])[0, 0]
+    heat = torch.einsum("d,dhw->hw", q, F.normalize(desc_t[0], dim=0)).numpy()
+    pred = np.unravel_index(np.argmax(heat), heat.shape)
+    fig, axes = plt.subplots(1, 2, figsize=(8, 3.2))
+    axes[0].imshow(src)
+    axes[0].plot(point[0, 0], point[0, 1], "c+", markersize=12, mew=2)
+    axes[0].set_title("query")
+    axes[1].imshow(tgt)
+    axes[1].imshow(heat, cmap="jet", alpha=0.5, vmin=-1, vmax=1)
+    axes[1].plot(truth[0], truth[1], "g+", markersize=12, mew=2, label="true")
+    axes[1].plot(pred[1], pred[0], "rx", markersize=10, mew=2, label="best match")
+    axes[1].legend(loc="lower right", fontsize=7)
+    axes[1].set_title("cosine similarity")
+    for ax in axes:
+        ax.axis("off")
+    fig.tight_layout()
+    return fig
+
+
+def summary_sentence(score: str, start: float | None, best: float, best_step: int, last: float, last_step: int) -> str:
+    """One sentence a user understands about what the run wrote as ``model.safetensors``."""
+    fmt = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"  # noqa: E731
+    if best_step == 0:
+        tail = "" if last_step == 0 else f" (last: {fmt(last)} at step {last_step}, in last.safetensors)"
+        return f"training did not improve on the start by the {score} score ({fmt(start)}){tail}; wrote the start"
+    tail = "" if best_step == last_step else f" (last: {fmt(last)} at step {last_step}, in last.safetensors)"
+    return f"training improved the {score} score from {fmt(start)} to {fmt(best)} at step {best_step}{tail}; wrote that model"
+
+
+# -- the callback ------------------------------------------------------------------------------
+class Validation(Callback):
+    """Scores the network at step 0 (the start) and at every checkpoint step, logs the scores
+    (``val/<name>`` in TensorBoard and CSV), writes the best-scoring model so far, the start
+    included, to ``out/model.safetensors``, and at the end ``out/summary.json``.
+
+    The best-so-far state is part of the training checkpoint (``state_dict``), and validation runs
+    before the checkpoint of its step is written, so a resumed run keeps it.
+    """
+
+    def __init__(self, out: Path, score: str, every: int, triplets: Triplets | None = None, radius: float = 8.0,
+                 keypoints=None, resize: int | None = None, patience: int = 0, save_models: bool = False,
+                 held_out: int = 0) -> None:
+        self.out, self.score, self.every = Path(out), score, max(1, int(every))
+        self.triplets, self.radius = triplets, float(radius)
+        self.keypoints, self.resize = keypoints, resize
+        self.patience, self.save_models, self.held_out = int(patience), bool(save_models), int(held_out)
+        self.history: list[dict[str, float]] = []
+        self.best: dict[str, float] | None = None
+        self.since_best = 0
+        self.summary: dict[str, Any] | None = None
+
+    # Lightning keeps this in every checkpoint (plain types only: loads with weights_only=True).
+    def state_dict(self) -> dict[str, Any]:
+        return {"history": self.history, "best": self.best, "since_best": self.since_best, "score": self.score}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("score", self.score) != self.score:
+            log.warning("the checkpoint's validation score was %s, now %s: the best model so far is chosen anew",
+                        state.get("score"), self.score)
+            return
+        self.history = list(state.get("history", []))
+        self.best = state.get("best")
+        self.since_best = int(state.get("since_best", 0))
+
+    def scores(self, model: torch.nn.Module) -> dict[str, float]:
+        out: dict[str, float] = {}
+        if self.triplets is not None:
+            out.update(label_free_scores(model, self.triplets, self.radius))
+        if self.keypoints is not None:
+            out.update(labelled_scores(model, self.keypoints, self.resize))
+        return out
+
+    def validate(self, trainer, module) -> None:
+        step = int(trainer.global_step)
+        if self.history and self.history[-1]["step"] >= step:
+            return  # this step was scored already (skipped steps, the end of a run at a checkpoint step)
+        scores = self.scores(module.model)
+        if self.score not in scores:
+            raise ValueError(f"validation.score {self.score!r} is not available here; computed: {sorted(scores)}")
+        self.history.append({"step": step, **scores})
+        for logger in trainer.loggers:
+            logger.log_metrics({f"val/{k}": v for k, v in scores.items()}, step=step)
+        if self.keypoints is not None:
+            self._log_figure(trainer, module, step)
+        value = scores[self.score]
+        value = -math.inf if math.isnan(value) else value
+        improved = self.best is None or value > self.best["value"] + 1e-9
+        if improved:
+            self.best = {"step": step, "value": value}
+            self.since_best = 0
+            if trainer.is_global_zero:
+                save_model(module.model, self.out / "model.safetensors", extra={"step": step, "score": self.score,
+                                                                               "value": value})
+        else:
+            self.since_best += 1
+        if self.save_models and trainer.is_global_zero:
+            save_model(module.model, self.out / "validation" / f"step={step}.safetensors", extra={"step": step})
+        log.info("validation at step %d: %s %.3f (best %.3f at step %d)", step, self.score, value,
+                 self.best["value"], self.best["step"])
+        if self.patience and self.since_best >= self.patience:
+            log.info("early stop: %d validations without improvement of %s", self.since_best, self.score)
+            trainer.should_stop = True
+
+    def _log_figure(self, trainer, module, step: int) -> None:
+        for logger in trainer.loggers:
+            if hasattr(getattr(logger, "experiment", None), "add_figure"):
+                try:
+                    fig = heatmap_figure(module.model, self.keypoints, self.resize)
+                except Exception as err:  # a figure is never worth a failed run
+                    log.warning("validation heatmap figure failed: %s", err)
+                    return
+                logger.experiment.add_figure("val/heatmap", fig, global_step=step)
+
+    def on_train_start(self, trainer, module) -> None:
+        if trainer.global_step == 0:
+            self.validate(trainer, module)
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
+        if trainer.global_step > 0 and trainer.global_step % self.every == 0:
+            self.validate(trainer, module)
+
+    def on_train_end(self, trainer, module) -> None:
+        self.validate(trainer, module)
+        self.summary = self.make_summary()
+        if trainer.is_global_zero:
+            tmp = self.out / "summary.json.tmp"
+            tmp.write_text(json.dumps(self.summary, indent=2))
+            tmp.replace(self.out / "summary.json")
+        log.info(self.summary["sentence"])
+
+    def make_summary(self) -> dict[str, Any]:
+        first, last = self.history[0], self.history[-1]
+        start = first[self.score] if first["step"] == 0 else None
+        best_step = int(self.best["step"])
+        best = next(h for h in self.history if h["step"] == best_step)
+        return {
+            "score": self.score,
+            "held_out_images": self.held_out,
+            "start": start,
+            "best": {"step": best_step, "value": best[self.score]},
+            "last": {"step": int(last["step"]), "value": last[self.score]},
+            "written": "start" if best_step == 0 else f"step {best_step}",
+            "model": str(self.out / "model.safetensors"),
+            "last_model": str(self.out / "last.safetensors"),
+            "sentence": summary_sentence(self.score, start, best[self.score], best_step, last[self.score],
+                                         int(last["step"])),
+            "history": self.history,
+        }
+
+
+# -- from a training config --------------------------------------------------------------------
+def _load_held_out(paths: Sequence[Path], masks: Sequence[Path] | None, size: tuple[int, int]):
+    from cyclecorr.data.images import apply_resize, load_image, load_mask, plan_resize, to_tensor
+
+    images, mask_tensors = [], []
+    for k, path in enumerate(paths):
+        image = load_image(path)
+        plan = plan_resize(image.shape[:2], size, "crop")  # the centre crop: the same every time
+        images.append(to_tensor(apply_resize(image, plan)))
+        if masks is not None:
+            mask = apply_resize(load_mask(masks[k]), plan, interpolation="nearest")
+            mask_tensors.append((to_tensor(mask) > 0.5).float())
+    return torch.stack(images), (torch.stack(mask_tensors) if masks is not None else None)
+
+
+def choose_score(conf: dict[str, Any], has_masks: bool, labelled: bool) -> str:
+    """``validation.score``; ``auto``: PCK@10 with keypoints, else the measured label-free default."""
+    name = conf["validation"]["score"]
+    if name == "auto":
+        return "pck@10" if labelled else DEFAULT_SCORE
+    known = LABEL_FREE_SCORES + LABELLED_SCORES
+    if name not in known:
+        raise ValueError(f"validation.score must be auto or one of {', '.join(known)}; got {name!r}")
+    if name in LABELLED_SCORES and not labelled:
+        raise ValueError(f"validation.score {name!r} needs labelled keypoints (validation.keypoints, --val-keypoints)")
+    if (name.endswith("_fg") or name == "fg_to_fg") and not has_masks:
+        raise ValueError(f"validation.score {name!r} needs foreground masks (data.masks, --masks)")
+    return name
+
+
+def build_validation(conf: dict[str, Any], dataset, out: Path) -> Validation | None:
+    """The validation of a run, or None when it has none. Holds the images out of ``dataset``
+    (an ``UnorderedImageDataset``: its ``keep_images``) and writes ``out/split.json``; a resumed
+    run reads the split back from that file, so it holds out the same images."""
+    v = conf["validation"]
+    every = int(conf["trainer"]["checkpoint_every"])
+    size = tuple(conf["data"]["size"])
+    keypoints = None
+    if v["keypoints"]:
+        from cyclecorr.eval.datasets import load_dataset
+
+        keypoints = load_dataset("coco", v["keypoints"])
+        if not keypoints.pairs:
+            raise ValueError(f"{v['keypoints']}: no keypoint pairs to validate with")
+        keypoints.limit_pairs(v["max_pairs"], seed=0)
+    held_paths: list[Path] = []
+    held_masks: list[Path] | None = None
+    if v["root"]:
+        from cyclecorr.data.images import find_images
+
+        held_paths = find_images(v["root"])
+        if len(held_paths) < 2:
+            raise ValueError(f"validation folder {v['root']}: needs at least 2 images, found {len(held_paths)}")
+    elif conf["data"]["kind"] == "unordered" and hasattr(dataset, "keep_images") and v["fraction"] > 0:
+        held_paths, held_masks = _split(dataset, conf, out)
+    if not held_paths and keypoints is None:
+        return None
+    triplets = None
+    if held_paths:
+        use = slice(0, int(v["max_images"]))
+        images, masks = _load_held_out(held_paths[use], held_masks[use] if held_masks else None, size)
+        triplets = build_triplets(images, masks, conf["augment"], int(v["points"]), int(conf["trainer"]["seed"]))
+    score = choose_score(conf, triplets is not None and triplets.masks is not None, keypoints is not None)
+    if triplets is None and score not in LABELLED_SCORES:
+        raise ValueError(f"validation.score {score!r} needs held-out images")
+    resize = v["resize"] if v["resize"] else max(size)
+    log.info("validation every %d steps on %s; selecting by %s", every,
+             ", ".join(filter(None, [f"{len(held_paths)} held-out images" if held_paths else "",
+                                     f"{len(keypoints.pairs)} labelled pairs" if keypoints else ""])), score)
+    return Validation(out, score, every, triplets, float(v["radius"]), keypoints, resize, int(v["patience"]),
+                      bool(v["save_models"]), held_out=len(held_paths))
+
+
+def _split(dataset, conf: dict[str, Any], out: Path) -> tuple[list[Path], list[Path] | None]:
+    v = conf["validation"]
+    paths = [Path(p) for p in dataset.paths]
+    split_file = out / "split.json"
+    if split_file.is_file():
+        held = {str(p) for p in json.loads(split_file.read_text())["validation"]}
+        held_idx = [i for i, p in enumerate(paths) if str(p) in held]
+        train_idx = [i for i, p in enumerate(paths) if str(p) not in held]
+    else:
+        train_idx, held_idx = split_holdout(len(paths), float(v["fraction"]), int(v["min_images"]),
+                                            int(conf["trainer"]["seed"]))
+    if not held_idx:
+        log.warning("validation off: %d images are too few to hold out %d (validation.min_images) and train "
+                    "on the rest", len(paths), int(v["min_images"]))
+        return [], None
+    masks = getattr(dataset, "mask_paths", None)
+    held_paths = [paths[i] for i in held_idx]
+    held_masks = [masks[i] for i in held_idx] if masks is not None else None
+    dataset.keep_images(train_idx)
+    out.mkdir(parents=True, exist_ok=True)
+    if not split_file.is_file():
+        write_split(split_file, [paths[i] for i in train_idx], held_paths, int(conf["trainer"]["seed"]),
+                    str(conf["data"]["root"]))
+    log.info("held out %d of %d images for validation (never trained on; %s)", len(held_paths), len(paths), split_file)
+    return held_paths, held_masks

@@ -1,0 +1,297 @@
+"""Validation during training: the split, the label-free scores, keeping the best model, labels."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import lightning.pytorch as pl
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from cyclecorr.data.folder import UnorderedImageDataset
+from cyclecorr.models import create_model, load_model, save_model
+from cyclecorr.train.config import build_config, parse_override
+from cyclecorr.train.run import train
+from cyclecorr.train.validation import (
+    build_triplets,
+    build_validation,
+    label_free_scores,
+    split_holdout,
+    summary_sentence,
+)
+
+
+@pytest.fixture(scope="module")
+def photo_set(photo_folder, tmp_path_factory) -> Path:
+    """Twelve different images: four crops of each of three photos."""
+    out = tmp_path_factory.mktemp("photo_set")
+    for name in ("astronaut", "coffee", "chelsea"):
+        image = np.asarray(Image.open(photo_folder / f"{name}.png").convert("RGB"))
+        h, w = image.shape[:2]
+        for k, (y, x) in enumerate([(0, 0), (0, w // 4), (h // 4, 0), (h // 4, w // 4)]):
+            Image.fromarray(image[y : y + 3 * h // 4, x : x + 3 * w // 4]).save(out / f"{name}-{k}.png")
+    return out
+
+
+def conf_for(data: Path, out: Path, *sets: str) -> dict:
+    overrides = [
+        "data.size=[64, 80]", "data.num_workers=0", "trainer.batch_size=2", "trainer.batches_per_epoch=6",
+        "trainer.epochs=1", "trainer.log_every=1", "trainer.progress_bar=false", "trainer.checkpoint_every=2",
+        "sampling.num_points=64", "validation.points=64", "optim.lr=1.0e-3", "loss.name=identical",
+    ] + list(sets)
+    conf = build_config("cpu", [parse_override(o) for o in overrides])
+    conf["data"]["root"], conf["out"] = str(data), str(out)
+    return conf
+
+
+def start_model(path: Path) -> Path:
+    torch.manual_seed(0)
+    return save_model(create_model("efficientnet_lite0", dim=64, pretrained=True), path)
+
+
+def metrics(out: Path) -> list[dict[str, str]]:
+    rows = []
+    for path in sorted((out / "csv").glob("version_*/metrics.csv")):
+        with open(path) as f:
+            rows += list(csv.DictReader(f))
+    return rows
+
+
+def same_weights(a: Path, b: Path) -> bool:
+    sa, sb = load_model(a).state_dict(), load_model(b).state_dict()
+    return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
+
+
+# -- the split ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("count, fraction, expected", [(100, 0.1, 10), (20, 0.1, 4), (12, 0.1, 3), (7, 0.1, 0),
+                                                        (100, 0.0, 0), (40, 0.5, 20)])
+def test_split_sizes(count, fraction, expected):
+    train_idx, held = split_holdout(count, fraction, minimum=4, seed=0)
+    assert len(held) == expected
+    assert sorted(train_idx + held) == list(range(count))
+    assert split_holdout(count, fraction, 4, seed=0) == (train_idx, held)  # seeded
+    if expected:
+        assert split_holdout(count, fraction, 4, seed=1)[1] != held
+
+
+def test_split_rejects_a_bad_fraction():
+    with pytest.raises(ValueError, match="validation.fraction"):
+        split_holdout(10, 1.0, 4, 0)
+
+
+def test_held_out_images_are_never_trained_on(photo_set, tmp_path):
+    class Seen(pl.Callback):
+        paths: set[str] = set()
+
+        def on_train_batch_start(self, trainer, module, batch, batch_idx):
+            self.paths.update(batch["path_a"])
+            self.paths.update(batch["path_b"])
+
+    seen = Seen()
+    train(conf_for(photo_set, tmp_path, "trainer.max_steps=6"), resume=None, extra_callbacks=[seen])
+    split = json.loads((tmp_path / "split.json").read_text())
+    assert len(split["validation"]) == 3 and len(split["train"]) == 9
+    assert not seen.paths & set(split["validation"])
+    assert seen.paths <= set(split["train"])
+    assert set(split["train"]) | set(split["validation"]) == {str(p) for p in sorted(photo_set.glob("*.png"))}
+
+
+# -- the scores ---------------------------------------------------------------------------------
+class PositionCode(torch.nn.Module):
+    """Descriptors that encode the cell's position in the image, smoothly (nearest neighbours of
+    interpolated descriptors are neighbouring cells): the static-scene shortcut, made exact."""
+
+    stride = 8
+
+    def __init__(self):
+        super().__init__()
+        self.w = torch.nn.Parameter(torch.zeros(1))  # the scorer reads the device from a parameter
+
+    def forward(self, images):
+        b, _, h, w = images.shape
+        ys, xs = torch.meshgrid(torch.arange(h // 8.0), torch.arange(w // 8.0), indexing="ij")
+        a, c = 2.5 / (w // 8), 2.5 / (h // 8)  # less than a full turn over the image: unique codes
+        code = torch.stack([torch.cos(a * xs), torch.sin(a * xs), torch.cos(c * ys), torch.sin(c * ys)])
+        return torch.nn.functional.normalize(code, dim=0).expand(b, -1, -1, -1)
+
+
+def test_scores_of_a_position_code_with_and_without_a_warp():
+    torch.manual_seed(0)
+    images = torch.rand(3, 3, 64, 96)
+    off = {"affine": {"enabled": False}, "perspective": {"enabled": False}, "color": {"enabled": False}}
+    scores = label_free_scores(PositionCode(), build_triplets(images, None, off, 60, seed=0), radius=8.0)
+    # No augmentation: A^ = A and every image has the same codes, so every cycle closes.
+    assert scores == {"cycle": 1.0, "mutual": 1.0, "identical": 1.0}  # no masks: no foreground scores
+    turn = {"affine": {"degrees": 180.0, "translate": 0.0, "scale": [1.0, 1.0]}, "perspective": {"enabled": False},
+            "color": {"enabled": False}}
+    warped = label_free_scores(PositionCode(), build_triplets(images, None, turn, 60, seed=0), radius=8.0)
+    # Rotated copies: position is no longer the content, and the scores that use A^ see it.
+    assert warped["mutual"] == 1.0
+    assert warped["identical"] < 0.5 and warped["cycle"] < 0.5
+
+
+def test_fg_to_fg_detects_the_static_shortcut():
+    """A position code sends A's object points to the same place in B: on B's object when the
+    objects stand at the same place, on B's background when they moved."""
+    torch.manual_seed(0)
+    images = torch.rand(2, 3, 64, 64)
+    off = {"affine": {"enabled": False}, "perspective": {"enabled": False}, "color": {"enabled": False}}
+    same = torch.zeros(2, 1, 64, 64)
+    same[:, :, :24] = 1.0  # both objects in the top rows
+    moved = same.clone()
+    moved[1] = moved[1].flip(1)  # B's object in the bottom rows
+    stayed = label_free_scores(PositionCode(), build_triplets(images, same, off, 60, seed=0), radius=8.0)
+    shortcut = label_free_scores(PositionCode(), build_triplets(images, moved, off, 60, seed=0), radius=8.0)
+    assert {"fg_to_fg", "cycle_fg", "mutual_fg", "identical_fg"} <= set(stayed)
+    assert stayed["fg_to_fg"] == 1.0 and shortcut["fg_to_fg"] == 0.0
+    assert shortcut["cycle_fg"] == 1.0  # the cycle itself is closed all the same
+
+
+# -- keeping the best ---------------------------------------------------------------------------
+def test_step_zero_validation_equals_scoring_the_start(photo_set, tmp_path):
+    start = start_model(tmp_path / "start.safetensors")
+    conf = conf_for(photo_set, tmp_path / "run", "trainer.max_steps=2", f"init={start}")
+    train(conf, resume=None)
+    history = json.loads((tmp_path / "run" / "summary.json").read_text())["history"]
+    assert history[0]["step"] == 0
+    # The same validation built anew (it reads the run's split back) scores the start model.
+    dataset = UnorderedImageDataset(photo_set, size=(64, 80))
+    validation = build_validation(conf, dataset, tmp_path / "run")
+    expected = label_free_scores(load_model(start), validation.triplets, validation.radius)
+    for key, value in expected.items():
+        assert history[0][key] == pytest.approx(value, abs=1e-6), key
+    assert len(dataset.paths) == 9  # build_validation held the same three images out again
+
+
+def test_a_run_made_worse_writes_the_start_and_says_so(photo_set, tmp_path):
+    start = start_model(tmp_path / "start.safetensors")
+    # A destructive learning rate: augmentation invariance (the identical score) falls at once.
+    conf = conf_for(photo_set, tmp_path / "run", "trainer.max_steps=4", "optim.lr=0.5", f"init={start}",
+                    "validation.score=identical")
+    train(conf, resume=None)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["written"] == "start"
+    assert summary["sentence"].startswith("training did not improve on the start")
+    assert summary["last"]["value"] < summary["start"]
+    assert same_weights(tmp_path / "run" / "model.safetensors", start)
+    assert not same_weights(tmp_path / "run" / "last.safetensors", start)
+    logged = [float(r["val/identical"]) for r in metrics(tmp_path / "run") if r.get("val/identical")]
+    assert len(logged) == 3  # steps 0, 2, 4, in the CSV log
+
+
+def test_an_improving_run_writes_a_later_step(photo_set, tmp_path):
+    # A random network is far from invariant to the augmentation: identical-view training fixes that.
+    conf = conf_for(photo_set, tmp_path, "trainer.max_steps=12", "trainer.batches_per_epoch=12",
+                    "trainer.checkpoint_every=6", "model.pretrained=false", "validation.score=identical")
+    train(conf, resume=None)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["best"]["step"] > 0 and summary["written"] == f"step {summary['best']['step']}"
+    assert summary["best"]["value"] > summary["start"]
+    assert "improved the identical score" in summary["sentence"]
+    best = next(h for h in summary["history"] if h["step"] == summary["best"]["step"])
+    assert best["identical"] == max(h["identical"] for h in summary["history"])
+
+
+def test_early_stop_after_patience(photo_set, tmp_path):
+    start = start_model(tmp_path / "start.safetensors")
+    conf = conf_for(photo_set, tmp_path / "run", "trainer.max_steps=6", "optim.lr=0.5", "validation.patience=1",
+                    f"init={start}", "validation.score=identical")
+    train(conf, resume=None)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["last"]["step"] == 2  # the first validation without improvement stopped it
+
+
+class Crash(pl.Callback):
+    def on_train_batch_start(self, trainer, module, batch, batch_idx):
+        if trainer.global_step == 3:
+            raise RuntimeError("simulated crash")
+
+
+def test_resume_keeps_the_best_so_far(photo_set, tmp_path):
+    start = start_model(tmp_path / "start.safetensors")
+    conf = conf_for(photo_set, tmp_path / "run", "trainer.max_steps=6", "optim.lr=0.5", f"init={start}",
+                    "validation.score=identical")
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(conf, resume=None, extra_callbacks=[Crash()])
+    train(conf, resume="auto")
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert [h["step"] for h in summary["history"]] == [0, 2, 4, 6]  # nothing scored twice, nothing lost
+    assert summary["written"] == "start" and same_weights(tmp_path / "run" / "model.safetensors", start)
+
+
+def test_validation_off_writes_the_last_model(photo_set, tmp_path):
+    train(conf_for(photo_set, tmp_path, "trainer.max_steps=2", "validation.fraction=0"), resume=None)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["written"] == "last" and not (tmp_path / "split.json").exists()
+    assert same_weights(tmp_path / "model.safetensors", tmp_path / "last.safetensors")
+
+
+def test_a_separate_validation_folder(photo_set, photo_folder, tmp_path):
+    conf = conf_for(photo_set, tmp_path, "trainer.max_steps=2", f"validation.root={photo_folder}")
+    train(conf, resume=None)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["held_out_images"] == len(list(photo_folder.glob("*.png")))
+    assert not (tmp_path / "split.json").exists()  # nothing held out of the training set
+
+
+def test_bad_score_names_are_errors(photo_set, tmp_path):
+    with pytest.raises(ValueError, match="validation.score"):
+        train(conf_for(photo_set, tmp_path, "trainer.max_steps=1", "validation.score=nope"), resume=None)
+    with pytest.raises(ValueError, match="needs foreground masks"):
+        train(conf_for(photo_set, tmp_path / "b", "trainer.max_steps=1", "validation.score=fg_to_fg"), resume=None)
+
+
+# -- labelled validation ------------------------------------------------------------------------
+def shifted_coco(photo_folder: Path, out: Path) -> Path:
+    """Two images, the second the first shifted by (12, 8) pixels, with 16 keypoints of one object."""
+    out.mkdir(parents=True, exist_ok=True)
+    image = np.asarray(Image.open(photo_folder / "astronaut.png").convert("RGB"))[:200, :240]
+    Image.fromarray(image[8:, 12:]).save(out / "a.png")  # a = image shifted: a(x, y) = image(x + 12, y + 8)
+    Image.fromarray(image[:-8, :-12]).save(out / "b.png")  # b(x, y) = image(x, y)
+    xs, ys = np.meshgrid(np.linspace(30, 190, 4), np.linspace(30, 150, 4))
+    pts_a = np.stack([xs.ravel(), ys.ravel()], -1)
+    pts_b = pts_a + [12, 8]
+
+    def kps(points):
+        return [float(v) for x, y in points + 0.5 for v in (x, y, 2)]  # COCO: corner origin
+
+    coco = {
+        "images": [{"id": 1, "file_name": "a.png", "width": 228, "height": 192},
+                   {"id": 2, "file_name": "b.png", "width": 228, "height": 192}],
+        "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "keypoints": kps(pts_a)},
+                        {"id": 2, "image_id": 2, "category_id": 1, "keypoints": kps(pts_b)}],
+        "categories": [{"id": 1, "name": "poster", "keypoints": [f"k{i}" for i in range(16)]}],
+    }
+    path = out / "annotations.json"
+    path.write_text(json.dumps(coco))
+    return path
+
+
+def test_val_keypoints_selects_by_pck_and_logs_it(photo_set, photo_folder, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    coco = shifted_coco(photo_folder, tmp_path / "coco")
+    conf = conf_for(photo_set, tmp_path / "run", "trainer.max_steps=2", f"validation.keypoints={coco}",
+                    "validation.fraction=0")
+    train(conf, resume=None)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["score"] == "pck@10"
+    assert all(0.0 <= h["pck@10"] <= 1.0 and "auc" in h for h in summary["history"])
+    assert summary["start"] > 0.5  # ImageNet features find a pure shift
+    logged = [float(r["val/pck@10"]) for r in metrics(tmp_path / "run") if r.get("val/pck@10")]
+    assert logged == pytest.approx([h["pck@10"] for h in summary["history"]])
+    events = EventAccumulator(str(tmp_path / "run" / "tb"), size_guidance={"images": 0})
+    events.Reload()
+    assert "val/heatmap" in events.Tags()["images"]
+
+
+def test_summary_sentences():
+    assert summary_sentence("cycle", 0.5, 0.5, 0, 0.4, 100) == (
+        "training did not improve on the start by the cycle score (0.500) (last: 0.400 at step 100, in "
+        "last.safetensors); wrote the start")
+    assert summary_sentence("cycle", 0.5, 0.6, 50, 0.6, 50) == (
+        "training improved the cycle score from 0.500 to 0.600 at step 50; wrote that model")
