@@ -11,15 +11,15 @@ HELP = "evaluate descriptor methods on annotated keypoints (PCK, AUC, normalised
 
 
 def _key_value(text: str) -> tuple[str, object]:
-    import yaml
+    from cyclecorr.utils import load_yaml
 
     if "=" not in text:
         raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
     key, value = text.split("=", 1)
     try:
-        parsed = yaml.safe_load(value) if value else None
-    except yaml.YAMLError:
-        parsed = value
+        parsed = load_yaml(value, text) if value else None  # the config loader: 1e-3 is a float
+    except ValueError:
+        parsed = value  # not YAML: the plain string (paths, names)
     return key.strip(), parsed
 
 
@@ -69,11 +69,26 @@ def run(args: argparse.Namespace) -> int:
     from cyclecorr.eval.matching import evaluate
     from cyclecorr.eval.methods import create_method
     from cyclecorr.eval.report import FILES, rich_table, write_report
+    from cyclecorr.models.checkpoint import check_model_file
+    from cyclecorr.utils import check_output_dir
 
     console = Console()
     if not console.is_terminal:  # pipes and logs: do not squeeze the table to 80 columns
         console = Console(width=160)
     logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING, format="%(message)s", stream=sys.stderr)
+    # before any work: an unusable --out, or checkpoint files that cannot load (those are skipped
+    # like any failing method, but known before the dataset is read)
+    check_output_dir(args.out, "output folder (--out)")
+    failed: dict[str, str] = {}
+    for name in args.method:
+        if Path(name).exists() or name.endswith((".safetensors", ".ckpt")):
+            try:
+                check_model_file(name)
+            except (ValueError, FileNotFoundError) as err:
+                console.print(f"[red]method {name}: skipped: {err}[/red]")
+                failed[name] = str(err)
+    if len(failed) == len(args.method):
+        raise ValueError(f"no method can be evaluated: {'; '.join(failed.values())}")
     data_opts = {key.replace("-", "_"): value for key, value in args.data_opt}
     known = getattr(loader_class(args.format), "default_conf", {})
     # loaders that sample (pairs, query points) get the seed; those that can cap pairs before the
@@ -88,8 +103,10 @@ def run(args: argparse.Namespace) -> int:
     if not dataset.pairs:
         raise ValueError(f"{args.data}: no usable pair ({dict(dataset.skipped.counts)})")
 
-    results, failed = [], {}
+    results = []
     for name in args.method:
+        if name in failed:
+            continue
         try:
             method = create_method(name, args.device, **_method_options(args.method_opt, name))
         except (ValueError, KeyError, FileNotFoundError, RuntimeError, TypeError) as err:

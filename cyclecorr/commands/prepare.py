@@ -28,7 +28,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
     from cyclecorr.data.prepare import prepare
+    from cyclecorr.utils import check_output_dir
+
+    # before reading the video: the output must be a folder, and its parent must take the
+    # temporary folder that is renamed to it at the end
+    out = Path(args.output).resolve()
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"the output folder {args.output} is an existing file, not a folder: choose another path")
+    check_output_dir(out.parent, f"folder that holds the output {args.output}")
 
     conf = {
         "stride": args.stride,

@@ -29,16 +29,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--strategy", help="auto, ddp, ... (Lightning strategies; ddp for multi-GPU/multi-node)")
     p.add_argument("--accelerator", help="auto, cpu, gpu")
     p.add_argument("--masks", help="folder of foreground masks (same stems as the images)")
+    p.add_argument("--pattern", metavar="GLOB",
+                   help="only image files whose name matches this shell pattern, e.g. '*.color.jpg' in an RGB-D folder")
     p.add_argument("--foreground-fraction", type=float, help="fraction of points drawn on the foreground")
     p.add_argument("--resume", default="auto", help="auto (default: continue OUT/checkpoints/last.ckpt), a .ckpt path, or none")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config value, e.g. loss.quantile=0.5")
     p.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
 
 
+# config key -> the option that sets it, so a bad value names what the user typed
+FLAGS = {
+    "data.root": "--data", "loss.name": "--loss", "out": "--out", "data.kind": "--kind",
+    "model.backbone": "--backbone", "init": "--init", "data.size": "--size", "trainer.max_steps": "--steps",
+    "trainer.epochs": "--epochs", "trainer.batches_per_epoch": "--batches-per-epoch",
+    "trainer.batch_size": "--batch-size", "optim.lr": "--lr", "trainer.devices": "--devices",
+    "trainer.num_nodes": "--num-nodes", "trainer.strategy": "--strategy", "trainer.accelerator": "--accelerator",
+    "data.masks": "--masks", "data.pattern": "--pattern", "sampling.foreground_fraction": "--foreground-fraction",
+}
+
+
 def run(args: argparse.Namespace) -> int:
     import yaml
 
     from cyclecorr.train.config import build_config, nested, parse_override
+    from cyclecorr.utils import ConfigValueError, check_output_dir
 
     shortcuts = {
         "data.root": args.data,
@@ -59,13 +73,26 @@ def run(args: argparse.Namespace) -> int:
         "trainer.accelerator": args.accelerator,
         "data.masks": args.masks,
         "sampling.foreground_fraction": args.foreground_fraction,
+        "data.pattern": args.pattern,
     }
+    given = {key for key, value in shortcuts.items() if value is not None}
     overrides = [nested(key, value) for key, value in shortcuts.items() if value is not None]
     overrides += [parse_override(item) for item in args.set]
-    conf = build_config(args.config, overrides)
+    try:
+        conf = build_config(args.config, overrides)
+    except ConfigValueError as err:
+        if err.key in given:
+            raise ConfigValueError(f"{FLAGS[err.key]}: {err}", err.key) from None
+        raise
     if args.print_config:
         print(yaml.safe_dump(conf, sort_keys=False))
         return 0
+    # fail on a bad output folder or start model now, not after the data scan or the first epoch
+    check_output_dir(conf["out"], "output folder (--out)")
+    if conf["init"]:
+        from cyclecorr.models.checkpoint import check_weights_file
+
+        check_weights_file(conf["init"])
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from cyclecorr.train.run import train
 

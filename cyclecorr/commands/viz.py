@@ -42,7 +42,13 @@ def run(args: argparse.Namespace) -> int:
 
     from cyclecorr.api import DescriptorModel
     from cyclecorr.data.images import load_image
+    from cyclecorr.utils import check_output_dir, check_output_file
 
+    # the output first: a bad --out should not cost a model load and a forward pass
+    if args.what == "pca":
+        check_output_dir(args.out, "output folder (--out)")
+    else:
+        check_output_file(args.out, "output file (--out)")
     model = DescriptorModel.load(args.model, device=args.device)
     if args.what == "heatmap":
         from cyclecorr.viz.heatmap import plot_matching_heatmaps

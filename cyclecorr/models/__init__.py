@@ -12,7 +12,16 @@ from pathlib import Path
 from typing import Any
 
 from cyclecorr.models.backbones import Backbone, create_backbone, list_backbones, register_backbone
-from cyclecorr.models.checkpoint import load_model, read_checkpoint_info, save_model
+from cyclecorr.models.checkpoint import (
+    CheckpointError,
+    check_model_file,
+    check_weights_file,
+    load_model,
+    load_state_dict_file,
+    read_checkpoint_info,
+    read_training_checkpoint,
+    save_model,
+)
 from cyclecorr.models.descriptor import DescriptorNet, upsample_descriptors
 
 
@@ -50,6 +59,11 @@ __all__ = [
     "list_models",
     "load_model",
     "read_checkpoint_info",
+    "read_training_checkpoint",
+    "check_weights_file",
+    "check_model_file",
+    "load_state_dict_file",
+    "CheckpointError",
     "register_backbone",
     "save_model",
     "upsample_descriptors",

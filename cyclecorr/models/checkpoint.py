@@ -13,6 +13,8 @@ Loading needs only :mod:`cyclecorr.models` (no training code) and never unpickle
 from __future__ import annotations
 
 import json
+import re
+import warnings
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -21,6 +23,127 @@ import torch
 FORMAT_NAME = "cyclecorr-descriptor"
 FORMAT_VERSION = 1
 DEFAULT_FILENAME = "model.safetensors"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used: the message names the file and what is wrong."""
+
+    def __init__(self, path: str | Path, problem: str) -> None:
+        super().__init__(f"{path}: {problem}")
+        self.path = Path(path)
+        self.problem = problem
+
+
+def _check_file(path: Path, what: str) -> None:
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: {what} not found")
+    if not path.is_file():
+        raise CheckpointError(path, f"is not a file ({what} expected)")
+    if path.stat().st_size == 0:
+        raise CheckpointError(path, f"is empty (0 bytes): not a {what}; was it written completely?")
+
+
+def read_training_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load a Lightning training checkpoint (``.ckpt``) safely and check it holds model weights.
+
+    Loads with ``torch.load(weights_only=True)``: tensors and plain containers only, never code.
+    Returns the checkpoint dict. Raises ``FileNotFoundError`` for a missing file and
+    :class:`CheckpointError` (a ``ValueError``) naming the file for an empty, truncated or
+    corrupted file, a pickle holding other objects or code, or one without ``state_dict`` /
+    ``model.*`` tensors.
+    """
+    path = Path(path)
+    _check_file(path, "training checkpoint")
+    try:
+        with warnings.catch_warnings():  # torch warns about pickle protocols of foreign files
+            warnings.simplefilter("ignore")
+            ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except EOFError:
+        raise CheckpointError(path, "ends too early (truncated): not a complete training checkpoint") from None
+    except RuntimeError as err:  # torch's zip reader: truncated or not a torch file
+        first = (str(err).splitlines() or [type(err).__name__])[0].split(". ")[0]
+        raise CheckpointError(path, f"is truncated or not a torch checkpoint ({first[:160]})") from None
+    except Exception as err:  # noqa: BLE001 - pickle.UnpicklingError and friends from any file content
+        text = str(err)
+        found = re.search(r"GLOBAL (\S+)", text)
+        if found:
+            raise CheckpointError(
+                path,
+                f"holds Python objects or code ({found.group(1)}) that a weights-only load refuses; cyclecorr "
+                "never unpickles code from checkpoints: use a checkpoint of tensors only, or model.safetensors",
+            ) from None
+        detail = next((line.strip() for line in text.splitlines() if line.strip().startswith("Unsupported")),
+                      type(err).__name__)
+        raise CheckpointError(
+            path, f"a weights-only load refuses it ({detail[:120]}): the file is corrupted, not a torch "
+            "checkpoint, or a pickle of Python objects (which cyclecorr never unpickles)",
+        ) from None
+    if not isinstance(ckpt, Mapping) or not isinstance(ckpt.get("state_dict"), Mapping):
+        kind = f"keys {sorted(map(str, ckpt))[:8]}" if isinstance(ckpt, Mapping) else type(ckpt).__name__
+        raise CheckpointError(path, f"has no 'state_dict' ({kind}): not a cyclecorr training checkpoint")
+    model = {k: v for k, v in ckpt["state_dict"].items() if str(k).startswith("model.")}
+    if not model:
+        raise CheckpointError(path, "its state_dict holds no model.* weights: not a cyclecorr training checkpoint")
+    bad = [k for k, v in model.items() if not isinstance(v, torch.Tensor)]
+    if bad:
+        raise CheckpointError(path, f"state_dict entries that are not tensors: {bad[:5]}")
+    return dict(ckpt)
+
+
+def _check_safetensors(path: Path) -> None:
+    """Open the header and every tensor of a ``.safetensors`` file (CheckpointError if it fails)."""
+    from safetensors import safe_open
+
+    _check_file(path, "safetensors file")
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            keys = list(f.keys())
+    except Exception as err:  # noqa: BLE001 - safetensors raises its own error types
+        raise CheckpointError(path, f"is truncated or not a safetensors file ({err})") from None
+    if not keys:
+        raise CheckpointError(path, "holds no tensors")
+
+
+def check_weights_file(path: str | Path) -> str:
+    """Check that ``path`` is a usable start model for training or a model for evaluation.
+
+    Accepts a cyclecorr ``.safetensors`` checkpoint (or its folder), a training ``.ckpt``, or a
+    plain ``.safetensors`` state dict; returns which (``"model"``, ``"training"``, ``"state_dict"``).
+    Raises ``FileNotFoundError`` or :class:`CheckpointError` naming the file and the problem.
+    """
+    p = Path(path)
+    if p.suffix == ".ckpt":
+        read_training_checkpoint(p)
+        return "training"
+    resolved = _resolve(p, for_writing=False)
+    _check_safetensors(resolved)
+    if resolved.suffix == ".safetensors" or p.is_dir():
+        read_checkpoint_info(resolved)
+        return "model"
+    return "state_dict"
+
+
+def check_model_file(path: str | Path) -> dict[str, Any]:
+    """Check a cyclecorr model checkpoint (``.safetensors`` or its folder) without building the
+    network: header, metadata and that every tensor is present. Returns :func:`read_checkpoint_info`."""
+    info = read_checkpoint_info(path)
+    _check_safetensors(Path(info["path"]))
+    return info
+
+
+def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
+    """The network weights in ``path`` (as :func:`check_weights_file` accepts), without the
+    ``model.`` prefix of training checkpoints; errors as there."""
+    p = Path(path)
+    kind = check_weights_file(p)
+    if kind == "training":
+        state = read_training_checkpoint(p)["state_dict"]
+        return {k[len("model.") :]: v for k, v in state.items() if k.startswith("model.")}
+    if kind == "model":
+        return load_model(p).state_dict()
+    from safetensors.torch import load_file
+
+    return load_file(str(p))
 
 
 def _version() -> str:
@@ -91,14 +214,21 @@ def read_checkpoint_info(path: str | Path) -> dict[str, Any]:
     path = _resolve(path, for_writing=False)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint not found")
+    if path.suffix == ".ckpt":
+        raise CheckpointError(
+            path, "is a training checkpoint (.ckpt); models are loaded from the model.safetensors file "
+            "written beside it in the run folder"
+        )
+    if path.stat().st_size == 0:
+        raise CheckpointError(path, "is empty (0 bytes): not a cyclecorr checkpoint; was it written completely?")
     try:
         with safe_open(str(path), framework="pt", device="cpu") as f:
             metadata = f.metadata()
     except Exception as e:  # noqa: BLE001 - safetensors raises its own error types
-        raise ValueError(f"{path}: not a safetensors file ({type(e).__name__}: {e})") from e
+        raise CheckpointError(path, f"is truncated or not a safetensors file ({type(e).__name__}: {e})") from None
     if not metadata or "format" not in metadata:
-        raise ValueError(
-            f"{path}: safetensors file without cyclecorr metadata (no 'format' entry); "
+        raise CheckpointError(
+            path, "safetensors file without cyclecorr metadata (no 'format' entry); "
             f"it is not a {FORMAT_NAME} checkpoint written by cyclecorr.models.save_model"
         )
     if metadata["format"] != FORMAT_NAME:
@@ -150,7 +280,10 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
         model = DescriptorNet(info["config"], pretrained=False)
     except Exception as e:  # noqa: BLE001 - bad config in a file
         raise ValueError(f"{path}: cannot build the model from its config {info['config']} ({e})") from e
-    state = load_file(str(path), device="cpu")
+    try:
+        state = load_file(str(path), device="cpu")
+    except Exception as e:  # noqa: BLE001 - a header that reads but tensor data that does not
+        raise CheckpointError(path, f"tensor data cannot be read ({type(e).__name__}: {e})") from None
     missing, unexpected, shapes = state_dict_differences(model.state_dict(), state)
     if missing or unexpected or shapes:
         problems = [f"missing tensors: {short_list(missing, 5)}" if missing else "",

@@ -4,19 +4,19 @@ A configuration is a nested dict. ``DEFAULT_CONF`` holds the paper's settings; t
 ``cyclecorr/configs/`` (``paper.yaml``: GPU, ResNet-50; ``cpu.yaml``: EfficientNet-Lite0, small
 images, a CPU learning rate; ``fixed-camera.yaml``: the static-background remedies, layered over
 one of the others) override parts of it, and ``--set key.sub=value`` overrides single
-values. Unknown keys are errors.
+values. Unknown keys are errors, and every value is checked when the configuration is built: its
+type against the default's (``CONF_TYPES`` lists the keys that take several types) and its range
+(``RANGE_RULES``), so a bad value fails before any work with a message naming the key.
 """
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
-
-import yaml
+from typing import Any, Callable
 
 from cyclecorr.geometry.augment import PairAugmentation
-from cyclecorr.utils import merge_conf
+from cyclecorr.utils import ConfigKeyError, ConfigValueError, load_yaml, merge_conf
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
@@ -53,6 +53,7 @@ DEFAULT_CONF: dict[str, Any] = {
         "size": [480, 640],  # training resolution (H, W): keep aspect, scale to cover, crop
         "pairs": None,  # optional pair list file (unordered kind)
         "masks": None,  # optional folder of foreground masks (same file stems)
+        "pattern": None,  # only files whose name matches this shell pattern, e.g. "*.color.jpg"
         "verify": True,  # decode every image at start: unreadable files are skipped and counted
         "num_workers": 2,
         "rgbd": {"gaps": [1, 10], "points": 500},
@@ -100,14 +101,114 @@ DEFAULT_CONF: dict[str, Any] = {
 
 PRESETS = ("paper", "cpu", "fixed-camera")
 
+_NONE = type(None)
+# Keys that legitimately take several types; every other key takes the type of its default (any
+# type where the default is None).
+CONF_TYPES: dict[str, tuple[type, ...]] = {
+    "model.weights": (_NONE, str),
+    "data.root": (_NONE, str),
+    "data.pairs": (_NONE, str),
+    "data.masks": (_NONE, str),
+    "data.pattern": (_NONE, str),
+    "data.collage.backgrounds": (_NONE, str),
+    "data.collage.conf": (_NONE, dict),
+    "trainer.precision": (str, int),  # auto, 32-true, 16-mixed, bf16-mixed, 16, 32
+    "trainer.devices": (str, int, list),  # auto, a count, or a list of device ids
+    "init": (_NONE, str),
+}
+
+
+def _interval(low: float | None = None, high: float | None = None, low_open: bool = False,
+              high_open: bool = False) -> tuple[Callable[[Any], bool], str]:
+    """A range rule: (test, description) for numbers in the interval."""
+
+    def test(v: Any) -> bool:
+        return not ((low is not None and (v <= low if low_open else v < low))
+                    or (high is not None and (v >= high if high_open else v > high)))
+
+    if high is None:
+        text = f"{'>' if low_open else '>='} {low}"
+    elif low is None:
+        text = f"{'<' if high_open else '<='} {high}"
+    else:
+        text = f"in {'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
+    return test, text
+
+
+def _one_of(*choices: str) -> tuple[Callable[[Any], bool], str]:
+    return (lambda v: v in choices), "one of " + ", ".join(choices)
+
+
+_POSITIVE = _interval(1)
+_FRACTION = _interval(0, 1)
+# Dotted key -> (test, description), checked by build_config on numbers (and the listed strings).
+RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "model.dim": _POSITIVE,
+    "model.head_init": _one_of("random", "pca"),
+    "model.head_init_batches": _POSITIVE,
+    "model.frozen_fraction": _FRACTION,
+    "loss.name": _one_of("cycle", "identical", "cycle+identical", "distributional"),
+    "loss.temperature": _interval(0, low_open=True),
+    "loss.quantile": _interval(0, 1, low_open=True),
+    "loss.variance_unit": _one_of("cells", "pixels", "normalized"),
+    "loss.weight_identical": _interval(0),
+    "data.kind": _one_of("unordered", "correspondences", "rgbd", "collage"),
+    "data.size": ((lambda v: len(v) == 2 and all(x >= 1 for x in v)), "two positive integers [H, W]"),
+    "data.num_workers": _interval(0),
+    "data.rgbd.points": _POSITIVE,
+    "data.rgbd.gaps": ((lambda v: len(v) > 0 and all(x >= 1 for x in v)), "a non-empty list of positive frame gaps"),
+    "data.collage.points": _POSITIVE,
+    "sampling.num_points": _POSITIVE,
+    "sampling.foreground_fraction": _FRACTION,
+    "background.randomize": _FRACTION,
+    "background.replacement": _one_of("textures", "shifted"),
+    "background.foreground_cycle_dilation": _interval(0),
+    "optim.lr": _interval(0, low_open=True),
+    "optim.weight_decay": _interval(0),
+    "trainer.batch_size": _POSITIVE,
+    "trainer.batches_per_epoch": _POSITIVE,
+    "trainer.epochs": _POSITIVE,
+    "trainer.max_steps": ((lambda v: v == -1 or v >= 1), "-1 (no limit) or >= 1"),
+    "trainer.num_nodes": _POSITIVE,
+    "trainer.checkpoint_every": _POSITIVE,
+    "trainer.log_every": _POSITIVE,
+}
+
+
+def _get(conf: dict[str, Any], key: str) -> Any:
+    for part in key.split("."):
+        if not isinstance(conf, dict) or part not in conf:
+            return None
+        conf = conf[part]
+    return conf
+
+
+def check_ranges(conf: dict[str, Any]) -> None:
+    """Check ``conf`` against ``RANGE_RULES``; ``ConfigValueError`` names the key, value and range."""
+    for key, (test, text) in RANGE_RULES.items():
+        value = _get(conf, key)
+        if value is None or isinstance(value, bool):
+            continue
+        if isinstance(value, str) and not text.startswith("one of"):
+            continue  # a multi-type key's string form (e.g. "auto"): not a number to range-check
+        try:
+            ok = bool(test(value))
+        except TypeError:
+            ok = False
+        if not ok:
+            raise ConfigValueError(f"config {key}: {value!r} is out of range; must be {text}", key)
+
 
 def load_preset(name_or_path: str) -> dict[str, Any]:
     """A preset by name (``paper``, ``cpu``) or a YAML file path."""
     path = CONFIG_DIR / f"{name_or_path}.yaml" if name_or_path in PRESETS else Path(name_or_path)
     if not path.is_file():
         raise FileNotFoundError(f"config {name_or_path!r} not found (presets: {PRESETS}, or a YAML file)")
-    with open(path) as f:
-        conf = yaml.safe_load(f) or {}
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as err:
+        raise ValueError(f"{path}: cannot read the config file ({err})") from None
+    conf = load_yaml(text, str(path)) or {}
     if not isinstance(conf, dict):
         raise ValueError(f"{path}: a config file must hold a mapping, got {type(conf).__name__}")
     return conf
@@ -115,7 +216,10 @@ def load_preset(name_or_path: str) -> dict[str, Any]:
 
 def nested(key: str, value: Any) -> dict[str, Any]:
     """``nested("a.b", 3)`` -> ``{"a": {"b": 3}}``."""
-    *parents, last = key.strip().split(".")
+    parts = key.strip().split(".")
+    if not all(p.strip() for p in parts):
+        raise ValueError(f"config key {key!r}: expected dotted names like loss.quantile")
+    *parents, last = parts
     out: dict[str, Any] = {last: value}
     for part in reversed(parents):
         out = {part: out}
@@ -127,17 +231,28 @@ def parse_override(item: str) -> dict[str, Any]:
     if "=" not in item:
         raise ValueError(f"override {item!r} must look like key.sub=value")
     key, value = item.split("=", 1)
-    return nested(key, yaml.safe_load(value))
+    return nested(key, load_yaml(value, f"--set {item}"))
 
 
 def build_config(
     preset: str | list[str] | tuple[str, ...] | None = None, overrides: list[dict[str, Any]] | None = None
 ) -> dict[str, Any]:
-    """Defaults, then the preset(s) in order, then each override (later wins)."""
+    """Defaults, then the preset(s) in order, then each override (later wins).
+
+    Every value is checked (types against the defaults and ``CONF_TYPES``, then ``RANGE_RULES``):
+    ``KeyError`` for unknown keys, ``ValueError`` (:class:`ConfigValueError`) for bad values; a
+    preset's errors name its file.
+    """
     presets = [preset] if isinstance(preset, str) else list(preset or [])
     conf = merge_conf(DEFAULT_CONF, None)
     for name in presets:
-        conf = merge_conf(conf, load_preset(name))
+        try:
+            conf = merge_conf(conf, load_preset(name), check_types=True, types=CONF_TYPES)
+        except ConfigValueError as err:  # name the file the bad value came from
+            raise ConfigValueError(f"{name}: {err}", err.key) from None
+        except ConfigKeyError as err:
+            raise ConfigKeyError(f"{name}: {err}") from None
     for override in overrides or []:
-        conf = merge_conf(conf, override)
+        conf = merge_conf(conf, override, check_types=True, types=CONF_TYPES)
+    check_ranges(conf)
     return conf

@@ -1,0 +1,109 @@
+"""Configuration checks: YAML 1.2 floats, types against the defaults, ranges, malformed YAML."""
+
+from __future__ import annotations
+
+import pytest
+
+from cyclecorr.cli import main
+from cyclecorr.train.config import CONF_TYPES, DEFAULT_CONF, build_config, load_preset, parse_override
+from cyclecorr.utils import ConfigValueError, load_yaml, merge_conf
+
+
+def test_exponent_floats_are_floats_in_files_and_overrides(tmp_path):
+    path = tmp_path / "lr.yaml"
+    path.write_text("optim: {lr: 3e-4, weight_decay: 1E-2}\nloss: {temperature: .5}\n")
+    conf = build_config(str(path), [parse_override("loss.quantile=5e-1")])
+    assert conf["optim"] == {"lr": 3e-4, "weight_decay": 1e-2}
+    assert conf["loss"]["temperature"] == 0.5 and conf["loss"]["quantile"] == 0.5
+    # the rest of YAML stays as it was: ints, strings, null, bools
+    assert load_yaml("[1, 1_000, abc, null, true, 1.5, -2e3]", "t") == [1, 1000, "abc", None, True, 1.5, -2000.0]
+
+
+def test_ints_become_floats_and_bools_are_not_ints():
+    conf = build_config(None, [parse_override("optim.lr=1"), parse_override("loss.quantile=1")])
+    assert isinstance(conf["optim"]["lr"], float) and conf["optim"]["lr"] == 1.0
+    with pytest.raises(ValueError, match="trainer.batch_size: expected int, got True"):
+        build_config(None, [parse_override("trainer.batch_size=true")])
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("trainer.batch_size=four", r"trainer.batch_size: expected int, got 'four' \(str\)"),
+        ("data={size: {h: 64}}", r"data.size: expected list, got a mapping"),
+        ("data={size: 64}", r"data.size: expected list, got 64"),
+        ("loss=cycle", r"config loss: expected mapping, got 'cycle'"),
+        ("loss.quantile=abc", r"loss.quantile: expected float, got 'abc'"),
+        ("loss.quantile.x=1", r"loss.quantile: .*not a section with sub-keys"),
+        ("data.size=[64, x]", r"data.size: expected a list of int"),
+        ("loss.quantile=0", r"loss.quantile: 0.0 is out of range; must be in \(0, 1\]"),
+        ("loss.quantile=1.5", r"loss.quantile: 1.5 is out of range"),
+        ("optim.lr=-1e-3", r"optim.lr: -0.001 is out of range; must be > 0"),
+        ("trainer.max_steps=0", r"trainer.max_steps: 0 is out of range"),
+        ("loss.name=cycl", r"loss.name: 'cycl' is out of range; must be one of cycle"),
+        ("data.size=[0, 64]", r"data.size: .*two positive integers"),
+    ],
+)
+def test_bad_values_name_key_value_and_type(override, message):
+    with pytest.raises(ConfigValueError, match=message):
+        build_config("cpu", [parse_override(override)])
+
+
+def test_multi_type_keys_are_declared_and_accepted():
+    for override in ("trainer.devices=2", "trainer.devices=auto", "trainer.precision=16",
+                     "trainer.precision=32-true", "data.pairs=pairs.txt", "init=a.ckpt", "init=null",
+                     "data.collage.conf={scenes: 3}", "trainer.max_steps=-1"):
+        build_config("cpu", [parse_override(override)])
+    with pytest.raises(ConfigValueError, match="init: expected null or string, got 3"):
+        build_config(None, [parse_override("init=3")])
+    assert all(k.count(".") <= 2 for k in CONF_TYPES)
+
+
+def test_none_defaults_take_anything_in_plain_merge():
+    assert merge_conf({"a": None}, {"a": [1]}, check_types=True) == {"a": [1]}
+    # without check_types (other modules' option dicts) nothing changes
+    assert merge_conf({"a": 1}, {"a": "x"}) == {"a": "x"}
+
+
+def test_unknown_keys_list_close_matches():
+    with pytest.raises(KeyError, match=r"unknown configuration key 'loss.quantil' \(did you mean 'loss.quantile'"):
+        build_config(None, [parse_override("loss.quantil=0.3")])
+
+
+def test_malformed_yaml_names_file_and_line(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("optim:\n  lr: [1e-3,\nloss: {name: cycle}\n")
+    with pytest.raises(ValueError, match=r"bad.yaml, line \d+, column \d+: malformed YAML"):
+        load_preset(str(path))
+    with pytest.raises(ValueError, match=r"--set loss.quantile=\[1, line 1, column \d+: malformed YAML"):
+        parse_override("loss.quantile=[1")
+    bad_type = tmp_path / "type.yaml"
+    bad_type.write_text("trainer: {batch_size: four}\n")
+    with pytest.raises(ValueError, match=r"type.yaml: config trainer.batch_size"):
+        build_config(str(bad_type))
+
+
+def test_data_pattern_is_a_config_key():
+    assert DEFAULT_CONF["data"]["pattern"] is None
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--batch-size", "0"], "--batch-size: config trainer.batch_size: 0 is out of range; must be >= 1"),
+        (["--set", "optim.lr=abc"], "optim.lr: expected float, got 'abc'"),
+        (["--set", "loss.quantile.x=1"], "not a section"),
+        (["--set", "loss.quantile=[1"], "malformed YAML"),
+        (["--lr", "-1"], "--lr: config optim.lr"),
+    ],
+)
+def test_cli_print_config_runs_the_same_checks(argv, message, capsys):
+    assert main(["train", "--config", "cpu", *argv, "--print-config"]) == 1
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and err.count("\n") == 1
+
+
+def test_cli_print_config_prints_exponent_floats_as_floats(capsys):
+    assert main(["train", "--config", "cpu", "--set", "optim.lr=3e-4", "--pattern", "*.color.jpg", "--print-config"]) == 0
+    out = capsys.readouterr().out
+    assert "lr: 0.0003" in out and "pattern: '*.color.jpg'" in out
