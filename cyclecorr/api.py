@@ -9,6 +9,18 @@
 
 Images may be numpy arrays (H, W, 3) uint8 or float in [0, 1], PIL images, or tensors (3, H, W) /
 (1, 3, H, W) float in [0, 1]. Points are (x, y) pixels, (0, 0) the centre of the top-left pixel.
+
+Input rules (each a ``ValueError`` / ``TypeError`` naming the argument, never a silent result):
+
+* uint8 images are 0-255 (divided by 255), uint16 0-65535; float images (float16, float32,
+  float64; numpy or torch) must lie in [0, 1] (a tolerance of 0.01 is clamped away); a float
+  image with values up to 255 is refused rather than guessed: pass it as uint8 or divide by 255.
+  Floats are converted to float32.
+* images holding NaN or infinite values are refused (all-NaN images included);
+* each side must be at least one descriptor cell (``model.stride`` pixels, 8);
+* points must be finite and inside the image: x in [-0.5, W - 0.5], y in [-0.5, H - 0.5];
+* ``target_images`` is a list (or other sequence) of images: one array or tensor passed alone
+  is refused, wrap it in a list.
 """
 
 from __future__ import annotations
@@ -25,17 +37,41 @@ from cyclecorr.ops.coarse_to_fine import argmax_match_coarse_to_fine
 from cyclecorr.ops.correspondence import match_distribution, sample_descriptors
 
 
+# float images may overshoot [0, 1] a little after resampling; beyond this they are refused
+_RANGE_TOLERANCE = 0.01
+
+
+def _checked_float(t: torch.Tensor, name: str) -> torch.Tensor:
+    """``t`` as float32 in [0, 1]: refuse non-finite values and float images outside [0, 1]."""
+    t = t.to(torch.float32)
+    if t.numel() == 0:
+        raise ValueError(f"{name}: the image is empty (shape {tuple(t.shape)})")
+    finite = torch.isfinite(t)
+    if not bool(finite.all()):
+        bad = int((~finite).sum())
+        what = "only NaN or infinite values" if not bool(finite.any()) else f"{bad} NaN or infinite value(s)"
+        raise ValueError(f"{name}: the image holds {what}")
+    low, high = float(t.min()), float(t.max())
+    if low < -_RANGE_TOLERANCE or high > 1 + _RANGE_TOLERANCE:
+        hint = "; values up to 255: pass uint8, or divide by 255" if high > 1.5 else ""
+        raise ValueError(f"{name}: float image values must lie in [0, 1], got [{low:g}, {high:g}]{hint}")
+    return t.clamp(0.0, 1.0)
+
+
 def as_image_tensor(image: Any, name: str = "image") -> torch.Tensor:
-    """Convert a numpy array, PIL image or tensor to a ``(1, 3, H, W)`` float tensor in ``[0, 1]``."""
+    """Convert a numpy array, PIL image or tensor to a ``(1, 3, H, W)`` float32 tensor in ``[0, 1]``
+    (the rules are in the module docstring)."""
     if isinstance(image, torch.Tensor):
         t = image
         if t.ndim == 3:
             t = t.unsqueeze(0)
         if t.ndim != 4 or t.shape[0] != 1 or t.shape[1] != 3:
             raise ValueError(f"{name}: expected a tensor of shape (3, H, W) or (1, 3, H, W), got {tuple(image.shape)}")
+        if t.dtype == torch.uint8:
+            return t.float() / 255.0
         if not t.is_floating_point():
-            t = t.float() / 255.0
-        return t
+            raise ValueError(f"{name}: unsupported tensor dtype {t.dtype} (use uint8 0-255 or float in [0, 1])")
+        return _checked_float(t, name)
     try:
         from PIL import Image
 
@@ -56,10 +92,52 @@ def as_image_tensor(image: Any, name: str = "image") -> torch.Tensor:
     elif arr.dtype == np.uint16:
         out = torch.from_numpy(arr.astype(np.float32)) / 65535.0
     elif np.issubdtype(arr.dtype, np.floating):
-        out = torch.from_numpy(arr.astype(np.float32))
+        out = _checked_float(torch.from_numpy(arr.astype(np.float32)), name)
     else:
-        raise ValueError(f"{name}: unsupported dtype {arr.dtype}")
+        raise ValueError(f"{name}: unsupported dtype {arr.dtype} (use uint8 0-255 or float in [0, 1])")
     return out.permute(2, 0, 1).unsqueeze(0).contiguous()
+
+
+def check_points(points: Any, size: tuple[int, int], name: str = "reference_points") -> torch.Tensor:
+    """``points`` as an ``(N, 2)`` float32 tensor of finite (x, y) pixels inside an image of
+    ``size`` ``(H, W)``; ``ValueError`` naming ``name`` otherwise."""
+    try:
+        pts = torch.as_tensor(np.asarray(points.cpu() if isinstance(points, torch.Tensor) else points, dtype=np.float32))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name}: expected (N, 2) numbers (x, y), got {type(points).__name__} ({err})") from None
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"{name}: expected shape (N, 2), got {tuple(pts.shape)}")
+    finite = torch.isfinite(pts).all(dim=1)
+    if not bool(finite.all()):
+        raise ValueError(f"{name}: {int((~finite).sum())} point(s) with NaN or infinite coordinates, "
+                         f"e.g. {pts[~finite][:3].tolist()}")
+    h, w = size
+    outside = (pts[:, 0] < -0.5) | (pts[:, 0] > w - 0.5) | (pts[:, 1] < -0.5) | (pts[:, 1] > h - 0.5)
+    if outside.any():
+        bad = pts[outside][:3].tolist()
+        raise ValueError(f"{name}: {int(outside.sum())} point(s) outside the {w}x{h} image "
+                         f"(x in [-0.5, {w - 0.5}], y in [-0.5, {h - 0.5}]), e.g. {bad}")
+    return pts
+
+
+def check_image_list(images: Any, name: str = "target_images") -> list[Any]:
+    """``images`` as a list; one image (array, tensor, PIL image) passed alone is a ``TypeError``."""
+    single = isinstance(images, (np.ndarray, torch.Tensor, str, bytes))
+    try:
+        from PIL import Image
+
+        single = single or isinstance(images, Image.Image)
+    except ImportError:  # pragma: no cover - PIL is a dependency
+        pass
+    if single or not hasattr(images, "__iter__"):
+        raise TypeError(f"{name}: expected a list of images, got one {type(images).__name__}; wrap it: [image]")
+    return list(images)
+
+
+def _check_size(x: torch.Tensor, stride: int, name: str = "image") -> None:
+    h, w = x.shape[-2:]
+    if h < stride or w < stride:
+        raise ValueError(f"{name}: {w}x{h} pixels is smaller than one descriptor cell ({stride}x{stride} pixels)")
 
 
 class DescriptorModel:
@@ -91,6 +169,7 @@ class DescriptorModel:
     def describe_coarse(self, images: Any) -> tuple[torch.Tensor, tuple[int, int]]:
         """Stride-8 unit descriptors ``(1, D, h, w)`` of one image, and its size ``(H, W)``."""
         x = as_image_tensor(images).to(self.device)
+        _check_size(x, self.stride)
         with self._autocast():
             desc = self.net(x)
         return desc.float(), tuple(x.shape[-2:])
@@ -100,7 +179,13 @@ class DescriptorModel:
         """Unit descriptors at input resolution ``(B, D, H, W)`` (or stride 8 with ``upsample=False``).
 
         ``images``: one image (any supported type) or a ``(B, 3, H, W)`` tensor."""
-        x = images if isinstance(images, torch.Tensor) and images.ndim == 4 else as_image_tensor(images)
+        if isinstance(images, torch.Tensor) and images.ndim == 4 and images.shape[0] != 1:
+            if images.shape[1] != 3:
+                raise ValueError(f"images: expected a (B, 3, H, W) batch, got {tuple(images.shape)}")
+            x = torch.cat([as_image_tensor(img, f"images[{i}]") for i, img in enumerate(images)])
+        else:
+            x = as_image_tensor(images, "images")
+        _check_size(x, self.stride, "images")
         x = x.to(self.device)
         with self._autocast():
             desc = self.net.describe(x, upsample=upsample)
@@ -143,14 +228,9 @@ def track(
         max_variance: points with a larger variance are flagged ``found=False``.
     """
     ref = as_image_tensor(reference_image, "reference_image")
-    h, w = ref.shape[-2:]
-    pts = torch.as_tensor(np.asarray(reference_points, dtype=np.float32) if not isinstance(reference_points, torch.Tensor) else reference_points, dtype=torch.float32)
-    if pts.ndim != 2 or pts.shape[1] != 2:
-        raise ValueError(f"reference_points: expected shape (N, 2), got {tuple(pts.shape)}")
-    outside = (pts[:, 0] < -0.5) | (pts[:, 0] > w - 0.5) | (pts[:, 1] < -0.5) | (pts[:, 1] > h - 0.5)
-    if outside.any():
-        bad = pts[outside][:3].tolist()
-        raise ValueError(f"reference_points: {int(outside.sum())} point(s) outside the {w}x{h} reference image, e.g. {bad}")
+    _check_size(ref, model.stride, "reference_image")
+    target_images = check_image_list(target_images, "target_images")
+    pts = check_points(reference_points, tuple(ref.shape[-2:]), "reference_points")
     pts = pts.to(model.device).unsqueeze(0)
     ref_coarse, _ = model.describe_coarse(ref)
     # Bilinear sampling of the stride-8 map equals the upsampled map's value at the point.
@@ -158,6 +238,7 @@ def track(
     results = []
     for i, target in enumerate(target_images):  # one forward per target image, never per point
         tgt = as_image_tensor(target, f"target_images[{i}]")
+        _check_size(tgt, model.stride, f"target_images[{i}]")
         coarse, size = model.describe_coarse(tgt)
         # exact nearest neighbour over the full-resolution map without building it
         best, score = argmax_match_coarse_to_fine(queries, coarse, size, model.stride)

@@ -9,10 +9,14 @@ HELP = "draw matching heatmaps, PCA descriptor images or confidence maps as PNG 
 
 
 def _point(text: str) -> tuple[float, float]:
+    import math
+
     try:
         x, y = (float(v) for v in text.split(","))
     except ValueError as err:
         raise argparse.ArgumentTypeError(f"point {text!r} must look like X,Y") from err
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise argparse.ArgumentTypeError(f"point {text!r}: coordinates must be finite numbers")
     return x, y
 
 

@@ -99,7 +99,7 @@ def _check_safetensors(path: Path) -> None:
         with safe_open(str(path), framework="pt", device="cpu") as f:
             keys = list(f.keys())
     except Exception as err:  # noqa: BLE001 - safetensors raises its own error types
-        raise CheckpointError(path, f"is truncated or not a safetensors file ({err})") from None
+        raise CheckpointError(path, f"not a safetensors file, or truncated ({err})") from None
     if not keys:
         raise CheckpointError(path, "holds no tensors")
 
@@ -225,7 +225,7 @@ def read_checkpoint_info(path: str | Path) -> dict[str, Any]:
         with safe_open(str(path), framework="pt", device="cpu") as f:
             metadata = f.metadata()
     except Exception as e:  # noqa: BLE001 - safetensors raises its own error types
-        raise CheckpointError(path, f"is truncated or not a safetensors file ({type(e).__name__}: {e})") from None
+        raise CheckpointError(path, f"not a safetensors file, or truncated ({type(e).__name__}: {e})") from None
     if not metadata or "format" not in metadata:
         raise CheckpointError(
             path, "safetensors file without cyclecorr metadata (no 'format' entry); "

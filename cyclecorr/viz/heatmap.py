@@ -13,7 +13,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
 
-from cyclecorr.api import DescriptorModel, as_image_tensor  # noqa: E402
+from cyclecorr.api import DescriptorModel, as_image_tensor, check_image_list, check_points  # noqa: E402
 from cyclecorr.models import upsample_descriptors  # noqa: E402
 from cyclecorr.ops.correspondence import match_distribution, sample_descriptors  # noqa: E402
 
@@ -29,8 +29,9 @@ def matching_heatmaps(
     """For each target: the matching distribution of every point (upsampled to the target's
     pixels, ``(N, H, W)``), its expectation ``(N, 2)`` and summed variance ``(N,)`` in pixels^2."""
     ref = as_image_tensor(reference_image, "reference_image")
+    pts = check_points(points, tuple(ref.shape[-2:]), "points").to(model.device)[None]
+    target_images = check_image_list(target_images, "target_images")
     ref_coarse, size = model.describe_coarse(ref)
-    pts = torch.as_tensor(np.asarray(points, np.float32)).to(model.device)[None]
     queries = sample_descriptors(upsample_descriptors(ref_coarse, size, model.stride), pts, stride=1)
     out = []
     for i, target in enumerate(target_images):
