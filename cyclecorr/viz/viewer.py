@@ -14,8 +14,11 @@ other image, ``best`` (x, y), ``mean`` (x, y), ``variance`` (px^2), ``score`` an
 from __future__ import annotations
 
 import base64
+import errno
 import io
 import json
+import re
+import socket
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any
@@ -137,10 +140,49 @@ def _heat_png(heat: np.ndarray) -> bytes:
     return _png_bytes((rgba * 255).astype(np.uint8))
 
 
+# Host headers a local page sends; any other name (a DNS-rebinding attacker's domain that now
+# resolves to 127.0.0.1) is refused, so other web pages cannot read the viewer's images.
+_LOCAL_HOST = re.compile(r"^(localhost|127\.0\.0\.1|\[::1\])(:\d{1,5})?$", re.IGNORECASE)
+
+
+def is_local_host_header(value: str | None) -> bool:
+    """Whether a ``Host`` header names localhost, 127.0.0.1 or [::1] (with an optional port)."""
+    return bool(value) and _LOCAL_HOST.match(value.strip()) is not None
+
+
+def check_port(port: int, host: str = "127.0.0.1") -> None:
+    """``ValueError`` for a port outside 0-65535 or one already in use on ``host``."""
+    if not 0 <= int(port) <= 65535:
+        raise ValueError(f"port {port} is out of range: choose 1-65535, or 0 for any free port")
+    if port == 0:
+        return
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as http.server does
+        try:
+            probe.bind((host, int(port)))
+        except OSError as err:
+            raise ValueError(_bind_message(err, host, port)) from None
+
+
+def _bind_message(err: OSError, host: str, port: int) -> str:
+    if err.errno == errno.EADDRINUSE:
+        return f"port {port} on {host} is already in use: choose another --port, or 0 for any free port"
+    if err.errno == errno.EACCES:
+        return f"port {port} on {host} needs more privileges: choose a port above 1023, or 0 for any free port"
+    return f"cannot serve on {host}:{port}: {err.strerror or err}"
+
+
 def make_server(state: ViewerState, port: int = 0, host: str = "127.0.0.1") -> ThreadingHTTPServer:
-    """An HTTP server for ``state`` bound to localhost (``port=0`` picks a free port)."""
+    """An HTTP server for ``state`` bound to localhost (``port=0`` picks a free port).
+
+    Requests whose ``Host`` header is not localhost get 403. A port out of range or in use is a
+    ``ValueError``.
+    """
     if host not in ("127.0.0.1", "localhost", "::1"):
         raise ValueError("the viewer serves on localhost only")
+    if not 0 <= int(port) <= 65535:
+        raise ValueError(f"port {port} is out of range: choose 1-65535, or 0 for any free port")
     page = PAGE.replace("__COUNT__", str(len(state.images))).encode()
 
     class Handler(BaseHTTPRequestHandler):
@@ -156,13 +198,18 @@ def make_server(state: ViewerState, port: int = 0, host: str = "127.0.0.1") -> T
             self.wfile.write(body)
 
         def do_GET(self):  # noqa: N802 (http.server's name)
+            if not is_local_host_header(self.headers.get("Host")):
+                return self._send(403, b"forbidden: the viewer answers requests for localhost only", "text/plain")
             url = urlparse(self.path)
             try:
                 if url.path == "/":
                     return self._send(200, page, "text/html; charset=utf-8")
                 if url.path.startswith("/image/") and url.path.endswith(".png"):
-                    i = int(url.path[len("/image/") : -len(".png")])
-                    return self._send(200, state.pngs[i], "image/png")
+                    index = url.path[len("/image/") : -len(".png")]
+                    # digits only: "-1" would otherwise index from the end
+                    if not index.isdigit() or int(index) >= len(state.pngs):
+                        return self._send(404, b"no such image", "text/plain")
+                    return self._send(200, state.pngs[int(index)], "image/png")
                 if url.path == "/match":
                     q = parse_qs(url.query)
                     result = state.match(int(q["src"][0]), float(q["x"][0]), float(q["y"][0]))
@@ -171,7 +218,10 @@ def make_server(state: ViewerState, port: int = 0, host: str = "127.0.0.1") -> T
             except (KeyError, ValueError, IndexError) as err:
                 return self._send(400, json.dumps({"error": str(err)}).encode(), "application/json")
 
-    return ThreadingHTTPServer((host, port), Handler)
+    try:
+        return ThreadingHTTPServer((host, port), Handler)
+    except OSError as err:
+        raise ValueError(_bind_message(err, host, port)) from None
 
 
 def load_viewer_images(paths: list[str], max_side: int | None = 640) -> list[np.ndarray]:
@@ -188,4 +238,4 @@ def load_viewer_images(paths: list[str], max_side: int | None = 640) -> list[np.
     return out
 
 
-__all__ = ["ViewerState", "load_viewer_images", "make_server"]
+__all__ = ["ViewerState", "check_port", "is_local_host_header", "load_viewer_images", "make_server"]

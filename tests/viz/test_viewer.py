@@ -98,3 +98,58 @@ def test_click_in_headless_chromium(server, tmp_path):
         assert pixels.std() > 20  # not a blank page
     finally:
         browser.quit()
+
+
+def _get(url: str, path: str, host: str | None) -> tuple[int, bytes]:
+    import http.client
+    from urllib.parse import urlparse
+
+    u = urlparse(url)
+    conn = http.client.HTTPConnection(u.hostname, u.port, timeout=10)
+    conn.putrequest("GET", path, skip_host=True)
+    if host is not None:
+        conn.putheader("Host", host)
+    conn.endheaders()
+    resp = conn.getresponse()
+    body = resp.read()
+    conn.close()
+    return resp.status, body
+
+
+def test_foreign_host_headers_are_refused(server):
+    _, url = server
+    port = url.rsplit(":", 1)[1]
+    for host in ("localhost", f"localhost:{port}", f"127.0.0.1:{port}", "[::1]", f"[::1]:{port}", "LOCALHOST"):
+        assert _get(url, "/", host)[0] == 200, host
+    for host in ("evil.example", f"evil.example:{port}", "127.0.0.1.evil.example", "localhost.evil", "", None):
+        assert _get(url, "/image/0.png", host)[0] == 403, host
+
+
+def test_negative_and_unknown_image_indices_are_404(server):
+    _, url = server
+    for path in ("/image/-1.png", "/image/3.png", "/image/x.png", "/image/.png"):
+        assert _get(url, path, "127.0.0.1")[0] == 404, path
+
+
+def test_port_in_use_or_out_of_range_is_one_clear_error(server, capsys):
+    import socket
+
+    from cyclecorr.cli import main
+    from cyclecorr.viz.viewer import check_port
+
+    state, url = server
+    busy = int(url.rsplit(":", 1)[1])
+    with pytest.raises(ValueError, match=f"port {busy} on 127.0.0.1 is already in use"):
+        make_server(state, port=busy)
+    with pytest.raises(ValueError, match="already in use"):
+        check_port(busy)
+    for port in (-1, 70000):
+        with pytest.raises(ValueError, match="out of range"):
+            check_port(port)
+    with socket.socket() as s:  # a free port stays usable after the check
+        s.bind(("127.0.0.1", 0))
+        free = s.getsockname()[1]
+    check_port(free)
+    assert main(["view", "--model", "missing.safetensors", "a.png", "b.png", "--port", "70000"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("cyclecorr view: error: port 70000 is out of range") and err.count("\n") == 1
