@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     dataset.limit_pairs(args.max_pairs, args.seed)
     console.print(f"{dataset!r}")
     if not dataset.pairs:
-        raise ValueError(f"{args.data}: no usable pair ({dict(dataset.skipped.counts)})")
+        raise ValueError(f"{args.data}: no usable pair: {dataset.why_no_pairs()}")
 
     results = []
     for name in args.method:

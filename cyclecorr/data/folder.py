@@ -47,6 +47,36 @@ def read_pair_list(path: str | os.PathLike) -> list[tuple[Path, Path]]:
     return out
 
 
+# PIL modes of single-channel 16-bit PNGs: depth maps, not photos
+_DEPTH_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I")
+
+
+def _refuse_depth_images(source: Path, paths: Sequence[Path], pattern: str | None) -> None:
+    """``ValueError`` when ``paths`` hold single-channel 16-bit PNGs (the depth images of an
+    RGB-D folder): decoded as photos they would train the network on depth noise. Reads only
+    the PNG headers."""
+    from PIL import Image
+
+    depth = []
+    for path in paths:
+        if path.suffix.lower() != ".png":
+            continue
+        try:
+            with Image.open(path) as img:
+                if img.mode in _DEPTH_MODES:
+                    depth.append(path)
+        except (OSError, ValueError, SyntaxError):
+            continue  # unreadable files are the scan's business (skipped and counted)
+    if depth:
+        hint = (f"the pattern {pattern!r} lets them through: narrow it" if pattern else
+                "pass --pattern GLOB for the colour images only (e.g. --pattern '*.color.jpg')")
+        raise ValueError(
+            f"{source}: {len(depth)} of {len(paths)} images are single-channel 16-bit PNGs (depth images, "
+            f"e.g. {depth[0].name}): this looks like an RGB-D folder; {hint}, or use --kind rgbd for "
+            "supervised RGB-D training"
+        )
+
+
 class UnorderedImageDataset(Dataset):
     """Pairs of different images from a folder (recursive) or an image list file.
 
@@ -100,6 +130,7 @@ class UnorderedImageDataset(Dataset):
         self.max_retries = int(max_retries)
         self.skipped: set[str] = set()
         self.paths: list[Path] = find_images(self.source, pattern=pattern)
+        _refuse_depth_images(self.source, self.paths, pattern)
         self.pairs: list[tuple[int, int]] | None = None
         if pairs is not None:
             self.pairs = self._resolve_pairs(pairs)

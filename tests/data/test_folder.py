@@ -130,3 +130,20 @@ def test_masks_follow_the_crop(folder, tmp_path):
     (masks / f"{sorted(folder.iterdir())[0].stem}.png").unlink()
     with pytest.raises(FileNotFoundError, match="no mask"):
         UnorderedImageDataset(folder, masks=masks)
+
+
+def test_depth_pngs_of_an_rgbd_folder_are_detected(tmp_path):
+    from PIL import Image
+
+    from cyclecorr.data.folder import UnorderedImageDataset
+
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        Image.fromarray(rng.integers(0, 255, (32, 40, 3), dtype=np.uint8)).save(tmp_path / f"frame-{i:06d}.color.jpg")
+        Image.fromarray(rng.integers(0, 5000, (32, 40), dtype=np.uint16)).save(tmp_path / f"frame-{i:06d}.depth.png")
+    with pytest.raises(ValueError, match=r"3 of 6 images are single-channel 16-bit PNGs .*--pattern .*--kind rgbd"):
+        UnorderedImageDataset(tmp_path, size=(32, 40))
+    with pytest.raises(ValueError, match="the pattern 'frame-\\*' lets them through"):
+        UnorderedImageDataset(tmp_path, size=(32, 40), pattern="frame-*")
+    data = UnorderedImageDataset(tmp_path, size=(32, 40), pattern="*.color.jpg")
+    assert len(data.paths) == 3

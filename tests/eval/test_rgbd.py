@@ -162,3 +162,23 @@ def test_sevenscenes_reprojection_is_photometrically_consistent():
         assert results[gap][4] > 150  # oversampling fills most pairs with 200 points
     assert results[5][0] >= results[10][0] >= results[20][0]  # more motion, less overlap
     assert results[5][1] <= results[10][1] <= results[20][1]  # and worse colour agreement
+
+
+def test_budget_goes_to_the_gaps_that_have_pairs(tmp_path):
+    # every second frame: gap 1 has no pair, so all of --max-pairs goes to gap 2
+    for i in range(0, 16, 2):
+        depth, color = render(camera(i))
+        write_rgbd_frame(tmp_path, i, color, depth, camera(i), K=K)
+    data = RGBDPairs(tmp_path, gaps=(1, 2), max_pairs=6, points_per_pair=5, photometric_check=False)
+    assert [p.gap for p in data.pairs] == [2] * 6
+    assert data.skipped.counts["gap without frame pairs"] == 1
+    assert "no two usable frames are 1 apart (8 usable frame(s), numbers 0..14, spacing 2)" in data.skipped.items[0]["message"]
+    empty = RGBDPairs(tmp_path, gaps=(3,), points_per_pair=5, photometric_check=False)
+    assert empty.pairs == [] and "gap 3: 0 frame pair(s)" in empty.why_no_pairs()
+
+
+def test_split_budget_passes_what_a_small_gap_cannot_use_on():
+    assert RGBDPairs.split_budget({1: 0, 2: 100}, 10) == {1: 0, 2: 10}
+    assert RGBDPairs.split_budget({1: 2, 5: 100, 10: 100}, 12) == {1: 2, 5: 5, 10: 5}
+    assert RGBDPairs.split_budget({1: 3, 2: 4}, 100) == {1: 3, 2: 4}
+    assert RGBDPairs.split_budget({1: 10, 2: 10}, 5) == {1: 3, 2: 2}

@@ -221,6 +221,10 @@ class EvalDataset:
         used = {p.source for p in self.pairs} | {p.target for p in self.pairs}
         self.images = [record for record in self.images if record.id in used]
 
+    def why_no_pairs(self) -> str:
+        """Why ``pairs`` is empty, for error messages (subclasses say more)."""
+        return f"{len(self.images)} image(s); skipped: {dict(sorted(self.skipped.counts.items()))}"
+
     @property
     def num_points(self) -> int:
         return int(sum(len(p) for p in self.pairs))

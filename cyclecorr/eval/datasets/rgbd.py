@@ -42,8 +42,10 @@ class RGBDPairs(EvalDataset):
         conf: options (``default_conf``), also accepted as keyword arguments:
             ``gaps``: frame gaps; pair ``(i, i + g)`` for each ``g`` and each frame ``i`` where both
             frames are usable;
-            ``max_pairs``: at most this many pairs in total, split evenly over the gaps and drawn
-            (seeded) at random within each gap before any correspondence is computed;
+            ``max_pairs``: at most this many pairs in total, split evenly over the gaps that have
+            frame pairs (a gap with fewer pairs than its share passes the rest on to the others)
+            and drawn (seeded) at random within each gap before any correspondence is computed;
+            a gap without any frame pair is reported in ``skipped`` ("gap without frame pairs");
             ``points_per_pair``: wanted correspondences per pair (fewer when fewer pass the tests);
             ``frames``: subset of frame numbers (e.g. ``range(400, 600)`` for a test split);
             ``depth_scale``: depth-file units per metre; ``invalid_depth``: raw "no data" values;
@@ -94,6 +96,11 @@ class RGBDPairs(EvalDataset):
 
         sizes = {index: folder.image_size(index) for index in folder.frames}
         candidates = {g: [(i, i + g) for i in sizes if i + g in sizes] for g in gaps}
+        self.candidates = {g: len(pairs) for g, pairs in candidates.items()}
+        for g, pairs in candidates.items():
+            if not pairs:
+                self.skipped.add("gap without frame pairs", f"gap {g}",
+                                 f"no two usable frames are {g} apart ({self._frames_text()})")
         chosen = self._choose(candidates)
         threshold = conf["photometric_threshold"] if conf["photometric_check"] else None
         # Pairs run in source-frame order, so a window of ~2 x the largest gap reuses most decodes;
@@ -144,17 +151,44 @@ class RGBDPairs(EvalDataset):
             ImageRecord(frame.name, frame.color, sizes[i]) for i, frame in folder.frames.items() if frame.name in used
         ]
 
+    def _frames_text(self) -> str:
+        """``"N usable frames, numbers a..b, spacing d"`` for messages."""
+        numbers = sorted(self.folder.frames)
+        if not numbers:
+            return "no usable frames"
+        steps = sorted(set(np.diff(numbers).tolist()))
+        spacing = f", spacing {steps[0]}" if len(steps) == 1 else (f", spacings {steps[:5]}" if steps else "")
+        return f"{len(numbers)} usable frame(s), numbers {numbers[0]}..{numbers[-1]}{spacing}"
+
+    def why_no_pairs(self) -> str:
+        """Why ``pairs`` is empty, for the error message: frames, candidate pairs per gap, skips."""
+        per_gap = ", ".join(f"gap {g}: {n} frame pair(s)" for g, n in self.candidates.items())
+        return f"{self._frames_text()}; {per_gap}; skipped: {dict(self.skipped.counts)}"
+
+    @staticmethod
+    def split_budget(available: dict[int, int], budget: int) -> dict[int, int]:
+        """``budget`` pairs split as evenly as possible over the gaps, never more than a gap has:
+        what a small gap cannot use goes to the others (gaps without pairs get 0)."""
+        take = {g: 0 for g in available}
+        open_gaps = [g for g, n in available.items() if n > 0]
+        while budget > 0 and open_gaps:
+            share, extra = divmod(budget, len(open_gaps))
+            for k, g in enumerate(open_gaps):
+                add = min(share + (k < extra), available[g] - take[g])
+                take[g] += add
+                budget -= add
+            open_gaps = [g for g in open_gaps if take[g] < available[g]]
+        return take
+
     def _choose(self, candidates: dict[int, list[tuple[int, int]]]) -> list[tuple[int, int]]:
-        """All candidate pairs, or a seeded sample of ``max_pairs`` split evenly over the gaps."""
+        """All candidate pairs, or a seeded sample of ``max_pairs`` split over the gaps (``split_budget``)."""
         max_pairs = self.conf["max_pairs"]
         if max_pairs is None:
             return [pair for pairs in candidates.values() for pair in pairs]
         rng = np.random.default_rng(int(self.conf["seed"]))
-        gaps = list(candidates)
-        quota = {g: max_pairs // len(gaps) + (k < max_pairs % len(gaps)) for k, g in enumerate(gaps)}
+        quota = self.split_budget({g: len(p) for g, p in candidates.items()}, int(max_pairs))
         chosen = []
-        for g in gaps:
-            pairs = candidates[g]
-            take = min(quota[g], len(pairs))
-            chosen += [pairs[i] for i in np.sort(rng.choice(len(pairs), size=take, replace=False))]
+        for g, pairs in candidates.items():
+            if quota[g]:
+                chosen += [pairs[i] for i in np.sort(rng.choice(len(pairs), size=quota[g], replace=False))]
         return chosen
