@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.output).resolve()
     if out.exists() and not out.is_dir():
         raise ValueError(f"the output folder {args.output} is an existing file, not a folder: choose another path")
-    check_output_dir(out.parent, f"folder that holds the output {args.output}")
+    check_output_dir(out.parent, "parent folder of the output")
 
     conf = {
         "stride": args.stride,

@@ -126,6 +126,8 @@ def check_weights_file(path: str | Path) -> str:
 def check_model_file(path: str | Path) -> dict[str, Any]:
     """Check a cyclecorr model checkpoint (``.safetensors`` or its folder) without building the
     network: header, metadata and that every tensor is present. Returns :func:`read_checkpoint_info`."""
+    if Path(path).suffix == ".ckpt":
+        read_training_checkpoint(path)  # a broken file says what is broken, a good one where to look
     info = read_checkpoint_info(path)
     _check_safetensors(Path(info["path"]))
     return info

@@ -247,7 +247,9 @@ def build_config(
     conf = merge_conf(DEFAULT_CONF, None)
     for name in presets:
         try:
-            conf = merge_conf(conf, load_preset(name), check_types=True, types=CONF_TYPES)
+            layer = load_preset(name)
+            conf = merge_conf(conf, layer, check_types=True, types=CONF_TYPES)
+            check_ranges(layer)  # the values this file sets, so that the message can name it
         except ConfigValueError as err:  # name the file the bad value came from
             raise ConfigValueError(f"{name}: {err}", err.key) from None
         except ConfigKeyError as err:
