@@ -195,6 +195,10 @@ def check_ranges(conf: dict[str, Any]) -> None:
             ok = bool(test(value))
         except TypeError:
             ok = False
+        if not ok and text.startswith("one of "):
+            choices = text[len("one of "):].split(", ")
+            allowed = ", ".join(choices[:-1]) + " or " + choices[-1] if len(choices) > 1 else choices[0]
+            raise ConfigValueError(f"config {key}: {value!r} is not allowed; {key} must be {allowed}", key)
         if not ok:
             raise ConfigValueError(f"config {key}: {value!r} is out of range; must be {text}", key)
 

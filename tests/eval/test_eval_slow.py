@@ -11,7 +11,7 @@ from cyclecorr.eval.datasets import load_dataset
 from cyclecorr.eval.matching import evaluate
 from cyclecorr.eval.methods import create_method
 
-from conftest import shared_data
+from tests.conftest import shared_data
 
 
 @pytest.mark.slow

@@ -11,7 +11,7 @@ from cyclecorr.data.rgbd import RGBDFolder, photometric_error, write_rgbd_frame
 from cyclecorr.eval.datasets import load_dataset
 from cyclecorr.eval.datasets.rgbd import RGBDPairs
 
-from conftest import shared_data
+from tests.conftest import shared_data
 
 from synthetic_plane import H, K, W, camera, plane_homography, render
 
