@@ -9,10 +9,14 @@ HELP = "draw matching heatmaps, PCA descriptor images or confidence maps as PNG 
 
 
 def _point(text: str) -> tuple[float, float]:
+    import math
+
     try:
         x, y = (float(v) for v in text.split(","))
     except ValueError as err:
         raise argparse.ArgumentTypeError(f"point {text!r} must look like X,Y") from err
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise argparse.ArgumentTypeError(f"point {text!r}: coordinates must be finite numbers")
     return x, y
 
 
@@ -42,7 +46,13 @@ def run(args: argparse.Namespace) -> int:
 
     from cyclecorr.api import DescriptorModel
     from cyclecorr.data.images import load_image
+    from cyclecorr.utils import check_output_dir, check_output_file
 
+    # the output first: a bad --out should not cost a model load and a forward pass
+    if args.what == "pca":
+        check_output_dir(args.out, "output folder (--out)")
+    else:
+        check_output_file(args.out, "output file (--out)")
     model = DescriptorModel.load(args.model, device=args.device)
     if args.what == "heatmap":
         from cyclecorr.viz.heatmap import plot_matching_heatmaps
