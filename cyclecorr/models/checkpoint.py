@@ -13,6 +13,7 @@ Loading needs only :mod:`cyclecorr.models` (no training code) and never unpickle
 from __future__ import annotations
 
 import json
+import os
 import re
 import warnings
 from pathlib import Path
@@ -199,8 +200,13 @@ def save_model(model: torch.nn.Module, path: str | Path, extra: Mapping[str, Any
     }
     # clone: safetensors refuses tensors that share storage, and wants contiguous CPU memory.
     tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
-    save_file(tensors, str(path), metadata=metadata)
-    path.with_suffix(".json").write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+    # Atomic: a kill leaves the previous file whole (and at most a hidden .tmp beside it).
+    tmp = path.with_name(f".{path.name}.tmp")
+    save_file(tensors, str(tmp), metadata=metadata)
+    os.replace(tmp, path)
+    tmp_json = path.with_name(f".{path.stem}.json.tmp")
+    tmp_json.write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
+    os.replace(tmp_json, path.with_suffix(".json"))
     return path
 
 

@@ -131,6 +131,9 @@ CONF_TYPES: dict[str, tuple[type, ...]] = {
     "trainer.precision": (str, int),  # auto, 32-true, 16-mixed, bf16-mixed, 16, 32
     "trainer.devices": (str, int, list),  # auto, a count, or a list of device ids
     "init": (_NONE, str),
+    "validation.root": (_NONE, str),
+    "validation.keypoints": (_NONE, str),
+    "validation.resize": (_NONE, int),
 }
 
 
@@ -184,10 +187,19 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "trainer.batch_size": _POSITIVE,
     "trainer.batches_per_epoch": _POSITIVE,
     "trainer.epochs": _POSITIVE,
-    "trainer.max_steps": ((lambda v: v == -1 or v >= 1), "-1 (no limit) or >= 1"),
+    "trainer.max_steps": ((lambda v: v >= -1), "-1 (no limit) or >= 0 (0: the start, untrained)"),
     "trainer.num_nodes": _POSITIVE,
     "trainer.checkpoint_every": _POSITIVE,
     "trainer.log_every": _POSITIVE,
+    "validation.fraction": _interval(0, 1, high_open=True),
+    "validation.min_images": _interval(2),
+    "validation.max_images": _interval(2),
+    "validation.max_pairs": _POSITIVE,
+    "validation.radius": _interval(0, low_open=True),
+    "validation.points": _POSITIVE,
+    "validation.patience": _interval(0),
+    "validation.score": _one_of("auto", "cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg",
+                                "identical_fg", "pck@10", "auc"),
 }
 
 

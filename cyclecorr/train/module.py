@@ -31,6 +31,7 @@ from cyclecorr.losses import create_loss
 from cyclecorr.losses.base import masked_mean
 from cyclecorr.models import create_model
 from cyclecorr.models.head_init import freeze_batchnorm, freeze_early_layers
+from cyclecorr.train.resume import step_seed
 
 
 def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
@@ -74,6 +75,7 @@ class DescriptorTrainer(pl.LightningModule):
             self.augment = PairAugmentation(conf["augment"])
             self.jitter_a = ColorJitter(brightness=0.2, contrast=0.2, p=1.0)
         self.skipped_steps = 0  # non-finite losses
+        self.empty_steps = 0  # supervised batches without a valid correspondence
 
     # model.freeze_batchnorm: every way into training mode puts the BatchNorm layers back in eval
     # mode (Lightning does not call train() at the start of fit, so the hooks do it too).
@@ -156,6 +158,11 @@ class DescriptorTrainer(pl.LightningModule):
         }
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int):
+        # The step's random draws (augmentation, points, backgrounds) depend on (seed, step, rank)
+        # only, so a resumed run repeats them exactly.
+        torch.manual_seed(step_seed(self.conf["trainer"]["seed"], self.global_step, self.global_rank))
+        if self.supervised and not bool(batch["valid"].any()):
+            return self.skip_empty_batch()
         data = self.supervised_inputs(batch) if self.supervised else self.unordered_inputs(batch)
         out = self.loss(data)
         logs = {f"train/{k}": v for k, v in out.diagnostics.items()}
@@ -172,6 +179,21 @@ class DescriptorTrainer(pl.LightningModule):
         self.log_dict(logs, on_step=True, batch_size=batch["image_a"].shape[0])
         self.log("loss", out.loss.detach(), prog_bar=True, logger=False, batch_size=batch["image_a"].shape[0])
         return out.loss
+
+    # Training that never sees a correspondence must not end as "model written" with loss 0.
+    EMPTY_STEPS_LIMIT = 20
+
+    def skip_empty_batch(self):
+        self.empty_steps += 1
+        if self.global_step == 0 and self.empty_steps >= self.EMPTY_STEPS_LIMIT:
+            raise ValueError(
+                f"the first {self.empty_steps} batches hold no valid correspondence (all points empty, outside "
+                "the images or filtered out): check the correspondence files / depth and poses, or the image size"
+            )
+        self.log("train/empty_steps", float(self.empty_steps), on_step=True, sync_dist=False)
+        if self.trainer.world_size > 1:
+            return sum((p * 0.0).sum() for p in self.parameters() if p.requires_grad)
+        return None
 
     @staticmethod
     def foreground_diagnostics(data: dict[str, Any], per_point: dict[str, torch.Tensor] | None) -> dict[str, float]:

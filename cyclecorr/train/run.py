@@ -18,19 +18,22 @@ from __future__ import annotations
 
 import json
 import logging
+import math
+import os
 from pathlib import Path
 from typing import Any
 
 import lightning.pytorch as pl
 import torch
 import yaml
-from lightning.pytorch.callbacks import Callback, ModelCheckpoint, TQDMProgressBar
+from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
-from safetensors.torch import load_file
 
-from cyclecorr.models import load_model, save_model
+from cyclecorr.models.checkpoint import read_training_checkpoint
 from cyclecorr.models.head_init import pca_init_head
+from cyclecorr.train.callbacks import CheckedCheckpoint, CountSkippedImages, ExportModel, StepsProgressBar
 from cyclecorr.train.module import DescriptorTrainer
+from cyclecorr.train.resume import StepSampler, newest_valid_checkpoint, remove_partial_files
 from cyclecorr.train.validation import build_validation
 
 log = logging.getLogger("cyclecorr.train")
@@ -46,7 +49,8 @@ def build_dataset(conf: dict[str, Any]):
         from cyclecorr.data.folder import UnorderedImageDataset
 
         return UnorderedImageDataset(
-            d["root"], size=size, pairs=d["pairs"], length=length, seed=t["seed"], masks=d["masks"], verify=d["verify"]
+            d["root"], size=size, pairs=d["pairs"], length=length, seed=t["seed"], masks=d["masks"], verify=d["verify"],
+            pattern=d["pattern"],
         )
     if d["kind"] == "correspondences":
         from cyclecorr.data.pairs import CorrespondenceDataset
@@ -106,16 +110,10 @@ def report_camera(dataset, conf: dict[str, Any]) -> dict[str, Any] | None:
 
 def load_initial_weights(module: DescriptorTrainer, path: str) -> None:
     """Initialise the network from an earlier model: weights only, the optimizer starts fresh."""
+    from cyclecorr.models.checkpoint import load_state_dict_file
+
     p = Path(path)
-    if not p.exists():
-        raise FileNotFoundError(f"init checkpoint {p} does not exist")
-    if p.suffix == ".ckpt":
-        state = torch.load(p, map_location="cpu", weights_only=True)["state_dict"]
-        state = {k[len("model.") :]: v for k, v in state.items() if k.startswith("model.")}
-    elif p.is_dir() or p.suffix == ".safetensors":
-        state = load_model(p).state_dict()
-    else:
-        state = load_file(str(p))
+    state = load_state_dict_file(p)  # model, run folder or training checkpoint; clear errors naming the file
     missing, unexpected = module.model.load_state_dict(state, strict=False)
     if missing or unexpected:
         raise ValueError(f"{p}: does not fit the model ({len(missing)} missing, {len(unexpected)} unexpected keys)")
@@ -134,39 +132,6 @@ def init_head(module: DescriptorTrainer, loader, conf: dict[str, Any]) -> dict[s
     log.info("head initialised from PCA of %d feature vectors (%.0f%% of their variance)",
              int(info["samples"]), 100 * info["explained_variance"])
     return info
-
-
-class ExportModel(Callback):
-    """Writes the network as it is (``last.safetensors``) next to every training checkpoint and at
-    the end; without validation also as ``model.safetensors`` (with validation that file is the
-    best-scoring model, written by :class:`cyclecorr.train.validation.Validation`)."""
-
-    def __init__(self, out: Path, also_model: bool):
-        self.paths = [out / "last.safetensors"] + ([out / "model.safetensors"] if also_model else [])
-
-    def _export(self, trainer: pl.Trainer, module: DescriptorTrainer) -> None:
-        if trainer.is_global_zero:
-            for path in self.paths:
-                save_model(module.model, path, extra={"step": int(trainer.global_step)})
-
-    def on_save_checkpoint(self, trainer, module, checkpoint) -> None:
-        self._export(trainer, module)
-
-    def on_train_end(self, trainer, module) -> None:
-        self._export(trainer, module)
-
-
-class CountSkippedImages(Callback):
-    """Logs how many unreadable images the dataset skipped (found by the start-up scan, plus those
-    met later in this process)."""
-
-    def __init__(self, dataset):
-        self.dataset = dataset
-
-    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
-        skipped = getattr(self.dataset, "skipped", None)
-        if skipped is not None and trainer.global_step % max(1, trainer.log_every_n_steps) == 0:
-            module.log("train/skipped_images", float(len(skipped)), on_step=True, sync_dist=False)
 
 
 def precision_for(conf: dict[str, Any]) -> str:
@@ -188,33 +153,46 @@ def train(
     built-in datasets yield them: ``image_a``, ``image_b`` and, for the distributional loss,
     ``points_a``, ``points_b``, ``valid``).
 
-    ``resume``: ``"auto"`` continues from ``OUT/checkpoints/last.ckpt`` when it exists (a killed run
-    started again with the same command goes on from its last checkpoint), a path resumes from that
-    training checkpoint, ``None`` starts anew.
+    ``resume``: ``"auto"`` continues from the newest valid checkpoint in ``OUT/checkpoints`` when
+    there is one (a killed run started again with the same command goes on where it stopped, and
+    ends with the weights it would have had; a finished run started with a larger
+    ``trainer.max_steps`` continues to the new length), a path resumes from that training
+    checkpoint, ``None`` starts anew.
     """
     if dataset is None:
         check_loss_matches_data(conf)
     t = conf["trainer"]
     out = Path(conf["out"])
     ckpt_dir = out / "checkpoints"
-    pl.seed_everything(t["seed"], workers=True)
+    pl.seed_everything(t["seed"], workers=True, verbose=False)
+    remove_partial_files(out, ckpt_dir)
 
-    ckpt_path = None
+    ckpt_path, start_step = None, 0
     if resume == "auto":
-        ckpt_path = ckpt_dir / "last.ckpt" if (ckpt_dir / "last.ckpt").exists() else None
+        ckpt_path, start_step = newest_valid_checkpoint(ckpt_dir)
     elif resume:
         ckpt_path = Path(resume)
-        if not ckpt_path.exists():
-            raise FileNotFoundError(f"resume checkpoint {ckpt_path} does not exist")
+        start_step = int(read_training_checkpoint(ckpt_path).get("global_step", 0))
+    max_steps = int(t["max_steps"])
+    if ckpt_path is not None and max_steps >= 0 and start_step >= max_steps:
+        raise ValueError(
+            f"{out} is at step {start_step} ({ckpt_path.name}), "
+            + ("already finished" if start_step == max_steps else f"past the requested {max_steps} steps")
+            + ": nothing to train (a larger --steps continues it; another --out or --resume none starts anew)"
+        )
 
     if dataset is None:
         dataset = build_dataset(conf)
     camera = report_camera(dataset, conf)
     validation = build_validation(conf, dataset, out)  # holds its images out of the dataset
+    per_epoch = min(int(t["batches_per_epoch"]), len(dataset) // int(t["batch_size"]))
+    # The data of step k depend on (seed, k) only: a resumed run picks up the epoch's order where it stopped.
+    sampler = StepSampler(len(dataset), t["seed"], epoch=start_step // max(per_epoch, 1),
+                          skip=(start_step % max(per_epoch, 1)) * int(t["batch_size"]))
     loader = torch.utils.data.DataLoader(
         dataset,
         batch_size=t["batch_size"],
-        shuffle=True,
+        sampler=sampler,
         num_workers=conf["data"]["num_workers"],
         drop_last=True,
         persistent_workers=conf["data"]["num_workers"] > 0,
@@ -223,17 +201,17 @@ def train(
     if conf["init"] and ckpt_path is None:
         load_initial_weights(module, conf["init"])
     elif ckpt_path is None and conf["model"]["head_init"] != "random":
-        init_head(module, loader, conf)
+        head_loader = torch.utils.data.DataLoader(dataset, batch_size=t["batch_size"], shuffle=False,
+                                                  sampler=StepSampler(len(dataset), t["seed"] + 1))
+        init_head(module, head_loader, conf)
 
     out.mkdir(parents=True, exist_ok=True)
-    with open(out / "config.yaml", "w") as f:
-        yaml.safe_dump(conf, f, sort_keys=False)
+    write_atomic(out / "config.yaml", yaml.safe_dump(conf, sort_keys=False))
     if camera is not None:
-        with open(out / "camera.json", "w") as f:
-            json.dump(camera, f, indent=2)
+        write_atomic(out / "camera.json", json.dumps(camera, indent=2))
 
     callbacks: list[Callback] = [
-        ModelCheckpoint(
+        CheckedCheckpoint(
             dirpath=ckpt_dir,
             filename="{step}",
             every_n_train_steps=t["checkpoint_every"],
@@ -246,13 +224,15 @@ def train(
     if validation is not None:
         callbacks.insert(0, validation)
     if t["progress_bar"]:
-        callbacks.append(TQDMProgressBar(refresh_rate=max(1, t["log_every"])))
+        callbacks.append(StepsProgressBar(refresh_rate=max(1, t["log_every"])))
     callbacks += extra_callbacks or []
+    # --steps sets the length: as many epochs as it takes (a finished run given more steps goes on).
+    epochs = math.ceil(max_steps / max(per_epoch, 1)) if max_steps > 0 else t["epochs"]
     trainer = pl.Trainer(
         default_root_dir=out,
-        max_epochs=t["epochs"],
-        max_steps=t["max_steps"],
-        limit_train_batches=t["batches_per_epoch"],
+        max_epochs=max(1, epochs),
+        max_steps=max_steps,
+        limit_train_batches=per_epoch,
         precision=precision_for(conf),
         accelerator=t["accelerator"],
         devices=t["devices"],
@@ -266,15 +246,34 @@ def train(
         enable_model_summary=False,
     )
     if ckpt_path is not None:
-        log.info("resuming from %s", ckpt_path)
+        log.info("resuming from %s (step %d)", ckpt_path, start_step)
     trainer.fit(module, loader, ckpt_path=ckpt_path, weights_only=True)
     # The interval checkpoints miss the final steps: save the end state too (all ranks must call).
-    trainer.save_checkpoint(ckpt_dir / "last.ckpt")
+    trainer.save_checkpoint(ckpt_dir / "last.ckpt", weights_only=False)
+    if trainer.is_global_zero and not (ckpt_dir / "last.ckpt").is_file():
+        raise OSError(f"could not write the training checkpoint {ckpt_dir / 'last.ckpt'}")
+    report_skipped_steps(module, trainer)
     if validation is None:
         summary = {"score": None, "written": "last", "model": str(out / "model.safetensors"),
+                   "steps": int(trainer.global_step),
                    "sentence": f"no validation (validation.fraction 0 or not an unordered set); wrote the last "
                                f"model (step {trainer.global_step})"}
         if trainer.is_global_zero:
-            (out / "summary.json").write_text(json.dumps(summary, indent=2))
+            write_atomic(out / "summary.json", json.dumps(summary, indent=2))
         log.info(summary["sentence"])
     return out / "model.safetensors"
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a hidden temporary file (a kill never leaves half a file)."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def report_skipped_steps(module: DescriptorTrainer, trainer: pl.Trainer) -> None:
+    """Say at the end how many steps did not update the network, and why."""
+    for count, why in ((module.skipped_steps, "a non-finite loss"), (module.empty_steps, "no valid correspondence")):
+        if count:
+            total = int(trainer.global_step) + module.skipped_steps + module.empty_steps
+            log.warning("%d of %d steps were skipped (%s)", count, total, why)
