@@ -20,7 +20,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from cyclecorr.models import DescriptorNet, load_model
+from cyclecorr.models import DescriptorNet, load_any
 from cyclecorr.ops.coarse_to_fine import argmax_match_coarse_to_fine
 from cyclecorr.ops.correspondence import match_distribution, sample_descriptors
 
@@ -62,34 +62,74 @@ def as_image_tensor(image: Any, name: str = "image") -> torch.Tensor:
     return out.permute(2, 0, 1).unsqueeze(0).contiguous()
 
 
+PRECISIONS = {"fp32": torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}
+
+
+def check_precision(precision: str, device: str | torch.device) -> None:
+    """``ValueError`` unless ``precision`` (``fp32``, ``fp16``, ``bf16``) can run on ``device``.
+
+    fp16 / bf16 run the network under ``torch.autocast``; torch disables autocast (with a
+    warning) for a dtype a device does not support, which would silently compute in float32:
+    that is turned into an error naming the device, the dtype and the torch version.
+    """
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be fp32, fp16 or bf16, got {precision!r}")
+    if precision == "fp32":
+        return
+    device = torch.device(device)
+    import warnings
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            with torch.autocast(device.type, dtype=PRECISIONS[precision]):
+                pass
+        except RuntimeError as err:
+            raise ValueError(f"precision {precision}: torch {torch.__version__} has no autocast on {device.type} ({err})") from err
+    disabled = [str(w.message) for w in caught if "autocast" in str(w.message).lower()]
+    if disabled:
+        raise ValueError(
+            f"precision {precision} is not supported on {device.type} by torch {torch.__version__} "
+            f"(autocast would be disabled: {disabled[0].splitlines()[0]}); use fp32"
+            + (" or bf16" if precision == "fp16" else "")
+        )
+
+
 class DescriptorModel:
     """A descriptor network ready for inference: eval mode, no gradients, chosen device and
-    precision (``"fp32"``, or ``"fp16"`` / ``"bf16"`` autocast on GPU)."""
+    precision.
+
+    ``precision``: ``"fp32"``, or ``"fp16"`` / ``"bf16"``: the network runs under
+    ``torch.autocast`` with that dtype, on GPU and on CPU (CPU autocast supports both in the torch
+    versions cyclecorr pins; it saves memory, it is rarely faster there). A precision the device
+    does not support is a ``ValueError``. Whatever the precision, descriptors are returned as
+    float32 unit vectors (normalised in float32).
+    """
 
     def __init__(self, net: DescriptorNet, device: str | torch.device = "cpu", precision: str = "fp32"):
-        if precision not in ("fp32", "fp16", "bf16"):
-            raise ValueError(f"precision must be fp32, fp16 or bf16, got {precision!r}")
+        check_precision(precision, device)
         self.device = torch.device(device)
         self.net = net.to(self.device).eval()
         self.precision = precision
 
     @classmethod
     def load(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "fp32") -> "DescriptorModel":
-        """Load a cyclecorr checkpoint (``model.safetensors`` or its folder)."""
-        return cls(load_model(path, map_location="cpu"), device, precision)
+        """Load a cyclecorr model: a ``model.safetensors``, a training run folder holding one, or a
+        training ``.ckpt`` (``cyclecorr.models.load_any``)."""
+        return cls(load_any(path, map_location="cpu"), device, precision)
 
     @property
     def stride(self) -> int:
         return self.net.stride
 
     def _autocast(self):
-        if self.precision == "fp32" or self.device.type != "cuda":
+        if self.precision == "fp32":
             return torch.autocast(self.device.type, enabled=False)
-        return torch.autocast("cuda", dtype=torch.float16 if self.precision == "fp16" else torch.bfloat16)
+        return torch.autocast(self.device.type, dtype=PRECISIONS[self.precision])
 
     @torch.no_grad()
     def describe_coarse(self, images: Any) -> tuple[torch.Tensor, tuple[int, int]]:
-        """Stride-8 unit descriptors ``(1, D, h, w)`` of one image, and its size ``(H, W)``."""
+        """Stride-8 unit descriptors ``(1, D, h, w)`` float32 of one image, and its size ``(H, W)``."""
         x = as_image_tensor(images).to(self.device)
         with self._autocast():
             desc = self.net(x)
@@ -97,7 +137,7 @@ class DescriptorModel:
 
     @torch.no_grad()
     def describe(self, images: Any, upsample: bool = True) -> torch.Tensor:
-        """Unit descriptors at input resolution ``(B, D, H, W)`` (or stride 8 with ``upsample=False``).
+        """Unit descriptors at input resolution ``(B, D, H, W)`` float32 (or stride 8 with ``upsample=False``).
 
         ``images``: one image (any supported type) or a ``(B, 3, H, W)`` tensor."""
         x = images if isinstance(images, torch.Tensor) and images.ndim == 4 else as_image_tensor(images)

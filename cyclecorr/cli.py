@@ -21,6 +21,8 @@ COMMANDS = {
     "evaluate": "cyclecorr.commands.evaluate",
     "sim": "cyclecorr.commands.sim",
     "demo": "cyclecorr.commands.demo",
+    "export": "cyclecorr.commands.export",
+    "list": "cyclecorr.commands.list",
 }
 
 

@@ -36,15 +36,23 @@ def _method_options(pairs: list[tuple[str, object]], method: str) -> dict:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, type=Path, help="dataset file or folder")
+    from cyclecorr.models.checkpoint import MODEL_PATH_HELP
+
+    parser.add_argument("--data", type=Path, help="dataset file or folder (required)")
     parser.add_argument(
-        "--format", required=True, choices=["coco", "hpatches", "oxford", "pairs", "rgbd"], help="dataset format"
+        "--format", choices=["coco", "hpatches", "oxford", "pairs", "rgbd"], help="dataset format (required)"
     )
     parser.add_argument(
-        "--method", required=True, action="append", metavar="NAME_OR_CKPT",
-        help="method name (sift, xfeat, imagenet-<backbone>, dinov2-vits14, ...) or checkpoint path; repeatable",
+        "--method", action="append", metavar="NAME_OR_MODEL",
+        help=f"method name (sift, xfeat, imagenet-<backbone>, dinov2-vits14, ...) or a model: {MODEL_PATH_HELP}; "
+             "repeatable (required)",
     )
-    parser.add_argument("--out", required=True, type=Path, help="output folder for results.{json,csv,md} and pck.png")
+    parser.add_argument(
+        "--name", action="append", default=[], metavar="LABEL",
+        help="row label of the i-th --method (default: the method name, or a model's run folder); repeatable",
+    )
+    parser.add_argument("--out", type=Path, help="output folder for results.{json,csv,md} and pck.png (required)")
+    parser.add_argument("--list", action="store_true", help="list the methods and dataset formats and exit")
     parser.add_argument("--resize", type=int, default=None, metavar="N",
                         help="run methods on images with long side N (errors stay in dataset pixels)")
     parser.add_argument("--max-pairs", type=int, default=None, metavar="N", help="seeded random sample of N pairs")
@@ -68,8 +76,18 @@ def run(args: argparse.Namespace) -> int:
     from cyclecorr.eval.datasets import load_dataset, loader_class
     from cyclecorr.eval.matching import evaluate
     from cyclecorr.eval.methods import create_method
-    from cyclecorr.eval.report import FILES, rich_table, write_report
+    from cyclecorr.eval.report import FILES, rich_table, unique_names, write_report
 
+    if args.list:
+        from cyclecorr.registry import format_listing
+
+        print(format_listing(["methods", "formats"]))
+        return 0
+    missing = [f"--{k}" for k in ("data", "format", "method", "out") if not getattr(args, k)]
+    if missing:
+        raise ValueError(f"{', '.join(missing)} required (or --list)")
+    if len(args.name) > len(args.method):
+        raise ValueError(f"{len(args.name)} --name for {len(args.method)} --method; give at most one per method")
     console = Console()
     if not console.is_terminal:  # pipes and logs: do not squeeze the table to 80 columns
         console = Console(width=160)
@@ -88,15 +106,26 @@ def run(args: argparse.Namespace) -> int:
     if not dataset.pairs:
         raise ValueError(f"{args.data}: no usable pair ({dict(dataset.skipped.counts)})")
 
-    results, failed = [], {}
-    for name in args.method:
+    methods, failed = [], {}
+    labels = args.name + [None] * (len(args.method) - len(args.name))
+    for name, label in zip(args.method, labels):
         try:
             method = create_method(name, args.device, **_method_options(args.method_opt, name))
+            if label is not None:
+                method.name = label
         except (ValueError, KeyError, FileNotFoundError, RuntimeError, TypeError) as err:
             # one bad method does not stop the comparison; it is listed in the report
-            console.print(f"[red]method {name}: skipped: {err}[/red]")
-            failed[name] = str(err)
+            console.print(f"[red]method {label or name}: skipped: {err}[/red]")
+            failed[label or name] = str(err)
             continue
+        methods.append(method)
+    # rows are told apart by name: two models of runs called the same get suffixes
+    for method, unique in zip(methods, unique_names([m.name for m in methods])):
+        method.name = unique
+
+    results = []
+    for method in methods:
+        name = method.name
         try:
             result = evaluate(
                 method, dataset, resize=args.resize, cache_bytes=args.cache_mb * 1024**2, progress=not args.no_progress,

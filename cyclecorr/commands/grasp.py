@@ -9,7 +9,9 @@ HELP = "predict grasp axes (2D, and a 6D gripper pose with depth) from a referen
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", required=True, help="cyclecorr checkpoint (.safetensors)")
+    from cyclecorr.models.checkpoint import MODEL_PATH_HELP
+
+    p.add_argument("--model", required=True, help=MODEL_PATH_HELP)
     p.add_argument("--reference", required=True, help="JSON: {image, objects: [{name, points: [[x1,y1],[x2,y2]]}]}")
     p.add_argument("--image", required=True)
     p.add_argument("--depth", help="depth of IMAGE: 16-bit PNG (millimetres) or .npy (metres)")

@@ -8,7 +8,9 @@ HELP = "serve an interactive heatmap viewer for a model and some images on local
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--model", required=True, help="cyclecorr checkpoint (.safetensors)")
+    from cyclecorr.models.checkpoint import MODEL_PATH_HELP
+
+    p.add_argument("--model", required=True, help=MODEL_PATH_HELP)
     p.add_argument("images", nargs="+", help="two or more images")
     p.add_argument("--port", type=int, default=8765, help="port on 127.0.0.1 (0: any free port)")
     p.add_argument("--max-side", type=int, default=640, help="downscale images so the longer side is at most this")

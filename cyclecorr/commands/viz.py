@@ -17,19 +17,21 @@ def _point(text: str) -> tuple[float, float]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from cyclecorr.models.checkpoint import MODEL_PATH_HELP
+
     sub = p.add_subparsers(dest="what", required=True, metavar="WHAT")
     h = sub.add_parser("heatmap", help="matching distribution of reference points over target images")
-    h.add_argument("--model", required=True)
+    h.add_argument("--model", required=True, help=MODEL_PATH_HELP)
     h.add_argument("--reference", required=True)
     h.add_argument("--points", type=_point, nargs="+", required=True, metavar="X,Y")
     h.add_argument("--targets", nargs="+", required=True)
     h.add_argument("--out", default="heatmaps.png")
     c = sub.add_parser("pca", help="descriptor images as RGB (one PCA fitted over all images)")
-    c.add_argument("--model", required=True)
+    c.add_argument("--model", required=True, help=MODEL_PATH_HELP)
     c.add_argument("images", nargs="+")
     c.add_argument("--out", default="pca")
     f = sub.add_parser("confidence", help="per-pixel matching variance of IMAGE over REFERENCE")
-    f.add_argument("--model", required=True)
+    f.add_argument("--model", required=True, help=MODEL_PATH_HELP)
     f.add_argument("--image", required=True)
     f.add_argument("--reference", required=True)
     f.add_argument("--out", default="confidence.png")

@@ -8,8 +8,9 @@ for the query points of the source image. ``cyclecorr.eval.matching`` handles bo
 
 Registered methods (``list_methods()``; ``create_method(name_or_path, device, **options)``):
 
-* a **checkpoint**: a ``.safetensors`` file or a folder with ``model.safetensors`` written by
-  ``cyclecorr.models.save_model``: the trained network's upsampled descriptors;
+* a **checkpoint**: a ``model.safetensors`` written by ``cyclecorr.models.save_model``, a training
+  run folder holding one, or a training ``.ckpt`` (``cyclecorr.models.load_any``): the trained
+  network's upsampled descriptors, named after the run folder;
 * ``imagenet-<backbone>`` (e.g. ``imagenet-efficientnet_lite0``, ``imagenet-resnet50``,
   ``imagenet-timm:<name>``): untrained ImageNet backbone features at stride 8, L2-normalised and
   upsampled bilinearly;
@@ -125,15 +126,19 @@ class StridedDescriber:
 
 
 class CheckpointDescriber:
-    """A trained cyclecorr model (``cyclecorr.models.load_model``): ``model.describe(upsample=True)``."""
+    """A trained cyclecorr model (``cyclecorr.models.load_any``: ``model.safetensors``, a run folder
+    or a training ``.ckpt``): ``model.describe(upsample=True)``.
 
-    def __init__(self, path: str | Path, device: str | torch.device = "cpu") -> None:
-        from cyclecorr.models import load_model
+    ``name`` is the run folder's name (``runs/ccl/model.safetensors`` -> ``ccl``) unless given.
+    """
+
+    def __init__(self, path: str | Path, device: str | torch.device = "cpu", name: str | None = None) -> None:
+        from cyclecorr.models import load_any, model_name
 
         self.path = Path(path)
         self.device = torch.device(device)
-        self.model = load_model(self.path, map_location=self.device).eval()
-        self.name = self.path.stem if self.path.is_file() else self.path.name
+        self.model = load_any(self.path, map_location=self.device).eval()
+        self.name = name or model_name(self.path)
 
     @torch.inference_mode()
     def describe(self, image: torch.Tensor) -> torch.Tensor:
@@ -389,19 +394,39 @@ def create_method(name_or_path: str | Path, device: str | torch.device = "cpu", 
 
     Raises:
         ValueError: unknown name (listing the known ones).
-        FileNotFoundError: a path-like name (``.safetensors``, or containing ``/``) that does not exist.
+        FileNotFoundError: a path-like name (``.safetensors``, ``.ckpt``, or containing ``/``) that
+            does not exist.
+
+    A checkpoint path (``model.safetensors``, a run folder, a training ``.ckpt``) takes one option,
+    ``name`` (default: the run folder's name).
         RuntimeError: a known method whose weights or package are not available.
     """
     name = str(name_or_path)
     path = Path(name)
     if path.exists():
+        label = options.pop("name", None)
         if options:
-            raise ValueError(f"checkpoint {path}: takes no options, got {sorted(options)}")
-        return CheckpointDescriber(path, device)
+            raise ValueError(f"checkpoint {path}: takes no options but name, got {sorted(options)}")
+        return CheckpointDescriber(path, device, name=None if label is None else str(label))
     if name in _FACTORIES:
         return _FACTORIES[name][0](device, **options)
     if name.startswith("imagenet-") and len(name) > len("imagenet-"):
         return _FACTORIES["imagenet-"][0](device, backbone=name[len("imagenet-") :], **options)
-    if name.endswith(".safetensors") or "/" in name or "\\" in name:
+    if name.endswith((".safetensors", ".ckpt")) or "/" in name or "\\" in name:
         raise FileNotFoundError(f"checkpoint not found: {path}")
     raise ValueError(f"unknown method {name!r}; known: {', '.join(list_methods())} or a checkpoint path")
+
+
+def describe_methods() -> dict[str, str]:
+    """``{name: one-line description}`` of :func:`list_methods`, plus the model-path entry."""
+    from cyclecorr.models.checkpoint import MODEL_PATH_HELP
+
+    out = {}
+    for name in list_methods():
+        if name in _FACTORIES:
+            out[name] = _FACTORIES[name][1]
+        else:
+            out[name] = f"untrained ImageNet {name[len('imagenet-'):]} features at stride 8"
+    out["imagenet-timm:<name>"] = "untrained ImageNet features of any timm model"
+    out["PATH"] = f"a trained cyclecorr model: {MODEL_PATH_HELP} (row named after the run folder)"
+    return out

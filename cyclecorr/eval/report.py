@@ -127,9 +127,37 @@ def plot_pck(results: Sequence[EvalResult], path: str | Path, title: str | None 
     return path
 
 
+def unique_names(names: Sequence[str]) -> list[str]:
+    """``names`` with repeats made unique by suffixes: ``["ccl", "ccl", "iv"]`` -> ``["ccl",
+    "ccl-2", "iv"]`` (a suffix that is another given name is skipped: ``["a", "a", "a-2"]`` ->
+    ``["a", "a-3", "a-2"]``)."""
+    given = set(names)
+    seen: set[str] = set()
+    out = []
+    for name in names:
+        label, k = name, 1
+        while label in seen or (label != name and label in given):
+            k += 1
+            label = f"{name}-{k}"
+        seen.add(label)
+        out.append(label)
+    return out
+
+
+def with_unique_names(results: Sequence[EvalResult]) -> list[EvalResult]:
+    """The results, renamed with :func:`unique_names` where two share a method name."""
+    import dataclasses
+
+    names = unique_names([r.method for r in results])
+    return [r if r.method == n else dataclasses.replace(r, method=n) for r, n in zip(results, names)]
+
+
 def write_report(results: Sequence[EvalResult], out_dir: str | Path, title: str = "Keypoint matching",
                  extra: dict | None = None, failed: dict | None = None) -> dict[str, Path]:
-    """Write ``results.json``, ``results.csv``, ``results.md`` and ``pck.png`` into ``out_dir``."""
+    """Write ``results.json``, ``results.csv``, ``results.md`` and ``pck.png`` into ``out_dir``.
+
+    Rows are named by ``EvalResult.method``, made unique with :func:`unique_names`."""
+    results = with_unique_names(results)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths = {
@@ -146,6 +174,7 @@ def rich_table(results: Sequence[EvalResult], title: str = "Keypoint matching"):
     """The comparison table as a ``rich.table.Table`` for the terminal."""
     from rich.table import Table
 
+    results = with_unique_names(results)
     table = Table(title=title)
     table.add_column("Method")
     for header in HEADERS:

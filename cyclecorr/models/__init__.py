@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from cyclecorr.models.backbones import Backbone, create_backbone, list_backbones, register_backbone
-from cyclecorr.models.checkpoint import load_model, read_checkpoint_info, save_model
+from cyclecorr.models.checkpoint import load_any, load_model, model_name, read_checkpoint_info, resolve_model_path, save_model
 from cyclecorr.models.descriptor import DescriptorNet, upsample_descriptors
 
 
@@ -48,9 +48,12 @@ __all__ = [
     "create_model",
     "list_backbones",
     "list_models",
+    "load_any",
     "load_model",
+    "model_name",
     "read_checkpoint_info",
     "register_backbone",
+    "resolve_model_path",
     "save_model",
     "upsample_descriptors",
 ]

@@ -159,3 +159,104 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
         raise ValueError(f"{path}: tensors do not match the model config; " + "; ".join(p for p in problems if p))
     model.load_state_dict(state, strict=True)
     return model.to(map_location).eval()
+
+
+# ----------------------------------------------------------------------------------------------
+# Any model path a command takes: a model file, a run folder, or a training checkpoint.
+
+MODEL_PATH_HELP = "model.safetensors, a training run folder (holding model.safetensors), or a training .ckpt"
+RUN_CHECKPOINT = Path("checkpoints") / "last.ckpt"
+
+
+def resolve_model_path(path: str | Path) -> tuple[str, Path]:
+    """Which file a model path names, and of what kind.
+
+    * a ``.ckpt`` file -> ``("ckpt", path)`` (a Lightning training checkpoint);
+    * a ``.safetensors`` file -> ``("safetensors", path)``;
+    * a folder holding ``model.safetensors`` -> that file (a training run folder, or a folder a
+      model was saved to); a run folder without it (training still running, killed before the
+      first export) -> its ``checkpoints/last.ckpt``.
+
+    Raises ``FileNotFoundError`` naming what was looked for.
+    """
+    path = Path(path)
+    if path.is_dir():
+        if (path / DEFAULT_FILENAME).is_file():
+            return "safetensors", path / DEFAULT_FILENAME
+        if (path / RUN_CHECKPOINT).is_file():
+            return "ckpt", path / RUN_CHECKPOINT
+        raise FileNotFoundError(f"{path}: folder without {DEFAULT_FILENAME} (or {RUN_CHECKPOINT}); expected a training run folder")
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: model not found (expected {MODEL_PATH_HELP})")
+    return ("ckpt" if path.suffix == ".ckpt" else "safetensors"), path
+
+
+def model_name(path: str | Path) -> str:
+    """A short readable name for the model at ``path``: the run folder's name.
+
+    ``runs/ccl/model.safetensors``, ``runs/ccl`` and ``runs/ccl/checkpoints/last.ckpt`` are all
+    ``"ccl"``; a file with any other name is named by its stem (``best.safetensors`` -> ``"best"``).
+    """
+    path = Path(path)
+    if path.is_dir() or path.suffix == "":
+        return path.resolve().name or str(path)
+    if path.name == DEFAULT_FILENAME:
+        return path.resolve().parent.name or path.stem
+    if path.suffix == ".ckpt" and path.parent.name == "checkpoints":
+        return path.resolve().parent.parent.name or path.stem
+    return path.stem
+
+
+def _training_checkpoint_model(path: Path, map_location: str | torch.device):
+    """A ``DescriptorNet`` from a Lightning checkpoint of ``cyclecorr train``: ``hyper_parameters
+    ["conf"]["model"]`` rebuilds the network, the ``state_dict`` entries ``model.*`` are its weights."""
+    from cyclecorr.models.backbones import short_list, state_dict_differences
+    from cyclecorr.models.descriptor import DescriptorNet
+
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)  # tensors and plain data only
+    except Exception as e:  # noqa: BLE001 - pickle / zip errors of many kinds
+        raise ValueError(f"{path}: not a readable training checkpoint ({type(e).__name__}: {e})") from e
+    if not isinstance(ckpt, dict) or not isinstance(ckpt.get("state_dict"), dict):
+        raise ValueError(f"{path}: not a Lightning training checkpoint (no 'state_dict')")
+    hyper = ckpt.get("hyper_parameters") if isinstance(ckpt.get("hyper_parameters"), dict) else {}
+    conf = hyper.get("conf") if isinstance(hyper.get("conf"), dict) else {}
+    model_conf = conf.get("model") if isinstance(conf.get("model"), dict) else None
+    if model_conf is None or "backbone" not in model_conf:
+        raise ValueError(f"{path}: checkpoint without hyper_parameters conf.model; was it written by cyclecorr train?")
+    config = {k: model_conf[k] for k in ("backbone", "dim", "head", "backbone_options") if k in model_conf}
+    state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
+    if not state:
+        raise ValueError(f"{path}: the checkpoint's state_dict has no 'model.*' entries")
+    try:
+        model = DescriptorNet(config, pretrained=False)
+    except Exception as e:  # noqa: BLE001 - bad config in a file
+        raise ValueError(f"{path}: cannot build the model from its config {config} ({e})") from e
+    missing, unexpected, shapes = state_dict_differences(model.state_dict(), state)
+    if missing or unexpected or shapes:
+        problems = [f"missing tensors: {short_list(missing, 5)}" if missing else "",
+                    f"unexpected tensors: {short_list(unexpected, 5)}" if unexpected else "",
+                    f"tensors of other shapes: {short_list(shapes, 5)}" if shapes else ""]
+        raise ValueError(f"{path}: tensors do not match the model config; " + "; ".join(p for p in problems if p))
+    model.load_state_dict(state, strict=True)
+    return model.to(map_location).eval()
+
+
+def load_any(path: str | Path, map_location: str | torch.device = "cpu"):
+    """Load a ``DescriptorNet`` in eval mode from any model path a command takes.
+
+    Args:
+        path: a ``model.safetensors`` (:func:`save_model`), a training run folder holding one
+            (or, before the first export, ``checkpoints/last.ckpt``), or a training ``.ckpt``
+            (a Lightning checkpoint of ``cyclecorr train``: ``state_dict`` entries ``model.*`` and
+            ``hyper_parameters["conf"]``; read with ``torch.load(weights_only=True)``, so nothing
+            but tensors and plain data is unpickled).
+        map_location: device for the model.
+
+    Raises ``FileNotFoundError`` for a missing path and ``ValueError`` naming the file for
+    anything that is not a cyclecorr model.
+    """
+    kind, file = resolve_model_path(path)
+    if kind == "ckpt":
+        return _training_checkpoint_model(file, map_location)
+    return load_model(file, map_location=map_location)

@@ -55,7 +55,7 @@ def test_checkpoint_method(tmp_path):
     assert_unit_map(desc, 36, 44)
     with torch.no_grad():
         assert torch.allclose(desc, net.eval().describe(image, upsample=True), atol=1e-5)
-    assert create_method(path).name == "model"
+    assert create_method(path).name == "run"  # named after the run folder, not the file
 
 
 def test_imagenet_backbone_finds_identical_points(photo_folder, tmp_path):
