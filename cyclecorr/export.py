@@ -185,7 +185,9 @@ def torchscript_max_abs_diff(model: nn.Module, path: str | Path, images: torch.T
     traced = torch.jit.load(str(path), map_location="cpu")
     was_training = model.training
     model.eval()
-    with torch.no_grad():
+    # Unoptimised execution: the profiling executor would re-specialise the graph for every new
+    # size (slow on CPU); the traced graph itself is what is checked.
+    with torch.no_grad(), torch.jit.optimized_execution(False):
         expected = model.describe(images, upsample=upsample).float().cpu()
         got = traced(images.float().cpu()).float()
     model.train(was_training)

@@ -8,6 +8,7 @@ import warnings
 import pytest
 import torch
 
+from cyclecorr.cli import main
 from cyclecorr.export import export_onnx, export_torchscript, onnx_max_abs_diff
 from cyclecorr.models import create_model
 
@@ -82,3 +83,62 @@ def test_torchscript_parity(tmp_path, lite0, small):
 def test_export_rejects_other_modules(tmp_path):
     with pytest.raises(TypeError, match="expected a DescriptorNet"):
         export_torchscript(torch.nn.Conv2d(3, 4, 1), tmp_path / "conv.pt")
+
+
+def _parity_lines(out: str) -> list[tuple[int, int, float]]:
+    import re
+
+    found = re.findall(r"batch 2 at (\d+)x(\d+): max abs difference ([0-9.e+-]+)", out)
+    return [(int(h), int(w), float(d)) for h, w, d in found]
+
+
+def test_export_command_onnx_from_a_run_folder(tmp_path, small, capsys):
+    ort = pytest.importorskip("onnxruntime")
+    from cyclecorr.models import save_model
+
+    run = tmp_path / "runs" / "small"
+    save_model(small, run)
+    assert main(["export", str(run), "--format", "onnx", "--size", "64x96"]) == 0
+    out = capsys.readouterr().out
+    assert (run / "model.onnx").is_file() and f"wrote {run / 'model.onnx'}" in out
+    checks = _parity_lines(out)
+    # dynamic image size: two sizes, neither the traced one, one not a multiple of 8
+    assert len(checks) == 2 and len({(h, w) for h, w, _ in checks} | {(64, 96)}) == 3
+    assert any(h % 8 or w % 8 for h, w, _ in checks)
+    assert all(d < TOLERANCE for *_, d in checks), out
+    assert "on scikit-image astronaut" in out
+    # the file runs at yet another batch and size with onnxruntime alone
+    session = ort.InferenceSession(str(run / "model.onnx"), providers=["CPUExecutionProvider"])
+    (desc,) = session.run(None, {"images": torch.rand(3, 3, 50, 70).numpy()})
+    assert desc.shape == (3, 16, 7, 9)
+
+
+def test_export_command_torchscript_fp16_upsampled(tmp_path, small, capsys):
+    from PIL import Image
+    from skimage import data as skdata
+
+    from cyclecorr.models import save_model
+
+    path = save_model(small, tmp_path / "m" / "model.safetensors")
+    Image.fromarray(skdata.coffee()).save(tmp_path / "coffee.png")
+    out_file = tmp_path / "exported.pt"
+    rc = main(["export", str(path), "--format", "torchscript", "--upsample", "--fp16", "--out", str(out_file),
+               "--image", str(tmp_path / "coffee.png"), "--size", "48x64"])
+    assert rc == 0
+    out = capsys.readouterr().out
+    checks = _parity_lines(out)
+    assert len(checks) == 2 and "float16" in out and "coffee.png" in out
+    assert all(d < 1e-2 for *_, d in checks), out  # float16 arithmetic against the float32 model
+    extra = {"cyclecorr.json": ""}
+    loaded = torch.jit.load(str(out_file), _extra_files=extra)
+    assert json.loads(extra["cyclecorr.json"])["weights_dtype"] == "float16"
+    with torch.no_grad(), torch.jit.optimized_execution(False):
+        desc = loaded(torch.rand(1, 3, 40, 52))
+    assert desc.dtype == torch.float32 and desc.shape == (1, 16, 40, 52)
+
+
+def test_export_command_errors(tmp_path, capsys):
+    assert main(["export", str(tmp_path / "none.safetensors"), "--format", "onnx"]) == 1
+    assert "model not found" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["export", str(tmp_path), "--format", "tflite"])

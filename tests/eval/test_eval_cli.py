@@ -78,3 +78,42 @@ def test_evaluate_command_search_option(tmp_path):
         assert result["config"]["search"] == search
     assert timings["coarse_to_fine"]["search_queries"] > 0
     assert "search_queries" not in timings["implicit"]
+
+
+def test_model_rows_are_named_by_run_folder_and_unique(tmp_path, capsys):
+    import torch
+
+    from cyclecorr.models import create_model, save_model
+
+    data = tmp_path / "seqs"
+    write_shift_sequence(data / "v_a", shift=(4, 2), size=(48, 64), blur=2.0)
+    torch.manual_seed(0)
+    net = create_model("timm:mobilenetv3_small_050", dim=8, pretrained=False)
+    paths = [save_model(net, tmp_path / folder) for folder in ("runs/a", "runs/b", "old/a")]
+
+    def rows(*extra):
+        out = tmp_path / f"out{len(extra)}"
+        args = ["evaluate", "--data", str(data), "--format", "hpatches", "--out", str(out),
+                "--data-opt", "grid_step=16", "--no-progress", "--quiet"]
+        for p in paths:
+            args += ["--method", str(p)]
+        assert main(args + ["--method", "sift", *extra]) == 0
+        names = [m["method"] for m in json.loads((out / "results.json").read_text())["methods"]]
+        md = (out / "results.md").read_text()
+        assert all(f"| {n} | " in md for n in names)
+        return names
+
+    assert rows() == ["a", "b", "a-2", "sift"]
+    # explicit labels, by position; duplicates among them are made unique too
+    assert rows("--name", "ccl", "--name", "iv", "--name", "ccl") == ["ccl", "iv", "ccl-2", "sift"]
+    assert main(["evaluate", "--data", str(data), "--format", "hpatches", "--out", str(tmp_path / "o"),
+                 "--method", "sift", "--name", "x", "--name", "y"]) == 1
+    assert "2 --name for 1 --method" in capsys.readouterr().err
+
+
+def test_report_names_are_made_unique():
+    from cyclecorr.eval.report import unique_names
+
+    assert unique_names(["model", "model", "model"]) == ["model", "model-2", "model-3"]
+    assert unique_names(["a", "a", "a-2"]) == ["a", "a-3", "a-2"]
+    assert unique_names(["x", "y"]) == ["x", "y"]

@@ -1,0 +1,43 @@
+"""``cyclecorr list`` and ``cyclecorr evaluate --list``: every registry, by name."""
+
+from __future__ import annotations
+
+from cyclecorr.cli import main
+from cyclecorr.registry import KINDS, listings
+
+
+def test_listings_cover_the_registries():
+    from cyclecorr.eval.datasets import FORMATS
+    from cyclecorr.eval.methods import list_methods
+    from cyclecorr.losses import LOSSES
+    from cyclecorr.models import list_backbones
+    from cyclecorr.train.config import PRESETS
+
+    found = listings()
+    assert list(found) == list(KINDS)
+    assert set(list_methods()) <= set(found["methods"]) and "PATH" in found["methods"]
+    assert set(found["formats"]) == set(FORMATS)
+    assert set(list_backbones()) <= set(found["backbones"])
+    assert set(found["presets"]) == set(PRESETS)
+    assert set(found["losses"]) == set(LOSSES)
+    assert all(text for entries in found.values() for text in entries.values())
+
+
+def test_list_command(capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    for heading in KINDS:
+        assert f"{heading}:" in out
+    assert main(["list", "presets", "losses"]) == 0
+    out = capsys.readouterr().out
+    assert "fixed-camera" in out and "cycle+identical" in out and "methods:" not in out
+    assert main(["list", "nonsense"]) == 1
+    assert "unknown list nonsense" in capsys.readouterr().err
+
+
+def test_evaluate_list(capsys):
+    assert main(["evaluate", "--list"]) == 0
+    out = capsys.readouterr().out
+    assert "methods:" in out and "formats:" in out and "sift" in out and "coco" in out
+    assert main(["evaluate", "--format", "coco"]) == 1
+    assert "--data, --method, --out required" in capsys.readouterr().err
