@@ -293,6 +293,18 @@ def annotate_view(sim: TabletopSim, camera: Camera, frame: dict, bank: KeypointB
     return anns
 
 
+CORNER_SHIFT = 0.5  # pixel-centre coordinates (internal) + 0.5 = COCO's corner-origin coordinates
+
+
+def to_corner_origin(keypoints: np.ndarray) -> np.ndarray:
+    """``(K, 3)`` x, y, v in pixel-centre coordinates -> COCO corner-origin coordinates: labelled
+    points (``v > 0``) move by +0.5; unlabelled ones keep COCO's ``x = y = 0``."""
+    out = np.array(keypoints, dtype=np.float64, copy=True)
+    labelled = out[:, 2] > 0
+    out[labelled, :2] += CORNER_SHIFT
+    return out
+
+
 def _draw_keypoints(rgb: np.ndarray, anns: list[dict]) -> np.ndarray:
     import cv2
 
@@ -321,8 +333,10 @@ def generate_benchmark(
 
     Writes ``out/images/scene-SSSS-view-VV.png``, ``out/masks/...png`` (16-bit instance ids),
     ``out/annotations.json`` and ``out/contact_sheet.png`` (green: visible, red: occluded).
-    Coordinates in the JSON are pixel-centre (``info.pixel_origin = "center"``): add 0.5 for
-    tools that put 0 at the top-left pixel corner. The identity of an object across images is its
+    Coordinates in the JSON follow the COCO convention (``info.pixel_origin = "corner"``): ``(0, 0)``
+    is the top-left *corner* of the top-left pixel, whose centre is ``(0.5, 0.5)``, as annotation
+    tools write them; ``cyclecorr.eval.datasets.coco`` subtracts 0.5 on reading. (Files written
+    before carry ``info.pixel_origin = "center"`` and are still read correctly.) The identity of an object across images is its
     category (each object appears at most once per scene), so cross-scene pairs are object-pose
     changes and same-scene pairs are viewpoint changes.
     """
@@ -368,7 +382,7 @@ def generate_benchmark(
                 )
                 anns = annotate_view(sim, cam, frame, bank)
                 for ann in anns:
-                    kps, bd = ann["keypoints"], ann["boundary_distance"]
+                    kps, bd = to_corner_origin(ann["keypoints"]), ann["boundary_distance"]
                     counts += np.bincount(kps[:, 2].astype(int), minlength=3)
                     annotations.append(
                         {
@@ -377,7 +391,7 @@ def generate_benchmark(
                             "category_id": index[ann["asset"].name],
                             "keypoints": [round(float(x), 3) for x in kps.reshape(-1)],
                             "num_keypoints": int((kps[:, 2] > 0).sum()),
-                            "bbox": [round(b, 3) for b in ann["bbox"]],
+                            "bbox": [round(b + CORNER_SHIFT * (i < 2), 3) for i, b in enumerate(ann["bbox"])],
                             "area": ann["area"],
                             "iscrowd": 0,
                             "mask_value": ann["instance_id"],
@@ -411,9 +425,10 @@ def generate_benchmark(
         "info": {
             "description": "cyclecorr sim benchmark",
             "seed": seed,
-            "pixel_origin": "center",
-            "coordinates": "x, y in pixels, (0, 0) = centre of the top-left pixel; bbox [x0, y0, w, h] "
-            "covers pixel extents; v: 2 visible, 1 occluded, 0 outside the image (x = y = 0)",
+            "pixel_origin": "corner",
+            "coordinates": "x, y in pixels, COCO convention: (0, 0) = top-left corner of the top-left pixel, "
+            "(0.5, 0.5) its centre; bbox [x0, y0, w, h] covers pixel extents; v: 2 visible, 1 occluded, "
+            "0 outside the image (x = y = 0)",
             "poses": "T_world_camera camera-to-world (OpenCV axes), T_world_object object-to-world, metres",
         },
         "images": images,

@@ -88,7 +88,7 @@ def test_multiview_layout_and_geometry(tmp_path):
 
 def test_benchmark_coco_format(benchmark):
     data = json.loads((benchmark / "annotations.json").read_text())
-    assert data["info"]["pixel_origin"] == "center"
+    assert data["info"]["pixel_origin"] == "corner"  # COCO's convention, as annotation tools write it
     assert len(data["images"]) == 4
     cats = {c["id"]: c for c in data["categories"]}
     assert len(cats) == len(builtin_assets())
@@ -113,13 +113,14 @@ def test_benchmark_coco_format(benchmark):
         v = kps[kps[:, 2] == 2]
         assert ((v[:, 0] >= x0) & (v[:, 0] <= x0 + bw) & (v[:, 1] >= y0) & (v[:, 1] <= y0 + bh)).all()
         mask = np.asarray(Image.open(benchmark / images[a["image_id"]]["mask_file"]))
-        assert (mask[np.floor(v[:, 1] + 0.5).astype(int), np.floor(v[:, 0] + 0.5).astype(int)] == a["mask_value"]).all()
+        # corner origin: the pixel holding (x, y) is (floor(x), floor(y))
+        assert (mask[np.floor(v[:, 1]).astype(int), np.floor(v[:, 0]).astype(int)] == a["mask_value"]).all()
     assert vis_total > 20
 
 
 def test_benchmark_loads_with_eval_loader(benchmark):
     coco = pytest.importorskip("cyclecorr.eval.datasets.coco")
-    ds = coco.COCOKeypoints(benchmark, pixel_origin="center")
+    ds = coco.COCOKeypoints(benchmark)
     assert len(ds.pairs) > 0
     assert all(len(p.points_source) == len(p.points_target) > 0 for p in ds.pairs)
 
@@ -218,9 +219,54 @@ def test_builtin_assets_without_robosuite(monkeypatch):
     assert sim_assets.texture_images() and sim_assets.distractor_meshes()
 
 
-def test_benchmark_pixel_origin_is_read_from_the_file(benchmark):
+def test_benchmark_pixel_origin_is_read_from_the_file(benchmark, caplog):
     coco = pytest.importorskip("cyclecorr.eval.datasets.coco")
     auto = coco.COCOKeypoints(benchmark)
-    explicit = coco.COCOKeypoints(benchmark, pixel_origin="center")
-    assert auto.conf["pixel_origin"] == "center"
-    assert all((a.points_source == b.points_source).all() for a, b in zip(auto.pairs, explicit.pairs))
+    explicit = coco.COCOKeypoints(benchmark, pixel_origin="corner")
+    contradicting = coco.COCOKeypoints(benchmark, pixel_origin="center")  # the file's declaration wins
+    assert auto.conf["pixel_origin"] == contradicting.conf["pixel_origin"] == "corner"
+    assert "declares info.pixel_origin='corner'" in caplog.text
+    for other in (explicit, contradicting):
+        assert all((a.points_source == b.points_source).all() for a, b in zip(auto.pairs, other.pairs))
+
+
+def _old_convention_copy(benchmark: Path, out: Path) -> Path:
+    """The same scene as the benchmark writer wrote it before the switch to COCO's corner origin:
+    pixel-centre coordinates (labelled keypoints and bbox origins 0.5 lower), ``info.pixel_origin
+    = "center"``, the same images."""
+    data = json.loads((benchmark / "annotations.json").read_text())
+    data["info"]["pixel_origin"] = "center"
+    for ann in data["annotations"]:
+        kps = np.asarray(ann["keypoints"], dtype=np.float64).reshape(-1, 3)
+        kps[kps[:, 2] > 0, :2] -= 0.5
+        ann["keypoints"] = [round(float(x), 3) for x in kps.reshape(-1)]
+        ann["bbox"] = [round(b - 0.5 * (i < 2), 3) for i, b in enumerate(ann["bbox"])]
+    out.mkdir()
+    (out / "annotations.json").write_text(json.dumps(data))
+    (out / "images").symlink_to(benchmark / "images")
+    return out
+
+
+def test_old_and_new_convention_files_evaluate_identically(benchmark, tmp_path):
+    """sim benchmark -> evaluate: the corner-origin file gives the numbers the pixel-centre file
+    (the writer's format before) gave, point for point."""
+    coco = pytest.importorskip("cyclecorr.eval.datasets.coco")
+    from cyclecorr.eval.matching import evaluate
+    from cyclecorr.eval.methods import create_method
+
+    old_file = _old_convention_copy(benchmark, tmp_path / "old")
+    new, old = coco.COCOKeypoints(benchmark), coco.COCOKeypoints(old_file)
+    assert (new.conf["pixel_origin"], old.conf["pixel_origin"]) == ("corner", "center")
+    assert [p.name for p in new.pairs] == [p.name for p in old.pairs] and new.pairs
+    for a, b in zip(new.pairs, old.pairs):
+        np.testing.assert_allclose(a.points_source, b.points_source, atol=1e-9)
+        np.testing.assert_allclose(a.points_target, b.points_target, atol=1e-9)
+    method = create_method("sift", grid_step=2)
+    results = [evaluate(method, ds, progress=False).metrics for ds in (new, old)]
+    assert results[0]["num_keypoints"] == results[1]["num_keypoints"] > 0
+    for level in ("keypoints", "per_pair"):
+        for column, stats in results[0][level].items():
+            assert stats == pytest.approx(results[1][level][column], abs=1e-9), (level, column)
+    assert results[0]["pck_curve"] == pytest.approx(results[1]["pck_curve"], abs=1e-12)
+
+

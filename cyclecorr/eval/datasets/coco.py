@@ -18,14 +18,21 @@ per object, holding the keypoints (by index in the category's keypoint list) vis
 "Visible" is ``v >= min_visibility``: COCO's ``v = 2`` (labelled and visible) by default;
 ``min_visibility=1`` also admits ``v = 1`` (labelled but occluded).
 
-**Coordinates.** COCO (and CVAT) coordinates put ``0`` at the top-left *corner* of the image;
-with ``pixel_origin="corner"`` (default) 0.5 is subtracted to reach our pixel-centre convention.
-Use ``"center"`` for files already in pixel-centre coordinates.
+**Coordinates.** COCO puts ``(0, 0)`` at the top-left *corner* of the top-left pixel (its centre
+is ``(0.5, 0.5)``), and so do CVAT ("COCO Keypoints 1.0", float coordinates), Label Studio (its
+COCO export rounds keypoints to whole numbers of that convention) and ``cyclecorr sim
+benchmark``. With ``pixel_origin="corner"`` 0.5 is subtracted to reach the pixel-centre
+convention of ``docs/conventions.md``; ``"center"`` is for files already in pixel-centre
+coordinates. The default ``"auto"`` takes the file's ``info.pixel_origin`` when it has one (sim
+files written before the switch to corner carry ``"center"``), else ``"corner"``. A file's own
+``info.pixel_origin`` always wins over a different explicit option (with a warning): it
+describes that file.
 """
 
 from __future__ import annotations
 
 import json
+import logging
 from collections import defaultdict
 from pathlib import Path
 
@@ -35,6 +42,7 @@ from cyclecorr.eval.datasets.base import EvalDataset, ImageRecord, PairRecord, i
 from cyclecorr.utils import merge_conf
 
 IDENTITY_KEYS = ("track_id", "instance_id")
+log = logging.getLogger(__name__)
 
 
 class COCOFormatError(ValueError):
@@ -54,7 +62,8 @@ class COCOKeypoints(EvalDataset):
             ``objects``: keep only these objects (category names or ids, or identity strings);
             ``max_pairs`` / ``seed``: seeded random sample of the pairs;
             ``pixel_origin``: ``"corner" | "center" | "auto"`` (auto: the file's ``info.pixel_origin``
-            when it has one, as `cyclecorr sim benchmark` writes, else ``"corner"``);
+            when it has one, as `cyclecorr sim benchmark` writes, else ``"corner"``; a declared
+            ``info.pixel_origin`` wins over an explicit option);
             ``min_points``: pairs with fewer common visible keypoints are skipped.
     """
 
@@ -81,10 +90,8 @@ class COCOKeypoints(EvalDataset):
         self.path = _find_json(Path(path))
         self.name = self.path.stem
         data = _read_json(self.path)
-        if conf["pixel_origin"] == "auto":
-            info = data.get("info") if isinstance(data.get("info"), dict) else {}
-            conf["pixel_origin"] = "center" if info.get("pixel_origin") == "center" else "corner"
-        self._roots = [Path(conf["image_root"])] if conf["image_root"] else [self.path.parent, self.path.parent / "images"]
+        conf["pixel_origin"] = _pixel_origin(data, conf["pixel_origin"], self.path)
+        self._roots = [Path(conf["image_root"])] if conf["image_root"] else _image_roots(self.path)
 
         categories = {c.get("id"): c for c in data.get("categories", []) if isinstance(c, dict)}
         records = self._read_images(data["images"])
@@ -252,6 +259,32 @@ class COCOKeypoints(EvalDataset):
                     )
                     used.update((source, target))
         self.images = [r for r in self.images if r.id in used]
+
+
+def _image_roots(path: Path) -> list[Path]:
+    """Folders ``file_name`` may be relative to: the JSON's folder and its ``images/``; for a JSON
+    inside ``annotations/`` (CVAT: ``annotations/person_keypoints_<subset>.json`` beside
+    ``images/<subset>/``) also the export's root, its ``images/`` and ``images/<subset>/``."""
+    roots = [path.parent, path.parent / "images"]
+    if path.parent.name == "annotations":
+        root = path.parent.parent
+        roots += [root, root / "images"]
+        subset = path.stem.rpartition("_")[2] if "_" in path.stem else ""
+        if subset:
+            roots.append(root / "images" / subset)
+    return roots
+
+
+def _pixel_origin(data: dict, option: str, path: Path) -> str:
+    """The file's ``info.pixel_origin`` when it declares one, else ``option`` (``auto``: corner)."""
+    info = data.get("info") if isinstance(data.get("info"), dict) else {}
+    declared = info.get("pixel_origin")
+    if declared not in ("corner", "center"):
+        return "corner" if option == "auto" else option
+    if option not in ("auto", declared):
+        log.warning("%s: the file declares info.pixel_origin=%r; using it instead of pixel_origin=%r",
+                    path.name, declared, option)
+    return declared
 
 
 def _object_name(identity: str, categories: dict) -> str:
