@@ -36,7 +36,7 @@ def _method_options(pairs: list[tuple[str, object]], method: str) -> dict:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from cyclecorr.models.checkpoint import MODEL_PATH_HELP
+    from cyclecorr.commands import MODEL_HELP as MODEL_PATH_HELP
 
     parser.add_argument("--data", type=Path, help="dataset file or folder (required)")
     parser.add_argument(

@@ -19,7 +19,7 @@ def _size(text: str) -> tuple[int, int]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from cyclecorr.models.checkpoint import MODEL_PATH_HELP
+    from cyclecorr.commands import MODEL_HELP as MODEL_PATH_HELP
 
     p.add_argument("model", metavar="MODEL", help=MODEL_PATH_HELP)
     p.add_argument("--format", required=True, choices=["onnx", "torchscript"], help="what to write")

@@ -9,7 +9,7 @@ HELP = "predict grasp axes (2D, and a 6D gripper pose with depth) from a referen
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from cyclecorr.models.checkpoint import MODEL_PATH_HELP
+    from cyclecorr.commands import MODEL_HELP as MODEL_PATH_HELP
 
     p.add_argument("--model", required=True, help=MODEL_PATH_HELP)
     p.add_argument("--reference", required=True, help="JSON: {image, objects: [{name, points: [[x1,y1],[x2,y2]]}]}")

@@ -8,7 +8,7 @@ HELP = "serve an interactive heatmap viewer for a model and some images on local
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from cyclecorr.models.checkpoint import MODEL_PATH_HELP
+    from cyclecorr.commands import MODEL_HELP as MODEL_PATH_HELP
 
     p.add_argument("--model", required=True, help=MODEL_PATH_HELP)
     p.add_argument("images", nargs="+", help="two or more images")

@@ -17,7 +17,7 @@ def _point(text: str) -> tuple[float, float]:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from cyclecorr.models.checkpoint import MODEL_PATH_HELP
+    from cyclecorr.commands import MODEL_HELP as MODEL_PATH_HELP
 
     sub = p.add_subparsers(dest="what", required=True, metavar="WHAT")
     h = sub.add_parser("heatmap", help="matching distribution of reference points over target images")
