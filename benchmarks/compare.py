@@ -255,7 +255,7 @@ def cross_scene_coco(path: Path, max_pairs: int | None, seed: int):
     """COCO pairs whose two images come from different scenes (object-pose and background change)."""
     from cyclecorr.eval.datasets import load_dataset
 
-    data = load_dataset("coco", path, pixel_origin="center")
+    data = load_dataset("coco", path)  # the file says its pixel origin
     scene = {r.id: re.search(r"scene-(\d+)", r.path.name).group(1) for r in data.images}
     data.pairs = [p for p in data.pairs if scene[p.source] != scene[p.target]]
     if max_pairs is not None and len(data.pairs) > max_pairs:

@@ -334,7 +334,7 @@ def load_benchmark(conf: dict[str, Any], bench: Path):
     level = eval_log.level
     eval_log.setLevel(logging.ERROR)
     try:
-        dataset = load_dataset("coco", bench / "annotations.json", pixel_origin="center")
+        dataset = load_dataset("coco", bench / "annotations.json")
     finally:
         eval_log.setLevel(level)
     scene = {str(im["id"]): im["scene_id"] for im in coco["images"]}

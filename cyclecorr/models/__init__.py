@@ -16,10 +16,13 @@ from cyclecorr.models.checkpoint import (
     CheckpointError,
     check_model_file,
     check_weights_file,
+    load_any,
     load_model,
     load_state_dict_file,
+    model_name,
     read_checkpoint_info,
     read_training_checkpoint,
+    resolve_model_path,
     save_model,
 )
 from cyclecorr.models.descriptor import DescriptorNet, upsample_descriptors
@@ -57,7 +60,9 @@ __all__ = [
     "create_model",
     "list_backbones",
     "list_models",
+    "load_any",
     "load_model",
+    "model_name",
     "read_checkpoint_info",
     "read_training_checkpoint",
     "check_weights_file",
@@ -65,6 +70,7 @@ __all__ = [
     "load_state_dict_file",
     "CheckpointError",
     "register_backbone",
+    "resolve_model_path",
     "save_model",
     "upsample_descriptors",
 ]
