@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 
 HELP = "train a descriptor network (cycle, identical, cycle+identical or distributional loss)"
@@ -32,6 +33,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--pattern", metavar="GLOB",
                    help="only image files whose name matches this shell pattern, e.g. '*.color.jpg' in an RGB-D folder")
     p.add_argument("--foreground-fraction", type=float, help="fraction of points drawn on the foreground")
+    p.add_argument("--val", metavar="DIR", help="validate on the images of this folder instead of holding out a share")
+    p.add_argument("--val-fraction", type=float, metavar="F",
+                   help="share of the images held out for validation (default 0.1; 0: no validation)")
+    p.add_argument("--val-keypoints", metavar="COCO_JSON",
+                   help="validate with PCK@10 on these labelled keypoints (COCO, as cyclecorr evaluate reads them)")
+    p.add_argument("--recipe", choices=["auto", "none"], default="auto",
+                   help="auto (default): a fixed-camera recording trains with its foreground masks and the "
+                        "fixed-camera preset (docs/validation.md); none: exactly the given settings")
     p.add_argument("--resume", default="auto", help="auto (default: continue OUT/checkpoints/last.ckpt), a .ckpt path, or none")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config value, e.g. loss.quantile=0.5")
     p.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
@@ -45,6 +54,7 @@ FLAGS = {
     "trainer.batch_size": "--batch-size", "optim.lr": "--lr", "trainer.devices": "--devices",
     "trainer.num_nodes": "--num-nodes", "trainer.strategy": "--strategy", "trainer.accelerator": "--accelerator",
     "data.masks": "--masks", "data.pattern": "--pattern", "sampling.foreground_fraction": "--foreground-fraction",
+    "validation.root": "--val", "validation.fraction": "--val-fraction", "validation.keypoints": "--val-keypoints",
 }
 
 
@@ -74,16 +84,24 @@ def run(args: argparse.Namespace) -> int:
         "data.masks": args.masks,
         "sampling.foreground_fraction": args.foreground_fraction,
         "data.pattern": args.pattern,
+        "validation.root": args.val,
+        "validation.fraction": args.val_fraction,
+        "validation.keypoints": args.val_keypoints,
     }
     given = {key for key, value in shortcuts.items() if value is not None}
     overrides = [nested(key, value) for key, value in shortcuts.items() if value is not None]
     overrides += [parse_override(item) for item in args.set]
-    try:
-        conf = build_config(args.config, overrides)
-    except ConfigValueError as err:
-        if err.key in given:
-            raise ConfigValueError(f"{FLAGS[err.key]}: {err}", err.key) from None
-        raise
+    presets = list(args.config or [])
+
+    def build() -> dict:
+        try:
+            return build_config(presets, overrides)
+        except ConfigValueError as err:
+            if err.key in given:
+                raise ConfigValueError(f"{FLAGS[err.key]}: {err}", err.key) from None
+            raise
+
+    conf = build()
     if args.print_config:
         print(yaml.safe_dump(conf, sort_keys=False))
         return 0
@@ -94,9 +112,24 @@ def run(args: argparse.Namespace) -> int:
 
         check_weights_file(conf["init"])
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from cyclecorr.train.callbacks import quiet_lightning
+
+    quiet_lightning()
+    if args.recipe == "auto" and conf["data"]["kind"] == "unordered" and conf["data"]["root"]:
+        from cyclecorr.train.recipe import detect_recipe
+
+        recipe = detect_recipe(conf["data"]["root"], conf["out"], conf["data"]["masks"])
+        if recipe is not None:
+            # the data's preset goes under the user's own settings: flags and --set still win
+            presets += [p for p in recipe.presets if p not in presets]
+            overrides.append({"data": {"root": recipe.root, "masks": recipe.masks}})
+            conf = build()
+            if recipe.message:
+                logging.getLogger("cyclecorr.train").info(recipe.message)
     from cyclecorr.train.run import train
 
     resume = None if args.resume in ("none", "no", "") else args.resume
     path = train(conf, resume=resume)
-    print(f"model written to {path}")
+    summary = json.loads((path.parent / "summary.json").read_text())
+    print(f"{summary['sentence']}\nmodel written to {path}")
     return 0

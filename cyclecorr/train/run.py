@@ -226,11 +226,10 @@ def train(
     if t["progress_bar"]:
         callbacks.append(StepsProgressBar(refresh_rate=max(1, t["log_every"])))
     callbacks += extra_callbacks or []
-    # --steps sets the length: as many epochs as it takes (a finished run given more steps goes on).
-    epochs = math.ceil(max_steps / max(per_epoch, 1)) if max_steps > 0 else t["epochs"]
+    # --steps sets the length, whatever the epochs (a finished run given more steps goes on).
     trainer = pl.Trainer(
         default_root_dir=out,
-        max_epochs=max(1, epochs),
+        max_epochs=-1 if max_steps > 0 else t["epochs"],
         max_steps=max_steps,
         limit_train_batches=per_epoch,
         precision=precision_for(conf),

@@ -70,7 +70,7 @@ def test_bad_paths_and_files(tmp_path, run_folder):
         load_any(tmp_path / "empty")
     junk = tmp_path / "junk.ckpt"
     junk.write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match="junk.ckpt: not a readable training checkpoint"):
+    with pytest.raises(ValueError, match="junk.ckpt: .*corrupted, not a torch checkpoint"):
         load_any(junk)
     bare = tmp_path / "bare.ckpt"
     torch.save({"state_dict": {"model.x": torch.zeros(1)}}, bare)

@@ -1,0 +1,93 @@
+"""The training recipe chosen from the data: fixed camera -> foreground masks + ``fixed-camera`` preset.
+
+A recording from a fixed camera (a static background in every frame) needs foreground masks and
+the static-background settings, or unordered training learns image position instead of the objects
+(docs/foreground.md). ``cyclecorr train`` decides this by itself (``--recipe auto``, the default):
+
+* a folder written by ``cyclecorr prepare`` (``prepare.json`` beside ``images/``) carries the
+  decision: its camera report and whether it wrote ``masks/``;
+* any other folder of images gets the same fixed-camera test (``cyclecorr.foreground.camera_report``)
+  and, when the camera is fixed, masks computed from the images into ``OUT/masks``.
+
+A moving camera changes nothing. ``--recipe none`` turns the decision off.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger("cyclecorr.train")
+
+RECIPES = ("auto", "none")
+
+
+@dataclass
+class Recipe:
+    """What the data asked for: ``root`` the image folder, ``masks`` its masks (or None),
+    ``presets`` to layer under the user's settings, ``message`` the one line that says why."""
+
+    root: str
+    masks: str | None
+    presets: list[str]
+    message: str
+
+
+def _prepared(root: Path) -> tuple[Path, dict[str, Any]] | None:
+    """``(prepare folder, its prepare.json)`` when ``root`` is a prepare output or its ``images``."""
+    for folder in (root, root.parent):
+        summary = folder / "prepare.json"
+        if summary.is_file() and (folder / "images").is_dir() and (root == folder or root == folder / "images"):
+            try:
+                return folder, json.loads(summary.read_text())
+            except (OSError, json.JSONDecodeError) as err:
+                raise ValueError(f"{summary}: unreadable prepare summary ({err}); run cyclecorr prepare again") from None
+    return None
+
+
+def detect_recipe(root: str | Path, out: str | Path, masks: str | None = None) -> Recipe | None:
+    """The recipe for the unordered images at ``root`` (None: the configured settings are right).
+
+    ``masks``: the user's mask folder, if any (kept; the fixed-camera test still decides the preset).
+    Masks computed for a plain fixed-camera folder go to ``out/masks`` (reused when present).
+    """
+    root = Path(root)
+    prepared = _prepared(root) if root.is_dir() else None
+    if prepared is not None:
+        folder, summary = prepared
+        camera = summary.get("camera") or {}
+        images = folder / "images"
+        if not camera.get("fixed_camera"):
+            return Recipe(str(images), masks, [], "") if images != root else None
+        mask_dir = masks or (str(folder / "masks") if summary.get("masks") and (folder / "masks").is_dir() else None)
+        if mask_dir is None:
+            log.warning("%s: cyclecorr prepare found a fixed camera but wrote no masks; the fixed-camera recipe "
+                        "needs them: run prepare with --masks always, or give --masks DIR", folder)
+            return Recipe(str(images), None, [], "") if images != root else None
+        return Recipe(str(images), mask_dir, ["fixed-camera"],
+                      f"fixed camera (cyclecorr prepare: stability {camera.get('stability', float('nan')):.2f}): "
+                      f"training with the masks in {mask_dir} and --config fixed-camera (--recipe none turns this off)")
+    from cyclecorr.data.images import find_images
+    from cyclecorr.foreground import camera_report
+
+    paths = find_images(root)
+    if len(paths) < 3:
+        return None
+    report = camera_report(paths)
+    if not report["fixed_camera"]:
+        return None
+    mask_dir = masks
+    if mask_dir is None:
+        from cyclecorr.foreground import compute_masks
+
+        target = Path(out) / "masks"
+        if not (target / "masks.json").is_file():
+            log.info("fixed camera: computing foreground masks for %d images into %s", len(paths), target)
+            compute_masks(paths, target)
+        mask_dir = str(target)
+    return Recipe(str(root), mask_dir, ["fixed-camera"],
+                  f"fixed camera (stability {report['stability']:.2f}): training with the masks in {mask_dir} and "
+                  "--config fixed-camera (--recipe none turns this off)")
