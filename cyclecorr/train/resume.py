@@ -71,7 +71,9 @@ class StepSampler(Sampler[int]):
         return iter(order.tolist())
 
     def __len__(self) -> int:
-        return self.size - self.skip
+        # The whole epoch, skipped items included: Lightning restores how many batches of it are
+        # done and counts the epoch's length from this.
+        return self.size
 
 
 def step_seed(seed: int, step: int, rank: int = 0) -> int:

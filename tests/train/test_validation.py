@@ -12,9 +12,10 @@ import pytest
 import torch
 from PIL import Image
 
+from train_helpers import conf_for, start_model
+
 from cyclecorr.data.folder import UnorderedImageDataset
-from cyclecorr.models import create_model, load_model, save_model
-from cyclecorr.train.config import build_config, parse_override
+from cyclecorr.models import load_model
 from cyclecorr.train.run import train
 from cyclecorr.train.validation import (
     build_triplets,
@@ -23,34 +24,6 @@ from cyclecorr.train.validation import (
     split_holdout,
     summary_sentence,
 )
-
-
-@pytest.fixture(scope="module")
-def photo_set(photo_folder, tmp_path_factory) -> Path:
-    """Twelve different images: four crops of each of three photos."""
-    out = tmp_path_factory.mktemp("photo_set")
-    for name in ("astronaut", "coffee", "chelsea"):
-        image = np.asarray(Image.open(photo_folder / f"{name}.png").convert("RGB"))
-        h, w = image.shape[:2]
-        for k, (y, x) in enumerate([(0, 0), (0, w // 4), (h // 4, 0), (h // 4, w // 4)]):
-            Image.fromarray(image[y : y + 3 * h // 4, x : x + 3 * w // 4]).save(out / f"{name}-{k}.png")
-    return out
-
-
-def conf_for(data: Path, out: Path, *sets: str) -> dict:
-    overrides = [
-        "data.size=[64, 80]", "data.num_workers=0", "trainer.batch_size=2", "trainer.batches_per_epoch=6",
-        "trainer.epochs=1", "trainer.log_every=1", "trainer.progress_bar=false", "trainer.checkpoint_every=2",
-        "sampling.num_points=64", "validation.points=64", "optim.lr=1.0e-3", "loss.name=identical",
-    ] + list(sets)
-    conf = build_config("cpu", [parse_override(o) for o in overrides])
-    conf["data"]["root"], conf["out"] = str(data), str(out)
-    return conf
-
-
-def start_model(path: Path) -> Path:
-    torch.manual_seed(0)
-    return save_model(create_model("efficientnet_lite0", dim=64, pretrained=True), path)
 
 
 def metrics(out: Path) -> list[dict[str, str]]:

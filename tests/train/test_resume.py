@@ -1,0 +1,78 @@
+"""A killed run resumes exactly: from the newest valid checkpoint, with the same data and draws."""
+
+from __future__ import annotations
+
+import json
+
+import lightning.pytorch as pl
+import pytest
+import torch
+
+from cyclecorr.models import load_model
+from cyclecorr.train.run import train
+
+from train_helpers import conf_for
+
+
+class Crash(pl.Callback):
+    def __init__(self, at_step: int):
+        self.at_step = at_step
+
+    def on_train_batch_start(self, trainer, module, batch, batch_idx):
+        if trainer.global_step == self.at_step:
+            raise RuntimeError("simulated kill")
+
+
+def weights(path):
+    return load_model(path).state_dict()
+
+
+def assert_same(a, b):
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(photo_set, tmp_path_factory):
+    out = tmp_path_factory.mktemp("whole")
+    train(conf_for(photo_set, out, "trainer.max_steps=6"), resume=None)
+    return out
+
+
+@pytest.mark.parametrize("position", ["after a checkpoint", "between step=N.ckpt and last.ckpt", "during a write"])
+def test_killed_run_ends_with_the_weights_of_an_uninterrupted_one(photo_set, uninterrupted, tmp_path, position,
+                                                                 caplog):
+    conf = conf_for(photo_set, tmp_path, "trainer.max_steps=6")
+    kill_at = 5 if position == "during a write" else 3
+    with pytest.raises(RuntimeError, match="simulated kill"):
+        train(conf, resume=None, extra_callbacks=[Crash(kill_at)])
+    ckpts = tmp_path / "checkpoints"
+    if position == "between step=N.ckpt and last.ckpt":
+        (ckpts / "last.ckpt").unlink()  # the kill came before last.ckpt was (first) written
+    if position == "during a write":
+        data = (ckpts / "last.ckpt").read_bytes()
+        (ckpts / "last.ckpt").write_bytes(data[: len(data) // 3])  # half-written file
+    (tmp_path / ".model.safetensors.tmp").write_bytes(b"partial")  # an interrupted atomic write
+    with caplog.at_level("WARNING"):
+        train(conf, resume="auto")
+    if position == "during a write":
+        assert "skipping checkpoint" in caplog.text and "last.ckpt" in caplog.text
+    assert not list(tmp_path.glob(".*.tmp")) and not list(ckpts.glob(".*.tmp"))
+    assert_same(weights(tmp_path / "last.safetensors"), weights(uninterrupted / "last.safetensors"))
+    resumed = json.loads((tmp_path / "summary.json").read_text())
+    whole = json.loads((uninterrupted / "summary.json").read_text())
+    assert resumed["history"] == whole["history"]  # validation scores, step by step, as without the kill
+
+
+def test_a_finished_run_continues_to_a_larger_length_and_refuses_a_smaller(photo_set, uninterrupted, tmp_path):
+    train(conf_for(photo_set, tmp_path, "trainer.max_steps=4"), resume=None)
+    train(conf_for(photo_set, tmp_path, "trainer.max_steps=6"), resume="auto")
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["last"]["step"] == 6
+    saved = torch.load(tmp_path / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    assert saved["global_step"] == 6
+    with pytest.raises(ValueError, match="past the requested 5 steps"):
+        train(conf_for(photo_set, tmp_path, "trainer.max_steps=5"), resume="auto")
+    with pytest.raises(ValueError, match="already finished"):
+        train(conf_for(photo_set, tmp_path, "trainer.max_steps=6"), resume="auto")
