@@ -57,7 +57,7 @@ default_conf: dict[str, Any] = {
     "sim": {
         "train_frames": 200,  # unordered-RGB training frames
         "train_size": [240, 320],  # rendered size (H, W); the loader scales to train.size
-        "jitter": 0.02,  # per-frame camera jitter (m): breaks the static-background shortcut (METHOD_NOTES 5)
+        "jitter": 0.02,  # per-frame camera jitter (m): breaks the static-background shortcut (docs/method.md, Pitfalls)
         "bench_scenes": 20,
         "bench_views": 3,
         "bench_size": [240, 320],
@@ -71,6 +71,12 @@ default_conf: dict[str, Any] = {
         "batch_size": 4,
         "num_points": 500,
         "num_workers": 1,
+        # The start that measured best without labels (benchmarks/README.md): the ImageNet features
+        # reduced to 64-D by PCA, their BatchNorm statistics kept. Validation keeps the best model of
+        # each run, the start included, so a run that makes matching worse hands on its start.
+        "head_init": "pca",
+        "freeze_batchnorm": True,
+        "validations": 4,  # validations per run after the start (at evenly spaced steps)
         "overrides": [],  # extra "key.sub=value" strings for both runs (cyclecorr train --set)
     },
     "eval": {
@@ -85,7 +91,7 @@ default_conf: dict[str, Any] = {
 
 # Tiny: the whole pipeline in well under a minute of CPU (tests, a quick smoke run).
 TINY: dict[str, Any] = {
-    "sim": {"train_frames": 6, "train_size": [96, 128], "bench_scenes": 4, "bench_views": 1, "bench_size": [96, 128]},
+    "sim": {"train_frames": 10, "train_size": [96, 128], "bench_scenes": 4, "bench_views": 1, "bench_size": [96, 128]},
     "train": {"size": [64, 96], "steps_identical": 2, "steps_cycle": 2, "batch_size": 2, "num_points": 64,
               "num_workers": 0},
     "eval": {"max_pairs": 4},
@@ -262,9 +268,11 @@ def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init
         "data.root": str(frames), "data.size": list(t["size"]), "data.num_workers": t["num_workers"],
         "loss.name": loss, "sampling.num_points": t["num_points"],
         "trainer.batch_size": t["batch_size"], "trainer.max_steps": steps, "trainer.batches_per_epoch": steps,
-        "trainer.epochs": 1, "trainer.checkpoint_every": steps, "trainer.log_every": max(1, min(5, steps)),
-        "trainer.progress_bar": False, "trainer.seed": conf["seed"], "out": str(out),
-        "init": str(init) if init else None,
+        "trainer.epochs": 1, "trainer.checkpoint_every": max(1, steps // max(1, t["validations"])),
+        "trainer.log_every": max(1, min(5, steps)), "trainer.progress_bar": False, "trainer.seed": conf["seed"],
+        "out": str(out), "init": str(init) if init else None,
+        "model.head_init": t["head_init"], "model.freeze_batchnorm": t["freeze_batchnorm"],
+        "validation.save_models": True,  # the report evaluates the start and the last model too
     }
     overrides = [nested(k, v) for k, v in values.items()] + [parse_override(o) for o in t["overrides"]]
     resolved = build_config(t["preset"], overrides)
@@ -352,11 +360,18 @@ def load_benchmark(conf: dict[str, Any], bench: Path):
     return dataset, coco
 
 
-def evaluate_methods(conf: dict[str, Any], dataset, models: dict[str, Path], console) -> list:
+def run_record(run: Path, steps: int) -> dict[str, Any]:
+    """What a demo training run's validation says (``summary.json``) and its start model."""
+    summary = json.loads((run / "summary.json").read_text())
+    start = run / "validation" / "step=0.safetensors"
+    return {"summary": summary, "steps": steps, "start_model": start if start.is_file() else None}
+
+
+def evaluate_methods(conf: dict[str, Any], dataset, models: dict[str, Path], console, baseline: bool = True) -> list:
     from cyclecorr.eval import create_method, evaluate
 
     resize = conf["eval"]["resize"] or max(conf["train"]["size"])
-    methods = [(conf["eval"]["baseline"], conf["eval"]["baseline"])]
+    methods = [(conf["eval"]["baseline"], conf["eval"]["baseline"])] if baseline else []
     methods += [(label, str(path)) for label, path in models.items()]
     results = []
     for label, name in methods:
@@ -497,8 +512,40 @@ def findings(results: list, heat: list[dict], conf: dict[str, Any]) -> list[str]
     return lines
 
 
+def validation_lines(runs: dict[str, dict[str, Any]], results: list, others: list) -> list[str]:
+    """The report's validation section: each run's label-free scores (start, best, last) beside the
+    true benchmark numbers of the start, the model the run wrote, and its last step."""
+    from cyclecorr.eval.report import format_number as f
+
+    pck = {r.method: r.metrics["keypoints"]["pck@10"]["mean"] for r in results + others}
+    auc = {r.method: r.metrics["keypoints"]["auc"]["mean"] for r in results + others}
+    start_label = "start (untrained, PCA head)"
+    written = {"identical view": results[1].method, "CCL": results[2].method}
+    last = {"identical view": "identical-view, last step", "CCL": "CCL, last step"}
+    lines = ["## Validation: what each run kept", "",
+             "Each training run held out a share of its frames and scored the network without labels at the start "
+             "and during training (docs/validation.md); it wrote the best-scoring model, the start included. The "
+             "true numbers on the benchmark, which the runs never saw, show whether that choice was right.", "",
+             "| run | label-free score | start | best (step) | last (step) | model written | true PCK@10 / AUC: "
+             "start | written | last |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, run in runs.items():
+        s = run["summary"]
+        if not s.get("score"):
+            lines.append(f"| {name} | (no validation: {s['sentence']}) | | | | {s['written']} | | | |")
+            continue
+        start_pck = f"{f(pck[start_label])} / {f(auc[start_label])}" if start_label in pck else "n/a"
+        row_last = last[name]
+        lines.append(
+            f"| {name} | {s['score']} | {f(s['start']) if s['start'] is not None else 'n/a'} | "
+            f"{f(s['best']['value'])} ({s['best']['step']}) | {f(s['last']['value'])} ({s['last']['step']}) | "
+            f"{s['written']} | {start_pck} | {f(pck[written[name]])} / {f(auc[written[name]])} | "
+            f"{f(pck[row_last]) if row_last in pck else 'n/a'} / {f(auc[row_last]) if row_last in auc else 'n/a'} |")
+    lines += [""] + [f"- {name}: {r['summary']['sentence']}." for name, r in runs.items()] + [""]
+    return lines
+
+
 def write_report(conf: dict[str, Any], out: Path, data: dict, dataset, results: list, heat: list[dict],
-                 timer: Timer, configs: dict[str, Path]) -> Path:
+                 timer: Timer, configs: dict[str, Path], validation: list[str] | None = None) -> Path:
     from cyclecorr.eval.report import markdown_table
 
     t = conf["train"]
@@ -513,6 +560,7 @@ def write_report(conf: dict[str, Any], out: Path, data: dict, dataset, results: 
         "## What the numbers show", "",
     ]
     lines += [f"- {s}" for s in findings(results, heat, conf)] + [""]
+    lines += validation or []
     lines += ["## Uncertainty heatmaps", "",
               "Each figure: the query point in its source image, then the matching distribution (softmax of cosine "
               "similarities, tau 0.03) in a scene that contains the object (target 1) and in a scene that does not "
@@ -579,12 +627,19 @@ def run_demo(conf: dict[str, Any] | None = None, console=None) -> Path:
         ccl = train_model(conf, ccl_conf, "CCL", console)
 
     console.rule("[bold]4/5 evaluation: cross-scene keypoint matching")
-    models = {f"identical-view ({t['steps_identical']} steps)": iv,
-              f"CCL (+{t['steps_cycle']} steps)": ccl}
+    runs = {"identical view": run_record(iv.parent, t["steps_identical"]), "CCL": run_record(ccl.parent, t["steps_cycle"])}
+    models = {f"identical-view (kept of {t['steps_identical']} steps)": iv,
+              f"CCL (kept of +{t['steps_cycle']} steps)": ccl}
+    # the rows of the validation table: the start (PCA head), and each run's last model
+    extra = {"start (untrained, PCA head)": runs["identical view"]["start_model"],
+             "identical-view, last step": iv.parent / "last.safetensors",
+             "CCL, last step": ccl.parent / "last.safetensors"}
     with timer.stage("evaluation"):
         dataset, coco = load_benchmark(conf, data["bench"])
         console.print(f"  {dataset!r}")
         results = evaluate_methods(conf, dataset, models, console)
+        others = evaluate_methods(conf, dataset, {k: v for k, v in extra.items() if v is not None}, console,
+                                  baseline=False)
 
     console.rule("[bold]5/5 report")
     with timer.stage("report (heatmaps, files)"):
@@ -602,11 +657,12 @@ def run_demo(conf: dict[str, Any] | None = None, console=None) -> Path:
                    "CCL training": config_dir / "ccl.yaml"}
         for p, c in zip(configs.values(), (conf, iv_conf, ccl_conf)):
             p.write_text(yaml.safe_dump(json.loads(json.dumps(c, default=str)), sort_keys=False))
-    report = write_report(conf, out, data, dataset, results, heat, timer, configs)
+    report = write_report(conf, out, data, dataset, results, heat, timer, configs, validation_lines(runs, results, others))
     summary = {
         "report": str(report), "conf": conf, "timings": timer.stages, "total": timer.total(),
         "data": {k: str(v) if isinstance(v, Path) else v for k, v in data.items()},
-        "metrics": {r.method: r.metrics["keypoints"] for r in results}, "heatmaps": heat,
+        "metrics": {r.method: r.metrics["keypoints"] for r in results + others}, "heatmaps": heat,
+        "validation": {name: r["summary"] for name, r in runs.items()},
     }
     (out / "demo.json").write_text(json.dumps(summary, indent=2, default=str))
     console.print(rich_table(results, title))

@@ -64,13 +64,30 @@ def test_tiny_demo_writes_every_report_file(tiny_run):
     assert "PCK@10" in printed and str(report) in printed
 
 
+def test_tiny_demo_reports_validation_beside_the_true_numbers(tiny_run):
+    conf, report, _ = tiny_run
+    text = report.read_text()
+    assert "## Validation: what each run kept" in text
+    demo = json.loads((report.parent / "demo.json").read_text())
+    for name in ("identical view", "CCL"):
+        summary = demo["validation"][name]
+        assert summary["score"] == "cycle" and summary["start"] is not None
+        assert [h["step"] for h in summary["history"]][0] == 0
+        assert summary["sentence"] in text
+    # the start and both last models were evaluated too: true numbers next to the label-free ones
+    for label in ("start (untrained, PCA head)", "identical-view, last step", "CCL, last step"):
+        assert label in demo["metrics"]
+    rows = [line for line in text.splitlines() if line.startswith("| identical view |") or line.startswith("| CCL |")]
+    assert len(rows) == 2 and all(line.count("|") == 10 for line in rows)
+
+
 def test_tiny_demo_table_has_a_finite_row_per_method(tiny_run):
     conf, report, _ = tiny_run
     rows = _table_rows(report.read_text())
     assert [r[0] for r in rows] == [
         conf["eval"]["baseline"],
-        f"identical-view ({conf['train']['steps_identical']} steps)",
-        f"CCL (+{conf['train']['steps_cycle']} steps)",
+        f"identical-view (kept of {conf['train']['steps_identical']} steps)",
+        f"CCL (kept of +{conf['train']['steps_cycle']} steps)",
     ]
     for row in rows:
         assert len(row) == 8  # method + the paper's seven columns
