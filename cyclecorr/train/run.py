@@ -247,6 +247,8 @@ def train(
     if ckpt_path is not None:
         log.info("resuming from %s (step %d)", ckpt_path, start_step)
     trainer.fit(module, loader, ckpt_path=ckpt_path, weights_only=True)
+    if validation is not None and validation.summary is None:  # 0 steps: the start is the model
+        validation.finish(trainer, module)
     # The interval checkpoints miss the final steps: save the end state too (all ranks must call).
     trainer.save_checkpoint(ckpt_dir / "last.ckpt", weights_only=False)
     if trainer.is_global_zero and not (ckpt_dir / "last.ckpt").is_file():

@@ -248,6 +248,8 @@ def heatmap_figure(model: torch.nn.Module, dataset, resize: int | None):
 def summary_sentence(score: str, start: float | None, best: float, best_step: int, last: float, last_step: int) -> str:
     """One sentence a user understands about what the run wrote as ``model.safetensors``."""
     fmt = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"  # noqa: E731
+    if last_step == 0:
+        return f"no training steps: wrote the start (the {score} score {fmt(start)})"
     if best_step == 0:
         tail = "" if last_step == 0 else f" (last: {fmt(last)} at step {last_step}, in last.safetensors)"
         return f"training did not improve on the start by the {score} score ({fmt(start)}){tail}; wrote the start"
@@ -348,6 +350,11 @@ class Validation(Callback):
             self.validate(trainer, module)
 
     def on_train_end(self, trainer, module) -> None:
+        self.finish(trainer, module)
+
+    def finish(self, trainer, module) -> None:
+        """The last validation and the summary (Lightning runs no training hook for 0 steps: the
+        caller finishes then)."""
         self.validate(trainer, module)
         self.summary = self.make_summary()
         if trainer.is_global_zero:

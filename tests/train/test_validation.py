@@ -196,6 +196,16 @@ def test_resume_keeps_the_best_so_far(photo_set, tmp_path):
     assert summary["written"] == "start" and same_weights(tmp_path / "run" / "model.safetensors", start)
 
 
+def test_zero_steps_writes_the_untrained_start(photo_set, tmp_path):
+    """``--steps 0 --set model.head_init=pca``: the baseline to compare trained models with."""
+    train(conf_for(photo_set, tmp_path, "trainer.max_steps=0", "model.head_init=pca", "model.head_init_batches=2"),
+          resume=None)
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert summary["written"] == "start" and summary["sentence"].startswith("no training steps")
+    assert [h["step"] for h in summary["history"]] == [0]
+    assert (tmp_path / "model.safetensors").is_file()
+
+
 def test_validation_off_writes_the_last_model(photo_set, tmp_path):
     train(conf_for(photo_set, tmp_path, "trainer.max_steps=2", "validation.fraction=0"), resume=None)
     summary = json.loads((tmp_path / "summary.json").read_text())
