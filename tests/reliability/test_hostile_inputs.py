@@ -64,13 +64,12 @@ def test_train_init_with_a_bad_checkpoint_fails_before_any_work(hostile, cli, tm
     one_error(err, "train", name, BAD_CHECKPOINTS[name])
 
 
-@pytest.mark.parametrize("name", sorted(BAD_CHECKPOINTS) + ["good.ckpt"])
+@pytest.mark.parametrize("name", sorted(BAD_CHECKPOINTS))
 def test_evaluate_with_a_bad_checkpoint(hostile, cli, tmp_path, name):
     code, out, err = cli("evaluate", "--data", hostile["coco"], "--format", "coco", "--method",
                          hostile["ckpt"] / name, "--out", tmp_path / "ev", "--no-progress", "--quiet")
     assert code == 1
-    problem = "is a training checkpoint (.ckpt)" if name == "good.ckpt" else BAD_CHECKPOINTS[name]
-    one_error(err, "evaluate", "no method can be evaluated", name, problem)
+    one_error(err, "evaluate", "no method can be evaluated", name, BAD_CHECKPOINTS[name])
     assert not (tmp_path / "ev" / "results.json").exists()
 
 

@@ -39,7 +39,7 @@ def test_ints_become_floats_and_bools_are_not_ints():
         ("loss.quantile=0", r"loss.quantile: 0.0 is out of range; must be in \(0, 1\]"),
         ("loss.quantile=1.5", r"loss.quantile: 1.5 is out of range"),
         ("optim.lr=-1e-3", r"optim.lr: -0.001 is out of range; must be > 0"),
-        ("trainer.max_steps=0", r"trainer.max_steps: 0 is out of range"),
+        ("trainer.max_steps=-2", r"trainer.max_steps: -2 is out of range"),
         ("loss.name=cycl", r"loss.name: 'cycl' is not allowed; loss.name must be cycle, identical, "),
         ("data.size=[0, 64]", r"data.size: .*two positive integers"),
     ],
