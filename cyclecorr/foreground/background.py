@@ -28,13 +28,14 @@ A set is fixed-camera when stability is high **and** shift is small.
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from cyclecorr.foreground.io import iter_rgb, resize_to
+from cyclecorr.foreground.io import format_sizes, image_size, iter_rgb, main_size, resize_to
 
 ImageSource = Sequence[str | Path | np.ndarray] | Iterable[str | Path | np.ndarray]
 
@@ -48,48 +49,74 @@ SHIFT_TILES = 3
 
 
 def _subset(images: ImageSource, max_frames: int, size: tuple[int, int] | None, seed: int,
-            long_side: int | None = None) -> np.ndarray:
-    """Load at most ``max_frames`` frames (random subset) as a ``K, H, W, 3`` uint8 stack.
+            long_side: int | None = None, info: dict | None = None) -> np.ndarray:
+    """Load at most ``max_frames`` frames (random subset) of the most common size as a
+    ``K, H, W, 3`` uint8 stack.
 
-    A sequence is subsampled by index, so only the chosen frames are read. An iterator is read
-    once with reservoir sampling, holding at most ``max_frames`` frames at any time. All frames are
-    resized to ``size`` (height, width), by default the first frame's size (or, with ``long_side``,
-    that size scaled to the given long side).
+    Frames of other sizes (crops mixed with full frames, another camera) would be resized onto
+    the main ones and look like a moving camera, so only the frames of the most common
+    ``(height, width)`` are used; the others are counted in ``info["frames_other_size"]``. When no
+    size has 3 frames, all frames are resized to the most common size (``info["sizes_resized"]``).
+    A sequence of paths is grouped from the file headers and subsampled by index, so only the
+    chosen frames are decoded. An iterator is read once with reservoir sampling per size, holding
+    at most ``max_frames`` frames of each size. The frames are resized to ``size`` (height,
+    width), by default their own size (or, with ``long_side``, that size scaled to the given long
+    side).
     """
     if max_frames < 3:
         raise ValueError(f"max_frames must be >= 3 for a median background, got {max_frames}")
     rng = np.random.default_rng(seed)
-    target = None if size is None else (int(size[0]), int(size[1]))
 
-    def fit(img: np.ndarray) -> np.ndarray:
-        nonlocal target
-        if target is None:
-            h, w = img.shape[:2]
-            if long_side is not None:
-                s = long_side / max(h, w)
-                h, w = max(1, round(h * s)), max(1, round(w * s))
-            target = (h, w)
-        return resize_to(img, target)
+    def target_for(hw: tuple[int, int]) -> tuple[int, int]:
+        if size is not None:
+            return int(size[0]), int(size[1])
+        h, w = hw
+        if long_side is not None:
+            s = long_side / max(h, w)
+            h, w = max(1, round(h * s)), max(1, round(w * s))
+        return h, w
 
     if isinstance(images, (Sequence, np.ndarray)) and not isinstance(images, (str, bytes)):
         n = len(images)
         if n < 3:
             raise ValueError(f"need at least 3 frames for a background model, got {n}")
-        idx = np.sort(rng.choice(n, size=min(n, max_frames), replace=False))
-        frames = [fit(img) for img in iter_rgb(images[i] for i in idx)]
+        sizes = [image_size(images[i]) for i in range(n)]
+        counts = Counter(sizes)
+        main = main_size(counts)
+        resized = counts[main] < 3 and len(counts) > 1
+        pool = np.arange(n) if resized else np.array([i for i in range(n) if sizes[i] == main])
+        idx = np.sort(rng.choice(pool, size=min(len(pool), max_frames), replace=False))
+        target = target_for(main)
+        frames = [resize_to(img, target) for img in iter_rgb(images[i] for i in idx)]
     else:
-        frames = []
-        n = 0
+        groups: dict[tuple[int, int], list] = {}  # size -> [frames, count]
         for img in iter_rgb(images):
-            if len(frames) < max_frames:
-                frames.append(fit(img))
+            hw = (int(img.shape[0]), int(img.shape[1]))
+            group = groups.setdefault(hw, [[], 0])
+            kept, seen = group
+            if len(kept) < max_frames:
+                kept.append(resize_to(img, target_for(hw)))
             else:  # reservoir sampling: every frame seen so far is kept with equal probability
-                j = int(rng.integers(0, n + 1))
+                j = int(rng.integers(0, seen + 1))
                 if j < max_frames:
-                    frames[j] = fit(img)
-            n += 1
+                    kept[j] = resize_to(img, target_for(hw))
+            group[1] += 1
+        n = sum(g[1] for g in groups.values())
         if n < 3:
             raise ValueError(f"need at least 3 frames for a background model, got {n}")
+        counts = Counter({hw: g[1] for hw, g in groups.items()})
+        main = main_size(counts)
+        resized = counts[main] < 3 and len(counts) > 1
+        if resized:
+            target = target_for(main)
+            frames = [resize_to(f, target) for g in groups.values() for f in g[0]]
+            if len(frames) > max_frames:
+                frames = [frames[i] for i in np.sort(rng.choice(len(frames), max_frames, replace=False))]
+        else:
+            frames = groups[main][0]
+    if info is not None:
+        info.update({"size": main, "sizes": dict(counts), "sizes_resized": bool(resized),
+                     "frames_other_size": 0 if resized else int(n - counts[main])})
     return np.stack(frames)
 
 
@@ -109,7 +136,8 @@ def estimate_background(images: ImageSource, size: tuple[int, int] | None = None
         images: image paths or ``H, W, 3`` arrays (uint8, or float in [0, 1]); a sequence or any
             iterator (read once).
         size: ``(height, width)`` of the background; frames are resized to it. Default: the
-            first frame's size.
+            most common frame size. Only frames of the most common size are used (frames of
+            other sizes, e.g. crops, are left out; all are used, resized, when no size has 3).
         max_frames: the median uses a random subset of at most this many frames (memory bound
             ``max_frames * height * width * 3`` bytes).
         seed: seed of the random subset.
@@ -120,8 +148,9 @@ def estimate_background(images: ImageSource, size: tuple[int, int] | None = None
     return _median(_subset(images, max_frames, size, seed))
 
 
-def _thumbnails(images: ImageSource, max_frames: int, thumb_size: int, seed: int) -> np.ndarray:
-    stack = _subset(images, max_frames, None, seed, long_side=thumb_size)
+def _thumbnails(images: ImageSource, max_frames: int, thumb_size: int, seed: int,
+                info: dict | None = None) -> np.ndarray:
+    stack = _subset(images, max_frames, None, seed, long_side=thumb_size, info=info)
     # a light blur so sensor noise and JPEG blocks do not count as change
     return np.stack([cv2.GaussianBlur(f, (0, 0), 1.0) for f in stack])
 
@@ -169,9 +198,15 @@ def camera_report(images: ImageSource, max_frames: int = 50, thumb_size: int = 2
 
     Returns:
         ``{"fixed_camera": bool, "stability": float, "shift": float, "threshold": float,
-        "max_shift": float, "frames_used": int}``; ``shift`` is a fraction of the long side.
+        "max_shift": float, "frames_used": int, "image_size": "WxH", "frames_other_size": int,
+        "sizes_resized": bool, "sizes": str | None}``; ``shift`` is a fraction of the long side.
+        The decision uses only the frames of the most common size (``image_size``);
+        ``frames_other_size`` frames of other sizes were left out, ``sizes`` lists all sizes
+        when there are several (None otherwise), ``sizes_resized`` is true when no size had 3
+        frames and all were resized to the most common size instead.
     """
-    stack = _thumbnails(images, max_frames, thumb_size, seed)
+    info: dict = {}
+    stack = _thumbnails(images, max_frames, thumb_size, seed, info)
     background = _median(stack)
     stability = float(np.median(frame_stability(stack, background, tolerance)))
     shift = tiled_shift(stack, background) / max(background.shape[:2])
@@ -182,6 +217,10 @@ def camera_report(images: ImageSource, max_frames: int = 50, thumb_size: int = 2
         "threshold": threshold,
         "max_shift": max_shift,
         "frames_used": int(stack.shape[0]),
+        "image_size": f"{info['size'][1]}x{info['size'][0]}",
+        "frames_other_size": info["frames_other_size"],
+        "sizes_resized": info["sizes_resized"],
+        "sizes": format_sizes(info["sizes"]) if len(info["sizes"]) > 1 else None,
     }
 
 

@@ -91,3 +91,34 @@ def resize_to(image: np.ndarray, size: tuple[int, int] | Sequence[int]) -> np.nd
         return image
     shrink = h * w < image.shape[0] * image.shape[1]
     return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def image_size(item: str | Path | np.ndarray) -> tuple[int, int]:
+    """``(height, width)`` of an image file from its header (no decoding; EXIF rotation applied,
+    as :func:`read_rgb` applies it), or of an array."""
+    if not isinstance(item, (str, Path)):
+        arr = np.asarray(item)
+        if hasattr(item, "detach") and arr.ndim == 3 and arr.shape[0] in (1, 3):  # C, H, W tensor
+            return int(arr.shape[1]), int(arr.shape[2])
+        return int(arr.shape[0]), int(arr.shape[1])
+    from PIL import Image
+
+    try:
+        with Image.open(item) as im:
+            w, h = im.size
+            if (im.getexif() or {}).get(0x0112) in (5, 6, 7, 8):  # EXIF rotation swaps the sides
+                w, h = h, w
+    except Exception as err:
+        raise ValueError(f"{item}: not a readable image ({err})") from err
+    return h, w
+
+
+def format_sizes(counts: dict[tuple[int, int], int]) -> str:
+    """``"240x180 (12 frames), 120x90 (5 frames)"`` (width x height, most common first)."""
+    ordered = sorted(counts.items(), key=lambda kv: (-kv[1], -kv[0][0] * kv[0][1]))
+    return ", ".join(f"{w}x{h} ({n} frame{'s' if n != 1 else ''})" for (h, w), n in ordered)
+
+
+def main_size(counts: dict[tuple[int, int], int]) -> tuple[int, int]:
+    """The most common ``(height, width)``; ties go to the larger image."""
+    return max(counts, key=lambda s: (counts[s], s[0] * s[1]))

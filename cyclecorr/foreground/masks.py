@@ -14,6 +14,7 @@ Masks on disk are PNGs, 255 = foreground, 0 = background, with the image's file 
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,7 @@ import cv2
 import numpy as np
 
 from cyclecorr.foreground.background import camera_report, estimate_background
-from cyclecorr.foreground.io import IMAGE_SUFFIXES, list_images, read_rgb, resize_to, to_uint8_rgb
+from cyclecorr.foreground.io import IMAGE_SUFFIXES, image_size, list_images, main_size, read_rgb, resize_to, to_uint8_rgb
 from cyclecorr.utils import merge_conf
 
 default_conf: dict[str, Any] = {
@@ -180,39 +181,71 @@ def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path
 
     Returns:
         The summary: the camera report (``fixed_camera``, ``stability``, ``shift``, ...),
-        ``foreground_fraction`` per image stem, their mean, and the background's file name.
+        ``foreground_fraction`` per image stem, their mean, the background's file name,
+        ``empty_masks`` (file names of the images whose mask has no foreground pixel),
+        ``backgrounds`` (size ``WxH`` -> file: one background per image size with at least 3
+        images) and ``resized_background`` (images of rarer sizes, compared with the main
+        background resized to them: their masks are unreliable when they are crops).
         Masks are written whether or not the camera looks fixed; check ``fixed_camera``.
     """
     paths = list_images(images) if isinstance(images, (str, Path)) else [Path(p) for p in images]
     if not paths:
         raise ValueError("compute_masks: no images given")
     _check_stems(paths)
-    if any(p.stem == "background" for p in paths):
-        raise ValueError("an image is named 'background', which would clash with background.png")
+    clash = next((p for p in paths if re.fullmatch(r"background(_\d+x\d+)?", p.stem)), None)
+    if clash is not None:
+        raise ValueError(f"{clash}: an image named 'background' or 'background_WxH' would clash with the "
+                         "background files of the mask folder; rename it")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     report = camera_report(paths, max_frames=max_frames, seed=seed)
-    background = estimate_background(paths, max_frames=max_frames, seed=seed)
-    cv2.imwrite(str(out_dir / "background.png"), cv2.cvtColor(background, cv2.COLOR_RGB2BGR))
+    # one background per image size that has at least 3 images (crops of the view are their own
+    # fixed camera); images of rarer sizes are compared with the main background, resized
+    sizes = [image_size(p) for p in paths]
+    groups: dict[tuple[int, int], list[Path]] = {}
+    for p, hw in zip(paths, sizes):
+        groups.setdefault(hw, []).append(p)
+    main = main_size({hw: len(g) for hw, g in groups.items()})
+    main_paths = groups[main] if len(groups[main]) >= 3 else paths
+    backgrounds = {main: estimate_background(main_paths, max_frames=max_frames, seed=seed)}
+    cv2.imwrite(str(out_dir / "background.png"), cv2.cvtColor(backgrounds[main], cv2.COLOR_RGB2BGR))
+    background_files = {f"{main[1]}x{main[0]}": "background.png"}
+    for hw, group in groups.items():
+        if hw != main and len(group) >= 3:
+            backgrounds[hw] = estimate_background(group, max_frames=max_frames, seed=seed)
+            name = f"background_{hw[1]}x{hw[0]}.png"
+            cv2.imwrite(str(out_dir / name), cv2.cvtColor(backgrounds[hw], cv2.COLOR_RGB2BGR))
+            background_files[f"{hw[1]}x{hw[0]}"] = name
     fractions: dict[str, float] = {}
-    iterator: Any = paths
+    empty: list[str] = []
+    resized_background: list[str] = []
+    iterator: Any = list(zip(paths, sizes))
     if progress:
         from rich.progress import track
 
-        iterator = track(paths, description="masks")
-    for p in iterator:
+        iterator = track(iterator, description="masks")
+    for p, hw in iterator:
         img = read_rgb(p)
         h, w = img.shape[:2]
+        background = backgrounds.get((h, w))
+        if background is None:
+            background = backgrounds[main]
+            resized_background.append(p.name)
         mask = foreground_mask(resize_to(img, background.shape[:2]), background, conf=conf)
         if mask.shape != (h, w):  # images of another size: mask at the image's own size
             mask = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
         write_mask(out_dir / f"{p.stem}.png", mask)
         fractions[p.stem] = round(float(mask.mean()), 5)
+        if not mask.any():
+            empty.append(p.name)
     summary = {
         **report,
         "background": "background.png",
+        "backgrounds": background_files,
         "num_images": len(paths),
         "mean_foreground_fraction": round(float(np.mean(list(fractions.values()))), 5),
+        "empty_masks": empty,
+        "resized_background": resized_background,
         "foreground_fraction": fractions,
     }
     (out_dir / "masks.json").write_text(json.dumps(summary, indent=2))
@@ -221,16 +254,7 @@ def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path
 
 def _image_size(path: Path) -> tuple[int, int]:
     """``(height, width)`` from the file header (no decoding)."""
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            w, h = im.size
-            if (im.getexif() or {}).get(0x0112) in (5, 6, 7, 8):  # EXIF rotation swaps the sides
-                w, h = h, w
-    except Exception as err:
-        raise ValueError(f"{path}: not a readable image ({err})") from err
-    return h, w
+    return image_size(path)
 
 
 def find_user_masks(mask_dir: str | Path, image_paths: Sequence[str | Path]) -> list[Path]:

@@ -122,3 +122,34 @@ def test_training_start_advice_for_a_fixed_camera(fixed_sequence, tmp_path, capl
     with caplog.at_level(logging.INFO, logger="cyclecorr.train"):
         report_camera(dataset, build_config(["cpu", "fixed-camera"], [{"data": {"masks": str(tmp_path)}}]))
     assert not any("--config fixed-camera" in r.getMessage() for r in caplog.records)
+
+
+def test_frames_of_other_sizes_do_not_decide_the_camera_test(fixed_sequence, tmp_path):
+    """Crops of the view (at random places) mixed with the full frames of a fixed camera: the
+    decision is made on the most common size, and the crops are counted as left out."""
+    frames, _, _ = fixed_sequence
+    rng = np.random.default_rng(5)
+    crops = []
+    for _ in range(6):
+        y, x = int(rng.integers(0, 90)), int(rng.integers(0, 120))
+        crops.append(np.ascontiguousarray(frames[int(rng.integers(len(frames)))][y: y + 150, x: x + 200]))
+    mixed = crops[:3] + list(frames) + crops[3:]  # a crop first: its size used to set the stack's size
+    paths = []
+    for i, f in enumerate(mixed):
+        paths.append(tmp_path / f"f{i:02d}.png")
+        cv2.imwrite(str(paths[-1]), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    plain = camera_report(list(frames))
+    for images in (paths, mixed, iter(mixed)):
+        report = camera_report(images)
+        # the same numbers as on the full frames alone
+        assert (report["stability"], report["shift"]) == (plain["stability"], plain["shift"])
+        assert report["fixed_camera"], report
+        assert report["frames_other_size"] == 6 and report["image_size"] == "320x240"
+        assert report["frames_used"] == len(frames) and not report["sizes_resized"]
+        assert report["sizes"] == "320x240 (20 frames), 200x150 (6 frames)"
+    assert is_fixed_camera(paths)[0]
+    # one size only: nothing left out, no size list
+    assert plain["frames_other_size"] == 0 and plain["sizes"] is None
+    # no size with 3 frames: all are resized to the most common size, and that is said
+    few = camera_report([frames[0], frames[1], crops[0], crops[1][:140]])
+    assert few["sizes_resized"] and few["frames_used"] == 4 and few["frames_other_size"] == 0

@@ -128,3 +128,27 @@ def test_read_mask_formats(tmp_path):
     (tmp_path / "broken.png").write_bytes(b"not a png")
     with pytest.raises(ValueError, match="broken.png: not a readable mask"):
         read_mask(tmp_path / "broken.png")
+
+
+def test_compute_masks_names_empty_masks_and_handles_other_sizes(tmp_path, fixed_sequence):
+    frames, masks, clean = fixed_sequence
+    images = list(frames[:12]) + [clean]  # the empty scene: its mask has no foreground pixel
+    # crops of a fixed view (the same box in each): a size of their own, with its own background
+    images += [np.ascontiguousarray(f[30:180, 40:240]) for f in frames[12:20]]
+    paths = _write_frames(tmp_path / "images", np.array(images[:13]))
+    for k, img in enumerate(images[13:]):
+        paths.append(tmp_path / "images" / f"crop{k}.png")
+        cv2.imwrite(str(paths[-1]), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    summary = compute_masks(paths, tmp_path / "masks")
+    assert summary["empty_masks"] == [paths[12].name]
+    assert summary["frames_other_size"] == 8 and summary["fixed_camera"]
+    assert summary["backgrounds"] == {"320x240": "background.png", "200x150": "background_200x150.png"}
+    assert summary["resized_background"] == []
+    ious = []
+    for k, m_true in enumerate(masks[12:20]):
+        m = cv2.imread(str(tmp_path / "masks" / f"crop{k}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        t = m_true[30:180, 40:240]
+        if t.sum() > 200:
+            ious.append(iou(m, t))
+    assert len(ious) >= 4 and np.mean(ious) > 0.8
+    assert json.loads((tmp_path / "masks" / "masks.json").read_text())["empty_masks"] == [paths[12].name]
