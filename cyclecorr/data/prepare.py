@@ -46,6 +46,7 @@ import cv2
 import numpy as np
 
 from cyclecorr.data.images import IMAGE_EXTENSIONS, ImageReadError, find_images, load_image
+from cyclecorr.foreground.io import format_sizes, main_size
 from cyclecorr.utils import merge_conf
 
 default_conf: dict[str, Any] = {
@@ -144,10 +145,7 @@ def change_fraction(thumb: np.ndarray, reference: np.ndarray, level: float) -> f
     return float(np.mean(np.abs(d - np.median(d)) > level))
 
 
-def blur_thresholds(values: np.ndarray, conf: dict[str, Any], window: int) -> np.ndarray:
-    """Per-candidate blur thresholds (see the module docstring); NaN values (unreadable) are ignored."""
-    if conf["blur_threshold"] is not None:
-        return np.full(len(values), float(conf["blur_threshold"]))
+def _relative_thresholds(values: np.ndarray, conf: dict[str, Any], window: int) -> np.ndarray:
     valid = values[np.isfinite(values)]
     if window <= 0 or window >= len(values):
         ref = np.full(len(values), np.percentile(valid, conf["blur_percentile"]) if len(valid) else np.nan)
@@ -157,6 +155,26 @@ def blur_thresholds(values: np.ndarray, conf: dict[str, Any], window: int) -> np
                         if np.isfinite(values[max(0, i - half): i + half + 1]).any() else np.nan
                         for i in range(len(values))])
     return np.maximum(conf["blur_min"], conf["blur_fraction"] * ref)
+
+
+def blur_thresholds(values: np.ndarray, conf: dict[str, Any], window: int,
+                    groups: np.ndarray | None = None) -> np.ndarray:
+    """Per-candidate blur thresholds (see the module docstring); NaN values (unreadable) are ignored.
+
+    ``groups`` (one label per candidate, e.g. the frame size): the automatic threshold of a frame
+    is computed from the frames of its own group only (the window counts candidates of that
+    group), because the variance of the Laplacian depends on the resolution and the framing:
+    crops of a view score several times lower than the full frames they were cut from.
+    """
+    if conf["blur_threshold"] is not None:
+        return np.full(len(values), float(conf["blur_threshold"]))
+    if groups is None or len(set(groups.tolist())) < 2:
+        return _relative_thresholds(values, conf, window)
+    out = np.empty(len(values), dtype=np.float64)
+    for label in set(groups.tolist()):
+        idx = np.flatnonzero(groups == label)
+        out[idx] = _relative_thresholds(values[idx], conf, window)
+    return out
 
 
 def _resize_long_side(image: np.ndarray, long_side: int | None) -> np.ndarray:
@@ -277,15 +295,17 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
             return _folder_frames(paths, source, stride, decode)
 
     # pass 1: sharpness of every candidate
-    indices, sources, sharp, errors = [], [], [], {}
+    indices, sources, sharp, errors, dims = [], [], [], {}, []
     for fr in frames(lambda _i: True):
         indices.append(fr.index)
         sources.append(fr.source)
         if fr.image is None:
             errors[fr.index] = fr.error or "unreadable"
             sharp.append(np.nan)
+            dims.append(None)
         else:
             sharp.append(sharpness(fr.image))
+            dims.append(f"{fr.image.shape[1]}x{fr.image.shape[0]}")
     if not indices:
         raise ValueError(f"{source}: contains no frames ({VIDEO_HINT})" if kind == "video"
                          else f"{source}: no images")
@@ -293,7 +313,10 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
     if not np.isfinite(values).any():
         raise ValueError(f"{source}: none of the {len(indices)} images could be read "
                          f"(first: {sources[0]}: {errors[indices[0]]})")
-    thresholds = blur_thresholds(values, conf, int(conf["blur_window"]))
+    size_counts = Counter(d for d in dims if d is not None)
+    main = main_size(size_counts) if size_counts else None
+    labels = np.array([d if d is not None else main for d in dims], dtype=object)
+    thresholds = blur_thresholds(values, conf, int(conf["blur_window"]), labels)
     blurry = np.isfinite(values) & (values < thresholds)
     readable = np.isfinite(values)
     if not (readable & ~blurry).any():
@@ -303,15 +326,20 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
             f"--blur-threshold with a lower value (e.g. {0.5 * np.nanmax(values):.1f}) to keep them")
     say(f"{source}: {len(indices)} candidate frames ({kind}, stride {stride}), "
         f"sharpness median {np.nanmedian(values):.1f}, {int(blurry.sum())} below the blur threshold")
+    if len(size_counts) > 1:
+        say(f"{source}: frames of {len(size_counts)} different sizes: {format_sizes(size_counts)}; "
+            "the blur test compares each frame with frames of its own size, the camera test uses "
+            f"the {main} frames only")
 
     target = out.resolve()  # "." or "dir/.." must still give a sibling temporary folder
     tmp = _prepare_output(target, conf["overwrite"])
     try:
         summary = _select_and_write(source, kind, frames, indices, sources, values, thresholds, blurry,
-                                    errors, conf, tmp, say)
+                                    errors, conf, tmp, say, labels)
         summary.update({
             "input": str(source), "kind": kind, "fps": fps, "frames_reported": reported,
             "settings": {k: v for k, v in conf.items() if k != "overwrite"},
+            "sizes": dict(sorted(size_counts.items(), key=lambda kv: -kv[1])),
             "sharpness": {q: round(float(np.nanpercentile(values, p)), 2)
                           for q, p in (("p10", 10), ("median", 50), ("p90", 90))},
             "seconds": round(time.time() - start, 2),
@@ -331,16 +359,57 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
     c = summary["counts"]
     say(f"kept {c['kept']} of {c['candidates']} frames (blurry {c['blurry']}, duplicate {c['duplicate']}, "
         f"unreadable {c['unreadable']}, after max-frames {c['after_max_frames']}) -> {out / 'images'}")
-    cam = summary["camera"]
+    cam, decision = summary["camera"], summary["masks_decision"]
     if cam is not None:
-        say(f"camera: {'fixed' if cam['fixed_camera'] else 'moving'} (stability {cam['stability']:.3f}, "
-            f"shift {cam['shift']:.5f} of the long side); masks: "
-            f"{'written to ' + str(out / 'masks') if summary['masks'] else 'not written'}")
+        other = (f"; {cam['frames_other_size']} frames of other sizes left out of the test"
+                 if cam.get("frames_other_size") else "")
+        say(f"camera: {'fixed' if cam['fixed_camera'] else 'moving'} ({_camera_numbers(cam)}{other})")
+    where = f" to {out / 'masks'}" if decision["written"] else ""
+    say(f"masks: {'written' + where if decision['written'] else 'not written'} ({decision['reason']}); "
+        f"{decision['override']}")
+    if summary.get("empty_masks"):
+        empty = summary["empty_masks"]
+        shown = ", ".join(empty[:10]) + (f" and {len(empty) - 10} more" if len(empty) > 10 else "")
+        say(f"masks: {len(empty)} of {summary['num_images']} masks are empty (no foreground pixel): {shown}")
     return summary
 
 
+def _camera_numbers(cam: dict[str, Any]) -> str:
+    """``stability 0.341 < 0.6, shift 0.11058 > 0.0005 of the long side``: the numbers and the limits."""
+    stable = cam["stability"] >= cam["threshold"]
+    still = cam["shift"] <= cam["max_shift"]
+    return (f"stability {cam['stability']:.3f} {'>=' if stable else '<'} {cam['threshold']}, "
+            f"shift {cam['shift']:.5f} {'<=' if still else '>'} {cam['max_shift']} of the long side")
+
+
+def _masks_decision(mode: str, camera: dict[str, Any] | None, kept: int) -> dict[str, Any]:
+    """Whether masks are written, why (with the numbers) and how to change it."""
+    if mode == "none":
+        return {"written": False, "reason": "--masks none",
+                "override": "--masks auto writes them when the camera looks fixed, --masks always writes them anyway"}
+    if camera is None:
+        return {"written": False, "reason": f"only {kept} kept frame{'s' if kept != 1 else ''}; the camera "
+                                            "test and masks need at least 3",
+                "override": "keep more frames (lower --blur-threshold or --duplicate-threshold)"}
+    if mode == "always":
+        verdict = "fixed" if camera["fixed_camera"] else "moving"
+        return {"written": True, "reason": f"--masks always (the camera test says {verdict}: {_camera_numbers(camera)})",
+                "override": "--masks auto writes them only when the camera looks fixed, --masks none never"}
+    stable = camera["stability"] >= camera["threshold"]
+    still = camera["shift"] <= camera["max_shift"]
+    if stable and still:
+        return {"written": True, "reason": f"fixed camera ({_camera_numbers(camera)})",
+                "override": "--masks none skips them"}
+    why = [f"stability {camera['stability']:.3f} < {camera['threshold']}"] if not stable else []
+    if not still:
+        why.append(f"shift {camera['shift']:.5f} > {camera['max_shift']} of the long side")
+    return {"written": False, "reason": f"moving camera ({', '.join(why)})",
+            "override": "--masks always writes them anyway (for a fixed camera the test missed, e.g. objects "
+                        "covering most of the frame), --masks none never"}
+
+
 def _select_and_write(source, kind, frames, indices, sources, values, thresholds, blurry, errors, conf,
-                      tmp: Path, say) -> dict[str, Any]:
+                      tmp: Path, say, labels) -> dict[str, Any]:
     """Pass 2: drop blurry / duplicate frames, write the kept ones, the CSV, the sheet and masks."""
     pos = {idx: k for k, idx in enumerate(indices)}
     ext = conf["image_format"]
@@ -350,6 +419,7 @@ def _select_and_write(source, kind, frames, indices, sources, values, thresholds
     sheet = _Sheet(conf["sheet_max"])
     last_thumb: np.ndarray | None = None
     written: list[Path] = []
+    written_labels: list[str] = []  # the size of the frame each written file came from
     seen = 0
     names: set[str] = set()
     with open(tmp / "frames.csv", "w", newline="") as fh:
@@ -397,6 +467,7 @@ def _select_and_write(source, kind, frames, indices, sources, values, thresholds
                     if not cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR), params):
                         raise OSError(f"{path}: could not write frame")
                     written.append(path)
+                    written_labels.append(str(labels[k]))
                     output = f"images/{path.name}"
                     sheet.add(img, name)
             counts[status] += 1
@@ -410,18 +481,27 @@ def _select_and_write(source, kind, frames, indices, sources, values, thresholds
     counts = {key: int(counts.get(key, 0)) for key in ("kept", "blurry", "duplicate", "unreadable", "after_max_frames")}
     counts["candidates"] = len(indices)
 
-    camera, masks_written = None, False
+    camera, empty_masks = None, []
     if len(written) >= 3:
         from cyclecorr.foreground import camera_report, compute_masks
 
-        camera = camera_report(written)
-        if conf["masks"] == "always" or (conf["masks"] == "auto" and camera["fixed_camera"]):
-            say(f"computing foreground masks for {len(written)} frames")
-            compute_masks(written, tmp / "masks")
-            masks_written = True
+        # grouped by the original frame size: after --resize, crops and full frames can have
+        # the same file size
+        camera = camera_report(written, groups=written_labels)
     elif conf["masks"] == "always":
         raise ValueError(f"{source}: masks need at least 3 kept frames, got {len(written)}")
-    return {"counts": counts, "camera": camera, "masks": masks_written,
+    decision = _masks_decision(conf["masks"], camera, len(written))
+    if decision["written"]:
+        say(f"computing foreground masks for {len(written)} frames")
+        mask_summary = compute_masks(written, tmp / "masks", groups=written_labels)
+        empty_masks = mask_summary["empty_masks"]
+        if mask_summary["resized_background"]:
+            rare = mask_summary["resized_background"]
+            say(f"masks: {len(rare)} frames have a size with fewer than 3 frames and were compared with the "
+                f"{mask_summary['image_size']} background resized (unreliable if they are crops): "
+                + ", ".join(rare[:10]) + (f" and {len(rare) - 10} more" if len(rare) > 10 else ""))
+    return {"counts": counts, "camera": camera, "masks": decision["written"], "masks_decision": decision,
+            "empty_masks": empty_masks,
             "blur_threshold": {"mode": "fixed" if conf["blur_threshold"] is not None else "auto",
                                "median": round(float(np.nanmedian(thresholds)), 2)},
             "images": "images", "num_images": len(written)}

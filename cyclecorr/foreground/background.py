@@ -35,7 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cyclecorr.foreground.io import format_sizes, image_size, iter_rgb, main_size, resize_to
+from cyclecorr.foreground.io import format_sizes, image_size, iter_rgb, main_size, resize_to, size_label
 
 ImageSource = Sequence[str | Path | np.ndarray] | Iterable[str | Path | np.ndarray]
 
@@ -49,7 +49,8 @@ SHIFT_TILES = 3
 
 
 def _subset(images: ImageSource, max_frames: int, size: tuple[int, int] | None, seed: int,
-            long_side: int | None = None, info: dict | None = None) -> np.ndarray:
+            long_side: int | None = None, info: dict | None = None,
+            groups: Sequence[str] | None = None) -> np.ndarray:
     """Load at most ``max_frames`` frames (random subset) of the most common size as a
     ``K, H, W, 3`` uint8 stack.
 
@@ -61,7 +62,8 @@ def _subset(images: ImageSource, max_frames: int, size: tuple[int, int] | None, 
     chosen frames are decoded. An iterator is read once with reservoir sampling per size, holding
     at most ``max_frames`` frames of each size. The frames are resized to ``size`` (height,
     width), by default their own size (or, with ``long_side``, that size scaled to the given long
-    side).
+    side). ``groups`` (one label per image, e.g. the size of the frame a resized file came from)
+    replaces the sizes as the grouping.
     """
     if max_frames < 3:
         raise ValueError(f"max_frames must be >= 3 for a median background, got {max_frames}")
@@ -80,40 +82,44 @@ def _subset(images: ImageSource, max_frames: int, size: tuple[int, int] | None, 
         n = len(images)
         if n < 3:
             raise ValueError(f"need at least 3 frames for a background model, got {n}")
-        sizes = [image_size(images[i]) for i in range(n)]
-        counts = Counter(sizes)
+        dims = [image_size(images[i]) for i in range(n)]
+        labels = list(groups) if groups is not None else [size_label(d) for d in dims]
+        if len(labels) != n:
+            raise ValueError(f"groups: {len(labels)} labels for {n} images")
+        counts = Counter(labels)
         main = main_size(counts)
         resized = counts[main] < 3 and len(counts) > 1
-        pool = np.arange(n) if resized else np.array([i for i in range(n) if sizes[i] == main])
+        pool = np.arange(n) if resized else np.array([i for i in range(n) if labels[i] == main])
         idx = np.sort(rng.choice(pool, size=min(len(pool), max_frames), replace=False))
-        target = target_for(main)
+        target = target_for(Counter(dims[i] for i in pool).most_common(1)[0][0])
         frames = [resize_to(img, target) for img in iter_rgb(images[i] for i in idx)]
     else:
-        groups: dict[tuple[int, int], list] = {}  # size -> [frames, count]
-        for img in iter_rgb(images):
+        by_group: dict[str, list] = {}  # label -> [frames, count, target]
+        for k, img in enumerate(iter_rgb(images)):
             hw = (int(img.shape[0]), int(img.shape[1]))
-            group = groups.setdefault(hw, [[], 0])
-            kept, seen = group
+            label = groups[k] if groups is not None else size_label(hw)
+            group = by_group.setdefault(label, [[], 0, target_for(hw)])
+            kept, seen, target = group
             if len(kept) < max_frames:
-                kept.append(resize_to(img, target_for(hw)))
+                kept.append(resize_to(img, target))
             else:  # reservoir sampling: every frame seen so far is kept with equal probability
                 j = int(rng.integers(0, seen + 1))
                 if j < max_frames:
-                    kept[j] = resize_to(img, target_for(hw))
+                    kept[j] = resize_to(img, target)
             group[1] += 1
-        n = sum(g[1] for g in groups.values())
+        n = sum(g[1] for g in by_group.values())
         if n < 3:
             raise ValueError(f"need at least 3 frames for a background model, got {n}")
-        counts = Counter({hw: g[1] for hw, g in groups.items()})
+        counts = Counter({label: g[1] for label, g in by_group.items()})
         main = main_size(counts)
         resized = counts[main] < 3 and len(counts) > 1
         if resized:
-            target = target_for(main)
-            frames = [resize_to(f, target) for g in groups.values() for f in g[0]]
+            target = by_group[main][2]
+            frames = [resize_to(f, target) for g in by_group.values() for f in g[0]]
             if len(frames) > max_frames:
                 frames = [frames[i] for i in np.sort(rng.choice(len(frames), max_frames, replace=False))]
         else:
-            frames = groups[main][0]
+            frames = by_group[main][0]
     if info is not None:
         info.update({"size": main, "sizes": dict(counts), "sizes_resized": bool(resized),
                      "frames_other_size": 0 if resized else int(n - counts[main])})
@@ -129,7 +135,7 @@ def _median(stack: np.ndarray, rows_per_chunk: int = 64) -> np.ndarray:
 
 
 def estimate_background(images: ImageSource, size: tuple[int, int] | None = None,
-                        max_frames: int = 50, seed: int = 0) -> np.ndarray:
+                        max_frames: int = 50, seed: int = 0, groups: Sequence[str] | None = None) -> np.ndarray:
     """Per-pixel median background of a fixed-camera set.
 
     Args:
@@ -145,12 +151,12 @@ def estimate_background(images: ImageSource, size: tuple[int, int] | None = None
     Returns:
         ``H, W, 3`` uint8 RGB background.
     """
-    return _median(_subset(images, max_frames, size, seed))
+    return _median(_subset(images, max_frames, size, seed, groups=groups))
 
 
 def _thumbnails(images: ImageSource, max_frames: int, thumb_size: int, seed: int,
-                info: dict | None = None) -> np.ndarray:
-    stack = _subset(images, max_frames, None, seed, long_side=thumb_size, info=info)
+                info: dict | None = None, groups: Sequence[str] | None = None) -> np.ndarray:
+    stack = _subset(images, max_frames, None, seed, long_side=thumb_size, info=info, groups=groups)
     # a light blur so sensor noise and JPEG blocks do not count as change
     return np.stack([cv2.GaussianBlur(f, (0, 0), 1.0) for f in stack])
 
@@ -190,7 +196,7 @@ def tiled_shift(stack: np.ndarray, background: np.ndarray, tiles: int = SHIFT_TI
 def camera_report(images: ImageSource, max_frames: int = 50, thumb_size: int = 256,
                   tolerance: float = 0.06, seed: int = 0,
                   threshold: float = DEFAULT_STABILITY_THRESHOLD,
-                  max_shift: float = DEFAULT_MAX_SHIFT) -> dict:
+                  max_shift: float = DEFAULT_MAX_SHIFT, groups: Sequence[str] | None = None) -> dict:
     """Stability, shift and the fixed-camera verdict of a set (see the module docstring).
 
     Computed on copies with long side ``thumb_size`` of a random subset of at most ``max_frames``
@@ -203,10 +209,12 @@ def camera_report(images: ImageSource, max_frames: int = 50, thumb_size: int = 2
         The decision uses only the frames of the most common size (``image_size``);
         ``frames_other_size`` frames of other sizes were left out, ``sizes`` lists all sizes
         when there are several (None otherwise), ``sizes_resized`` is true when no size had 3
-        frames and all were resized to the most common size instead.
+        frames and all were resized to the most common size instead. ``groups`` (one label per
+        image) replaces the image sizes as the grouping: ``cyclecorr prepare`` passes the size of
+        the frame each written (possibly resized) file came from.
     """
     info: dict = {}
-    stack = _thumbnails(images, max_frames, thumb_size, seed, info)
+    stack = _thumbnails(images, max_frames, thumb_size, seed, info, groups)
     background = _median(stack)
     stability = float(np.median(frame_stability(stack, background, tolerance)))
     shift = tiled_shift(stack, background) / max(background.shape[:2])
@@ -217,7 +225,7 @@ def camera_report(images: ImageSource, max_frames: int = 50, thumb_size: int = 2
         "threshold": threshold,
         "max_shift": max_shift,
         "frames_used": int(stack.shape[0]),
-        "image_size": f"{info['size'][1]}x{info['size'][0]}",
+        "image_size": info["size"],
         "frames_other_size": info["frames_other_size"],
         "sizes_resized": info["sizes_resized"],
         "sizes": format_sizes(info["sizes"]) if len(info["sizes"]) > 1 else None,

@@ -113,12 +113,25 @@ def image_size(item: str | Path | np.ndarray) -> tuple[int, int]:
     return h, w
 
 
-def format_sizes(counts: dict[tuple[int, int], int]) -> str:
-    """``"240x180 (12 frames), 120x90 (5 frames)"`` (width x height, most common first)."""
-    ordered = sorted(counts.items(), key=lambda kv: (-kv[1], -kv[0][0] * kv[0][1]))
-    return ", ".join(f"{w}x{h} ({n} frame{'s' if n != 1 else ''})" for (h, w), n in ordered)
+def size_label(hw: tuple[int, int]) -> str:
+    """``(height, width)`` -> ``"WxH"``."""
+    return f"{int(hw[1])}x{int(hw[0])}"
 
 
-def main_size(counts: dict[tuple[int, int], int]) -> tuple[int, int]:
-    """The most common ``(height, width)``; ties go to the larger image."""
-    return max(counts, key=lambda s: (counts[s], s[0] * s[1]))
+def _area(label: str) -> int:
+    try:
+        w, h = label.split("x")
+        return int(w) * int(h)
+    except ValueError:
+        return 0
+
+
+def format_sizes(counts: dict[str, int]) -> str:
+    """``"240x180 (12 frames), 120x90 (5 frames)"`` from ``{"WxH": count}``, most common first."""
+    ordered = sorted(counts.items(), key=lambda kv: (-kv[1], -_area(kv[0])))
+    return ", ".join(f"{label} ({n} frame{'s' if n != 1 else ''})" for label, n in ordered)
+
+
+def main_size(counts: dict[str, int]) -> str:
+    """The most common size label; ties go to the larger image."""
+    return max(counts, key=lambda s: (counts[s], _area(s)))

@@ -23,7 +23,16 @@ import cv2
 import numpy as np
 
 from cyclecorr.foreground.background import camera_report, estimate_background
-from cyclecorr.foreground.io import IMAGE_SUFFIXES, image_size, list_images, main_size, read_rgb, resize_to, to_uint8_rgb
+from cyclecorr.foreground.io import (
+    IMAGE_SUFFIXES,
+    image_size,
+    list_images,
+    main_size,
+    read_rgb,
+    resize_to,
+    size_label,
+    to_uint8_rgb,
+)
 from cyclecorr.utils import merge_conf
 
 default_conf: dict[str, Any] = {
@@ -168,7 +177,7 @@ def write_mask(path: str | Path, mask: np.ndarray) -> None:
 
 def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path,
                   conf: dict[str, Any] | None = None, max_frames: int = 50, seed: int = 0,
-                  progress: bool = False) -> dict[str, Any]:
+                  progress: bool = False, groups: Sequence[str] | None = None) -> dict[str, Any]:
     """Background model and one foreground mask per image of a fixed-camera set.
 
     Args:
@@ -178,6 +187,8 @@ def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path
         conf: overrides of :data:`default_conf` for :func:`foreground_mask`.
         max_frames, seed: for :func:`estimate_background` and the camera report.
         progress: show a progress bar (rich) while writing masks.
+        groups: one label per image: images with the same label share one background (default:
+            the image size ``WxH``; ``cyclecorr prepare`` passes the size of the original frame).
 
     Returns:
         The summary: the camera report (``fixed_camera``, ``stability``, ``shift``, ...),
@@ -198,36 +209,40 @@ def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path
                          "background files of the mask folder; rename it")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    report = camera_report(paths, max_frames=max_frames, seed=seed)
-    # one background per image size that has at least 3 images (crops of the view are their own
-    # fixed camera); images of rarer sizes are compared with the main background, resized
-    sizes = [image_size(p) for p in paths]
-    groups: dict[tuple[int, int], list[Path]] = {}
-    for p, hw in zip(paths, sizes):
-        groups.setdefault(hw, []).append(p)
-    main = main_size({hw: len(g) for hw, g in groups.items()})
-    main_paths = groups[main] if len(groups[main]) >= 3 else paths
-    backgrounds = {main: estimate_background(main_paths, max_frames=max_frames, seed=seed)}
+    # one background per image size (or group) that has at least 3 images (crops of the view are
+    # their own fixed camera); images of rarer sizes are compared with the main background, resized
+    labels = list(groups) if groups is not None else [size_label(image_size(p)) for p in paths]
+    if len(labels) != len(paths):
+        raise ValueError(f"compute_masks: {len(labels)} group labels for {len(paths)} images")
+    report = camera_report(paths, max_frames=max_frames, seed=seed, groups=labels)
+    members: dict[str, list[Path]] = {}
+    for p, label in zip(paths, labels):
+        members.setdefault(label, []).append(p)
+    main = main_size({label: len(g) for label, g in members.items()})
+    main_paths = members[main] if len(members[main]) >= 3 else paths
+    main_labels = [main] * len(main_paths) if len(members[main]) >= 3 else labels
+    backgrounds = {main: estimate_background(main_paths, max_frames=max_frames, seed=seed, groups=main_labels)}
     cv2.imwrite(str(out_dir / "background.png"), cv2.cvtColor(backgrounds[main], cv2.COLOR_RGB2BGR))
-    background_files = {f"{main[1]}x{main[0]}": "background.png"}
-    for hw, group in groups.items():
-        if hw != main and len(group) >= 3:
-            backgrounds[hw] = estimate_background(group, max_frames=max_frames, seed=seed)
-            name = f"background_{hw[1]}x{hw[0]}.png"
-            cv2.imwrite(str(out_dir / name), cv2.cvtColor(backgrounds[hw], cv2.COLOR_RGB2BGR))
-            background_files[f"{hw[1]}x{hw[0]}"] = name
+    background_files = {main: "background.png"}
+    for label, group in members.items():
+        if label != main and len(group) >= 3:
+            backgrounds[label] = estimate_background(group, max_frames=max_frames, seed=seed,
+                                                     groups=[label] * len(group))
+            name = f"background_{re.sub(r'[^0-9A-Za-z]+', '_', label)}.png"
+            cv2.imwrite(str(out_dir / name), cv2.cvtColor(backgrounds[label], cv2.COLOR_RGB2BGR))
+            background_files[label] = name
     fractions: dict[str, float] = {}
     empty: list[str] = []
     resized_background: list[str] = []
-    iterator: Any = list(zip(paths, sizes))
+    iterator: Any = list(zip(paths, labels))
     if progress:
         from rich.progress import track
 
         iterator = track(iterator, description="masks")
-    for p, hw in iterator:
+    for p, label in iterator:
         img = read_rgb(p)
         h, w = img.shape[:2]
-        background = backgrounds.get((h, w))
+        background = backgrounds.get(label)
         if background is None:
             background = backgrounds[main]
             resized_background.append(p.name)

@@ -178,3 +178,96 @@ def test_sevenscenes_frames(tmp_path):
     c = summary["counts"]
     assert c["candidates"] == 200 and c["kept"] > 150  # a few motion-blurred / static frames go
     assert not summary["camera"]["fixed_camera"] and not summary["masks"]
+
+
+def _write_folder(folder, images):
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, img in images:
+        cv2.imwrite(str(folder / name), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+
+
+def test_frames_of_different_sizes_blur_test_per_size(tmp_path, capsys):
+    """Full frames (shrunk for the sharpness measure) and sharp crops at their own resolution:
+    the crops score several times lower, and must not be dropped as blurry; really blurred
+    frames of either size are."""
+    big = cv2.resize(skdata.astronaut(), (1200, 1200), interpolation=cv2.INTER_CUBIC)
+    full = [np.ascontiguousarray(big[10 + 20 * k: 10 + 20 * k + 720, 15 + 25 * k: 15 + 25 * k + 960]) for k in range(8)]
+    crops = [np.ascontiguousarray(big[100 + 30 * k: 100 + 30 * k + 240, 200 + 30 * k: 200 + 30 * k + 320])
+             for k in range(8)]
+    from cyclecorr.data.prepare import sharpness
+
+    # the premise: one threshold relative to all frames would drop the sharp crops
+    assert max(sharpness(c) for c in crops) < 0.4 * np.percentile([sharpness(f) for f in full], 75)
+    images = [(f"full{k}.png", f) for k, f in enumerate(full)] + [(f"crop{k}.png", c) for k, c in enumerate(crops)]
+    images += [("full_blur0.png", cv2.GaussianBlur(full[0], (0, 0), 3.0)),
+               ("full_blur1.png", cv2.GaussianBlur(full[5], (0, 0), 3.0)),
+               ("crop_blur0.png", cv2.GaussianBlur(crops[1], (0, 0), 2.0)),
+               ("crop_blur1.png", cv2.GaussianBlur(crops[6], (0, 0), 2.0))]
+    _write_folder(tmp_path / "photos", images)
+    summary = prepare(tmp_path / "photos", tmp_path / "out", {"resize": 160}, log=print)
+    printed = capsys.readouterr().out
+    status = {r["source"]: r["status"] for r in read_csv(tmp_path / "out")}
+    assert {n for n, s in status.items() if s == "blurry"} == {"full_blur0.png", "full_blur1.png",
+                                                                "crop_blur0.png", "crop_blur1.png"}
+    assert summary["counts"]["kept"] == 16
+    assert summary["sizes"] == {"960x720": 10, "320x240": 10}
+    assert ("frames of 2 different sizes: 960x720 (10 frames), 320x240 (10 frames)" in printed)
+    # after --resize 160 all files are 160x120, yet the camera test knows where each came from
+    assert summary["camera"]["frames_other_size"] == 8 and summary["camera"]["image_size"] == "960x720"
+    assert "8 frames of other sizes left out of the test" in printed
+
+
+def test_fixed_camera_with_crops_and_empty_masks(tmp_path, capsys):
+    bg = cv2.resize(skdata.coffee(), (W, H), interpolation=cv2.INTER_AREA)
+    cat = cv2.resize(skdata.chelsea()[40:260, 90:360], (50, 40))
+    frames, masks, _ = pasted_object_sequence(bg, [cat], num_frames=14, seed=0)
+    images = [(f"img{i:02d}.png", f) for i, f in enumerate(frames[:10])] + [("empty.png", bg)]
+    # crops of a fixed box (a preview stream): resized to the same file size as the full frames
+    images += [(f"crop{i}.png", np.ascontiguousarray(f[15:165, 20:220])) for i, f in enumerate(frames[10:])]
+    _write_folder(tmp_path / "photos", images)
+    summary = prepare(tmp_path / "photos", tmp_path / "out", {"resize": 100}, log=print)
+    printed = capsys.readouterr().out
+    cam = summary["camera"]
+    status = {r["source"]: r["status"] for r in read_csv(tmp_path / "out")}
+    kept_crops = sum(status[f"crop{i}.png"] == "kept" for i in range(4))
+    assert kept_crops >= 3 and status["empty.png"] == "kept"
+    assert "camera: fixed (stability" in printed
+    assert cam["fixed_camera"] and cam["frames_other_size"] == kept_crops and cam["image_size"] == f"{W}x{H}"
+    assert summary["masks"] and summary["masks_decision"]["written"]
+    assert summary["masks_decision"]["reason"].startswith("fixed camera (stability")
+    assert summary["empty_masks"] == ["empty.png"]
+    assert f"masks: 1 of {10 + 1 + kept_crops} masks are empty (no foreground pixel): empty.png" in printed
+    masks_json = json.loads((tmp_path / "out" / "masks" / "masks.json").read_text())
+    assert masks_json["empty_masks"] == ["empty.png"] and masks_json["resized_background"] == []
+    assert (tmp_path / "out" / "masks" / "background_200x150.png").is_file()
+    on_disk = json.loads((tmp_path / "out" / "prepare.json").read_text())
+    assert on_disk["empty_masks"] == ["empty.png"] and on_disk["masks_decision"] == summary["masks_decision"]
+
+
+def test_moving_camera_says_why_no_masks_and_how_to_override(tmp_path, photo, capsys):
+    frames, _ = synthetic_video(photo)
+    video = tmp_path / "clip.avi"
+    write_video(video, frames)
+    assert main(["prepare", str(video), str(tmp_path / "out")]) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((tmp_path / "out" / "prepare.json").read_text())
+    decision = summary["masks_decision"]
+    assert decision["written"] is False and decision["reason"].startswith("moving camera (")
+    assert f"stability {summary['camera']['stability']:.3f} < 0.6" in decision["reason"] or "shift" in decision["reason"]
+    assert "--masks always" in decision["override"]
+    line = next(s for s in printed.splitlines() if s.startswith("masks:"))
+    assert "not written (moving camera (" in line and "--masks always writes them anyway" in line
+    assert "< 0.6" in printed or "> 0.0005" in printed  # the numbers and the limit
+    # the keys training reads are unchanged
+    assert summary["masks"] is False and summary["camera"]["fixed_camera"] is False
+    assert isinstance(summary["camera"]["stability"], float)
+    # --masks always writes them anyway, and says so
+    assert main(["prepare", str(video), str(tmp_path / "out2"), "--masks", "always"]) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((tmp_path / "out2" / "prepare.json").read_text())
+    assert summary["masks"] is True and summary["masks_decision"]["reason"].startswith("--masks always")
+    assert (tmp_path / "out2" / "masks" / "masks.json").is_file()
+    assert "masks: written to" in printed
+    summary = prepare(video, tmp_path / "out3", {"masks": "none"}, log=None)
+    assert summary["masks_decision"] == {"written": False, "reason": "--masks none",
+                                         "override": summary["masks_decision"]["override"]}
