@@ -77,6 +77,44 @@ def _refuse_depth_images(source: Path, paths: Sequence[Path], pattern: str | Non
         )
 
 
+def _prepare_masks_hint(folder: Path) -> str:
+    """Why a ``cyclecorr prepare`` output has no masks, from its prepare.json (empty otherwise)."""
+    import json
+
+    summary = folder.parent / "prepare.json"
+    try:
+        decision = json.loads(summary.read_text()).get("masks_decision") if summary.is_file() else None
+    except (OSError, ValueError):
+        return ""
+    if not isinstance(decision, dict) or decision.get("written"):
+        return ""
+    return (f" (cyclecorr prepare wrote no masks: {decision.get('reason', '?')}; run it again with "
+            "--masks always to write them)")
+
+
+def _log_sizes(source: Path, paths: Sequence[Path]) -> dict[str, int]:
+    """Log once when the images differ in size (crops mixed with full frames, several cameras).
+    Reads only the file headers (PIL opens lazily); unreadable files are left to the scan."""
+    from collections import Counter
+
+    from PIL import Image
+
+    counts: Counter = Counter()
+    for path in paths:
+        try:
+            with Image.open(path) as img:
+                counts[f"{img.size[0]}x{img.size[1]}"] += 1
+        except (OSError, ValueError, SyntaxError):
+            continue
+    if len(counts) > 1:
+        shown = ", ".join(f"{size} ({n} images)" for size, n in counts.most_common(5))
+        more = f" and {len(counts) - 5} more sizes" if len(counts) > 5 else ""
+        logger.info("%s: images of %d different sizes: %s%s; each is resized to cover the training size and "
+                    "cropped, so crops of a view and full frames show objects at different scales",
+                    source, len(counts), shown, more)
+    return dict(counts)
+
+
 class UnorderedImageDataset(Dataset):
     """Pairs of different images from a folder (recursive) or an image list file.
 
@@ -141,6 +179,7 @@ class UnorderedImageDataset(Dataset):
         if verify:
             self.scan()
         self._check_enough_images()
+        self.sizes = _log_sizes(self.source, self.paths)
         default_length = len(self.pairs) if self.pairs is not None else len(self.paths)
         self.length = int(length) if length is not None else default_length
         if self.length < 1:
@@ -186,7 +225,7 @@ class UnorderedImageDataset(Dataset):
 
     def _find_masks(self, folder: Path) -> list[Path]:
         if not folder.is_dir():
-            raise FileNotFoundError(f"mask folder not found: {folder}")
+            raise FileNotFoundError(f"mask folder not found: {folder}{_prepare_masks_hint(folder)}")
         by_stem: dict[str, Path] = {}
         for p in sorted(folder.rglob("*")):
             if p.suffix.lower() == ".png":

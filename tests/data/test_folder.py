@@ -147,3 +147,45 @@ def test_depth_pngs_of_an_rgbd_folder_are_detected(tmp_path):
         UnorderedImageDataset(tmp_path, size=(32, 40), pattern="frame-*")
     data = UnorderedImageDataset(tmp_path, size=(32, 40), pattern="*.color.jpg")
     assert len(data.paths) == 3
+
+
+def test_images_of_different_sizes_are_logged_once(tmp_path, caplog):
+    import logging
+
+    import cv2
+
+    from cyclecorr.data.folder import UnorderedImageDataset
+
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / f"full{i}.png"), rng.integers(0, 255, (60, 80, 3), dtype=np.uint8))
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / f"crop{i}.png"), rng.integers(0, 255, (30, 40, 3), dtype=np.uint8))
+    with caplog.at_level(logging.INFO, logger="cyclecorr.data.folder"):
+        ds = UnorderedImageDataset(tmp_path, size=(24, 32))
+        ds[0], ds[1]
+    lines = [r.getMessage() for r in caplog.records if "different sizes" in r.getMessage()]
+    assert len(lines) == 1 and "2 different sizes: 80x60 (3 images), 40x30 (2 images)" in lines[0]
+    assert ds.sizes == {"80x60": 3, "40x30": 2}
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="cyclecorr.data.folder"):
+        UnorderedImageDataset(tmp_path, size=(24, 32), pattern="full*")
+    assert not [r for r in caplog.records if "different sizes" in r.getMessage()]
+
+
+def test_missing_prepare_masks_say_why(tmp_path):
+    import json
+
+    import cv2
+
+    from cyclecorr.data.folder import UnorderedImageDataset
+
+    (tmp_path / "images").mkdir()
+    for i in range(2):
+        cv2.imwrite(str(tmp_path / "images" / f"f{i}.png"), np.full((20, 20, 3), 40 * i, np.uint8))
+    (tmp_path / "prepare.json").write_text(json.dumps(
+        {"masks": False, "masks_decision": {"written": False, "reason": "moving camera (stability 0.310 < 0.6)"}}))
+    with pytest.raises(FileNotFoundError, match=r"mask folder not found: .*masks \(cyclecorr prepare wrote no "
+                                                r"masks: moving camera \(stability 0.310 < 0.6\); run it again "
+                                                r"with --masks always"):
+        UnorderedImageDataset(tmp_path / "images", masks=tmp_path / "masks")
