@@ -7,7 +7,7 @@ between ``<!-- compare:begin -->`` and ``<!-- compare:end -->``):
                    benchmark: ImageNet, identical view (IV), CCL (from IV, weights only, fresh optimizer),
                    CCL + IV, GT-supervised (distributional loss on reprojected sim RGB-D correspondences),
                    collage-supervised (``cyclecorr.data.collage`` crops of the same RGB-D scenes).
-``static``         issue 7: fixed top-down camera, static table, 1-3 small objects; ImageNet, IV, CCL,
+``static``         static background: fixed top-down camera, static table, 1-3 small objects; ImageNet, IV, CCL,
                    CCL + IV without and with the remedies (foreground masks computed from the set itself
                    by ``cyclecorr.foreground``, foreground-fraction sampling, background randomisation);
                    test on object keypoints across re-arrangements of the same static scene.
@@ -146,7 +146,7 @@ def unordered_scenes(out: Path, a: argparse.Namespace, conf: dict[str, int]) -> 
 
 
 def make_static_sets(data: Path, a: argparse.Namespace) -> dict[str, Any]:
-    """The issue 7 regime: training frames (sim ``--top-down --small-objects``) and a test set of
+    """The static-background regime: training frames (sim ``--top-down --small-objects``) and a test set of
     object keypoints in *the same static scene* with the objects re-arranged (frames never used for
     training), as COCO keypoints with one "scene" per arrangement."""
     from cyclecorr.sim import writers
@@ -609,7 +609,7 @@ def run_sim(a: argparse.Namespace) -> str:
 
 
 def failure_modes(results: list, dataset, annotations_file: Path, tolerance: float = 10.0) -> str:
-    """Where the wrong matches of object keypoints land (issue 7's failure): a markdown table.
+    """Where the wrong matches of object keypoints land (the static-background failure): a markdown table.
 
     Per keypoint whose prediction is more than ``tolerance`` px off: *old position* when the
     prediction is within ``tolerance`` of the keypoint's location in the *source* image while the
@@ -683,8 +683,8 @@ def run_static(a: argparse.Namespace) -> str:
              + "With remedies every phase uses them (IV + remedies is the init of CCL + remedies).\n\n"
              "Where the wrong matches land (fractions of all object keypoints; *old position*: within 10 px of "
              "the keypoint's place in the source image although the object moved, i.e. the static-scene "
-             "shortcut of issue 7; *same* / *other object*: inside the target's annotated box of that object / of another one):\n\n" + failures)
-    text = section_text("Static background (issue 7): fixed top-down camera, small objects", a, c, table, notes, records)
+             "shortcut; *same* / *other object*: inside the target's annotated box of that object / of another one):\n\n" + failures)
+    text = section_text("Static background: fixed top-down camera, small objects", a, c, table, notes, records)
     print(table)
     return text
 
@@ -891,7 +891,7 @@ def parser() -> argparse.ArgumentParser:
         s.add_argument("--jitter", type=float, default=0.0,
                        help="move the unordered camera by about this many metres per frame (0: one fixed camera)")
         s.set_defaults(func=func)
-    s = sub.add_parser("static", help="issue 7: static-background regime, without and with remedies")
+    s = sub.add_parser("static", help="static-background regime, without and with remedies")
     common(s, 60, 40)
     s.add_argument("--train-frames", type=int, default=100)
     s.add_argument("--test-scenes", type=int, default=12, help="test arrangements of the static scene")

@@ -1,5 +1,5 @@
 # Short CPU runs: EfficientNet-Lite0 with the offline ImageNet weights, small images, and a larger
-# learning rate (METHOD_NOTES item 3: in 100-step CPU probes 3e-4 beat the paper's 3e-5).
+# learning rate (docs/method.md, Pitfalls: the paper's 3e-5 barely moves short CPU runs).
 model: {backbone: efficientnet_lite0, dim: 64, pretrained: true}
 data: {size: [240, 320], num_workers: 1}
 optim: {lr: 3.0e-4}

@@ -1,6 +1,6 @@
 """Synthetic image sets with known foreground, built from real photos.
 
-* :func:`pasted_object_sequence`: the fixed-camera regime of issue 7, one static background photo
+* :func:`pasted_object_sequence`: the fixed-camera regime (docs/method.md, Pitfalls), one static background photo
   with object crops pasted at random positions, rotations and scales; returns the true masks and
   the ``3 x 3`` maps from object-crop pixels to frame pixels (so object keypoints are known).
 * :func:`moving_camera_sequence`: one photo seen by a moving camera (random similarity warps),

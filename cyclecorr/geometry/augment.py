@@ -8,7 +8,7 @@ kornia applies its warps one after another and each step crops to the frame, so 
 by one step is gone even if the next would bring its location back in: the composed matrix can map
 a point inside ``A^`` onto black fill. The validity mask (an all-ones image warped with the same
 steps, bilinearly) records exactly which output pixels hold image content; ``sample_keypoints``
-only keeps points whose mapped location has validity ~1 (``../shared/METHOD_NOTES.md`` item 2).
+only keeps points whose mapped location has validity ~1 (docs/method.md, Pitfalls).
 
 Defaults follow the augmentation family of Adrian et al. (2022) that the paper uses; the paper gives
 no numbers, so they are our choice: rotation +-30 deg, scale 0.8-1.2, translation up to 10 % of the
@@ -263,7 +263,7 @@ def sample_keypoints(
     With a ``foreground`` mask of the *source* image and ``foreground_fraction = f``,
     ``round(f * N)`` points are drawn from valid foreground pixels (all of them when fewer exist) and
     the rest uniformly from the remaining valid pixels (foreground included). This counters static
-    backgrounds dominating the loss (``../shared/METHOD_NOTES.md`` items 5, 8).
+    backgrounds dominating the loss (docs/method.md, Pitfalls).
 
     Vectorised over the batch: each pixel gets a random key, and ``topk`` over keys offset by
     category (foreground quota, other valid, invalid) picks the points.

@@ -12,9 +12,9 @@ The summed variances ``X_i = chi_B,i + chi_A^,i`` (``chi = sigma_x^2 + sigma_y^2
 from the graph (otherwise the model would learn to be uncertain instead of correct). Quantile drop
 keeps, per image, the ``ceil(q * N_valid)`` points with the smallest ``X_i``; variance scaling
 weights each kept error by ``1 / (1 + X_i)``. ``X`` is measured in ``variance_unit`` (stride cells
-squared by default; see docs/conventions.md and METHOD_NOTES item 1).
+squared by default; see docs/conventions.md and docs/method.md, Pitfalls).
 
-Foreground cycle (static backgrounds, issue 7; ``docs/foreground.md``): when ``data`` holds
+Foreground cycle (static backgrounds; ``docs/foreground.md``): when ``data`` holds
 ``foreground_b`` (B's foreground mask at the stride cells) and ``on_foreground`` (which points of A
 lie on A's foreground), step 1 of a foreground point only sees B's foreground cells. A fixed camera
 otherwise lets the cycle close through B's *background* at the object's old position (the same

@@ -21,7 +21,7 @@ from cyclecorr.sim.scene import TabletopSim, quat_to_matrix
 
 # Scene options per mode, on top of cyclecorr.sim.scene.default_conf.
 UNORDERED_CONF: dict = {}
-# Static background (issue 7 regime): fixed light and table, no walls, no distractors.
+# Static background regime (docs/method.md, Pitfalls): fixed light and table, no walls, no distractors.
 TOP_DOWN_CONF = {
     "num_distractors": (0, 0),
     "random_light": False,

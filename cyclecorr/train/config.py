@@ -43,7 +43,7 @@ DEFAULT_CONF: dict[str, Any] = {
         "quantile": 0.35,
         "quantile_drop": True,
         "variance_scaling": True,
-        "variance_unit": "cells",  # cells | pixels | normalized (METHOD_NOTES item 1)
+        "variance_unit": "cells",  # cells | pixels | normalized (docs/method.md, Pitfalls)
         "weight_identical": 0.1,  # lambda of cycle+identical
         "reduction": "mean",
     },
@@ -64,7 +64,7 @@ DEFAULT_CONF: dict[str, Any] = {
     # for top-down recordings, where objects turn freely in the image plane.
     "augment": json.loads(json.dumps(PairAugmentation.default_conf)),  # tuples -> lists (YAML-safe)
     # foreground_fraction applies only when masks exist (data.masks): 0.8 as measured in
-    # METHOD_NOTES item 8 and benchmarks/README.md (static regime).
+    # docs/method.md, Pitfalls, and benchmarks/README.md (static regime).
     "sampling": {"num_points": 500, "foreground_fraction": 0.8},
     # Static backgrounds (docs/foreground.md): with masks (data.masks), replace the background of
     # A^ and of B, each independently with this probability, by random textures or by shifted
@@ -109,7 +109,7 @@ DEFAULT_CONF: dict[str, Any] = {
         "seed": 0,
         "progress_bar": True,
     },
-    # Start from an earlier model (weights only, fresh optimizer; METHOD_NOTES item 4): a cyclecorr
+    # Start from an earlier model (weights only, fresh optimizer; docs/method.md, Pitfalls): a cyclecorr
     # .safetensors checkpoint or a training .ckpt.
     "init": None,
     "out": "runs/cyclecorr",

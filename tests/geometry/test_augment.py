@@ -203,7 +203,7 @@ def test_input_checks():
 
 
 def test_single_resampling_keeps_more_content_than_sequential_warps():
-    """Same draw, same matrix; warping once loses no content between steps (METHOD_NOTES item 2)."""
+    """Same draw, same matrix; warping once loses no content between steps (docs/method.md, Pitfalls)."""
     images = torch.ones(4, 3, H, W)
     once = PairAugmentation({**NO_COLOR, **STRONG, "warp": "once"})(images, seed=2)
     seq = PairAugmentation({**NO_COLOR, **STRONG, "warp": "sequential"})(images, seed=2)
