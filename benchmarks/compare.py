@@ -41,8 +41,9 @@ import sys
 import time
 import warnings
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -564,7 +565,7 @@ def settings_line(a: argparse.Namespace) -> str:
     return (f"EfficientNet-Lite0 (ImageNet init), {a.size[0]}x{a.size[1]}, batch {a.batch}, N={a.points}, "
             f"AdamW lr {a.lr:g}, IV/supervised {a.steps} steps, CCL phases {a.ccl_steps} steps, seed {a.seed}"
             + (", every training with " + ", ".join(f"`{x}`" for x in sets) if sets else "") + ". "
-            f"**Very short CPU runs**: read the numbers as a smoke-level comparison, not as the paper's result.")
+            "**Very short CPU runs**: read the numbers as a smoke-level comparison, not as the paper's result.")
 
 
 # -- experiments --------------------------------------------------------------------------------

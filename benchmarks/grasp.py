@@ -42,7 +42,7 @@ def grasp_cases(coco: dict, max_targets: int):
         for axis, (k1, k2) in AXES.items():
             i1, i2 = names.index(k1), names.index(k2)
 
-            def visible(ann):
+            def visible(ann, i1=i1, i2=i2):
                 kp = np.asarray(ann["keypoints"], dtype=np.float64).reshape(-1, 3)
                 return kp[i1, 2] == 2 and kp[i2, 2] == 2, kp[[i1, i2], :2]
 

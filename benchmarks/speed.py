@@ -37,7 +37,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import resource
 import statistics
@@ -400,7 +399,7 @@ def job_eval(spec: dict) -> dict:
     clock = Clock(device)
     dataset = load_dataset("hpatches", spec["eval_data"], sequences=spec["eval_sequences"])
     runs = []
-    for r in range(spec["warmup"] + spec["repeats"]):
+    for _ in range(spec["warmup"] + spec["repeats"]):
         with forward_timer(method.model, clock) as rec:
             res = evaluate(method, dataset, resize=spec["size"][1], progress=False)
         t = dict(res.timing)
@@ -675,7 +674,7 @@ def main(argv=None) -> dict:
     if not eval_root.is_dir():
         eval_root, eval_sequences = synthetic_sequence(work, photos, pattern), None
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else (
-        next((l.split(":", 1)[1].strip() for l in open("/proc/cpuinfo") if l.startswith("model name")), "cpu")
+        next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "cpu")
         if os.path.exists("/proc/cpuinfo") else "cpu")
     header = {
         "date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),

@@ -25,9 +25,10 @@ Input rules (each a ``ValueError`` / ``TypeError`` naming the argument, never a 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -35,7 +36,6 @@ import torch
 from cyclecorr.models import DescriptorNet, load_any
 from cyclecorr.ops.coarse_to_fine import argmax_match_coarse_to_fine
 from cyclecorr.ops.correspondence import match_distribution, sample_descriptors
-
 
 # float images may overshoot [0, 1] a little after resampling; beyond this they are refused
 _RANGE_TOLERANCE = 0.01
@@ -191,7 +191,7 @@ class DescriptorModel:
         self.precision = precision
 
     @classmethod
-    def load(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "fp32") -> "DescriptorModel":
+    def load(cls, path: str | Path, device: str | torch.device = "cpu", precision: str = "fp32") -> DescriptorModel:
         """Load a cyclecorr model: a ``model.safetensors``, a training run folder holding one, or a
         training ``.ckpt`` (``cyclecorr.models.load_any``)."""
         return cls(load_any(path, map_location="cpu"), device, precision)

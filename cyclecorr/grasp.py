@@ -25,7 +25,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from cyclecorr.api import DescriptorModel, as_image_tensor, track
+
+CAMERA_Z = np.array([0.0, 0.0, 1.0])  # the default approach direction: the camera's optical axis
 
 
 @dataclass
@@ -105,7 +108,7 @@ def backproject(points: np.ndarray, depth: np.ndarray, K: np.ndarray, window: in
     return out
 
 
-def gripper_pose(p1: np.ndarray, p2: np.ndarray, approach: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+def gripper_pose(p1: np.ndarray, p2: np.ndarray, approach: np.ndarray = CAMERA_Z) -> np.ndarray:
     """4x4 gripper-to-camera pose: origin at the centre of ``p1``, ``p2`` (camera coordinates),
     ``z`` along ``approach``, ``y`` along the axis made orthogonal to ``z``."""
     z = approach / np.linalg.norm(approach)
@@ -128,7 +131,7 @@ def predict_grasps(
     image: Any,
     depth: np.ndarray | None = None,
     intrinsics: np.ndarray | None = None,
-    approach: np.ndarray = np.array([0.0, 0.0, 1.0]),
+    approach: np.ndarray = CAMERA_Z,
 ) -> list[GraspAxis]:
     """Predict each reference object's grasp axis in ``image`` (one matching call for all points).
 

@@ -8,7 +8,7 @@ library already has (``cyclecorr.eval.methods``, ``cyclecorr.eval.datasets.FORMA
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 KINDS = ("methods", "formats", "backbones", "presets", "losses")
 

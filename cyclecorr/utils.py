@@ -6,8 +6,9 @@ import copy
 import difflib
 import os
 import re
+from collections.abc import Mapping
 from pathlib import Path
-from typing import IO, Any, Mapping
+from typing import IO, Any
 
 import yaml
 

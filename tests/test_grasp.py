@@ -8,7 +8,13 @@ from PIL import Image
 from cyclecorr.api import DescriptorModel
 from cyclecorr.cli import main
 from cyclecorr.grasp import (
-    angle_difference, axis_from_points, backproject, evaluate_grasps, gripper_pose, predict_grasps, read_reference,
+    angle_difference,
+    axis_from_points,
+    backproject,
+    evaluate_grasps,
+    gripper_pose,
+    predict_grasps,
+    read_reference,
 )
 from cyclecorr.models import create_model, save_model
 

@@ -34,16 +34,17 @@ import json
 import math
 import re
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
 import torch
 import torch.utils.data
 
-from cyclecorr.data.images import ImageReadError, find_images, load_image, plan_resize, apply_resize
+from cyclecorr.data.images import ImageReadError, apply_resize, find_images, load_image, plan_resize
 from cyclecorr.utils import merge_conf
 
 __all__ = [
@@ -312,7 +313,10 @@ def load_crops(root: str | Path, conf: dict[str, Any] | None = None) -> tuple[li
         coco = _coco_names(root)  # sim benchmark: object names per image and mask value
         for image_path, mask_path in zip(images, masks):
             names = coco.get(image_path.stem, {})
-            identity = (lambda label, n=names, src=f"{image_path}": f"sim:{n[label]}" if label in n else f"{src}#{label}")
+
+            def identity(label, n=names, src=f"{image_path}"):
+                return f"sim:{n[label]}" if label in n else f"{src}#{label}"
+
             loader.add_image(image_path, mask_path, identity if names else None)
     else:
         sim_masks = sorted(p for p in root.rglob("*.mask.png") if _SIM_MASK_RE.match(p.name))

@@ -12,8 +12,9 @@ from __future__ import annotations
 import fnmatch
 import os
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import NamedTuple, Sequence
+from typing import NamedTuple
 
 import cv2
 import numpy as np

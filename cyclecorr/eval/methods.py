@@ -26,8 +26,9 @@ from __future__ import annotations
 import importlib
 import importlib.resources
 import importlib.util
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import cv2
 import numpy as np

@@ -19,7 +19,7 @@ then mean and std over pairs (every pair weighs the same regardless of its keypo
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -11,8 +11,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from cyclecorr.eval.matching import EvalResult
 from cyclecorr.eval.metrics import AUC_THRESHOLDS, COLUMNS, PCK_THRESHOLDS

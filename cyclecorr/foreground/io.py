@@ -6,8 +6,8 @@ otherwise, so the foreground tools work on their own.
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import cv2
 import numpy as np

@@ -19,7 +19,8 @@ image size, perspective distortion 0.2 with probability 0.5, brightness and cont
 from __future__ import annotations
 
 import contextlib
-from typing import Any, Mapping, NamedTuple
+from collections.abc import Mapping
+from typing import Any, NamedTuple
 
 import kornia.augmentation as KA
 import torch

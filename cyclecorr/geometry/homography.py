@@ -6,7 +6,7 @@ coordinate) in another; ``(0, 0)`` is the centre of the top-left pixel in both i
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from kornia.geometry.linalg import transform_points as _kornia_transform_points

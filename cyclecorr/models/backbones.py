@@ -23,8 +23,9 @@ Usage::
 
 from __future__ import annotations
 
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import torch
 import torch.nn as nn
@@ -36,7 +37,7 @@ TF_MEAN = (0.5, 0.5, 0.5)
 TF_STD = (0.5, 0.5, 0.5)
 TIMM_PREFIX = "timm:"
 
-_REGISTRY: dict[str, Callable[..., "Backbone"]] = {}
+_REGISTRY: dict[str, Callable[..., Backbone]] = {}
 
 
 class Backbone(nn.Module):

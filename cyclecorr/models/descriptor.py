@@ -8,16 +8,16 @@ resolution ``(B, D, H, W)`` with the library's pixel-centre convention (``docs/c
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from cyclecorr.ops.correspondence import upsample_bilinear
-
 from cyclecorr.models.backbones import Backbone, check_images, create_backbone
+from cyclecorr.ops.correspondence import upsample_bilinear
 from cyclecorr.utils import merge_conf
 
 

@@ -10,7 +10,7 @@ starts from "ImageNet features, 64 dimensions" rather than from a random project
 
 from __future__ import annotations
 
-from typing import Iterable
+from collections.abc import Iterable
 
 import torch
 import torch.nn as nn

@@ -12,8 +12,9 @@ type against the default's (``CONF_TYPES`` lists the keys that take several type
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from cyclecorr.geometry.augment import PairAugmentation
 from cyclecorr.utils import ConfigKeyError, ConfigValueError, load_yaml, merge_conf

@@ -70,7 +70,7 @@ def test_unsupported_precision_is_an_error(net, monkeypatch):
     class WarningAutocast(real):
         def __init__(self, device_type, dtype=None, enabled=True, cache_enabled=None):
             if enabled and dtype == torch.float16:
-                warnings.warn("In CPU autocast, but the target dtype is not supported. Disabling autocast.")
+                warnings.warn("In CPU autocast, but the target dtype is not supported. Disabling autocast.", stacklevel=1)
                 enabled = False
             super().__init__(device_type, dtype=dtype, enabled=enabled)
 

@@ -76,6 +76,6 @@ def test_gpu_script_logic_on_cpu_quick():
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     for part in ("train", "eval", "track"):
-        line = next(l for l in proc.stdout.splitlines() if l.strip().startswith(part))
+        line = next(ln for ln in proc.stdout.splitlines() if ln.strip().startswith(part))
         assert "not measured" not in line, line
     assert "loss/backbone" in proc.stdout and "peak RSS" in proc.stdout

@@ -6,7 +6,6 @@ are not packages, so test module names must be unique.)
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 import torch
@@ -14,7 +13,6 @@ import torch
 from cyclecorr.data.rgbd import RGBDCorrespondenceDataset, RGBDFolder, parse_frames, scale_points, write_rgbd_frame
 
 from synthetic_plane import H, K, W, camera, plane_homography, render
-
 
 
 def apply_h(Hm: np.ndarray, points: np.ndarray) -> np.ndarray:

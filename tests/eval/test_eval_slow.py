@@ -10,7 +10,6 @@ import pytest
 from cyclecorr.eval.datasets import load_dataset
 from cyclecorr.eval.matching import evaluate
 from cyclecorr.eval.methods import create_method
-
 from tests.conftest import shared_data
 
 

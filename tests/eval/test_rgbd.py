@@ -3,14 +3,12 @@ frames counted, and (slow) sanity on the real 7-Scenes frames."""
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
 from cyclecorr.data.rgbd import RGBDFolder, photometric_error, write_rgbd_frame
 from cyclecorr.eval.datasets import load_dataset
 from cyclecorr.eval.datasets.rgbd import RGBDPairs
-
 from tests.conftest import shared_data
 
 from synthetic_plane import H, K, W, camera, plane_homography, render

@@ -27,7 +27,10 @@ def views(batch=2):
     """A, A^ and B as shifted windows of one world: A^ = A shifted by (2, 1) cells, B by (3, 4)."""
     wd = world()
     a, ahat, b = crop(wd, 2, 2), crop(wd, 4, 3), crop(wd, 5, 6)
-    rep = lambda t: t.expand(batch, -1, -1, -1).contiguous()
+
+    def rep(t):
+        return t.expand(batch, -1, -1, -1).contiguous()
+
     return rep(a), rep(ahat), rep(b)
 
 
@@ -130,9 +133,9 @@ def test_variance_weights_are_one_over_one_plus_x_and_carry_no_gradient():
 
     ref = torch.autograd.grad(recompute(True), [a, b, ahat])
     leak = torch.autograd.grad(recompute(False), [a, b, ahat])
-    for g, r, l in zip(grads, ref, leak):
+    for g, r in zip(grads, ref):
         assert torch.allclose(g, r, atol=1e-6)
-    assert any(not torch.allclose(r, l, atol=1e-6) for r, l in zip(ref, leak))
+    assert any(not torch.allclose(r, lk, atol=1e-6) for r, lk in zip(ref, leak))
 
 
 def test_switches_turn_off_drop_and_scaling():

@@ -12,8 +12,6 @@ import pytest
 import torch
 from PIL import Image
 
-from train_helpers import conf_for, start_model
-
 from cyclecorr.data.folder import UnorderedImageDataset
 from cyclecorr.models import load_model
 from cyclecorr.train.run import train
@@ -24,6 +22,8 @@ from cyclecorr.train.validation import (
     split_holdout,
     summary_sentence,
 )
+
+from train_helpers import conf_for, start_model
 
 
 def metrics(out: Path) -> list[dict[str, str]]:

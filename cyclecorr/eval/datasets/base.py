@@ -160,7 +160,7 @@ class SkipLog:
         self.items.append({"reason": reason, "item": str(item), "message": message, "count": int(count)})
         logger.warning("skipped %s (%s): %s%s", item, reason, message, f" [{count}]" if count > 1 else "")
 
-    def merge(self, other: "SkipLog") -> None:
+    def merge(self, other: SkipLog) -> None:
         self.counts.update(other.counts)
         self.items.extend(other.items)
 

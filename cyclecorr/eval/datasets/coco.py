@@ -38,7 +38,14 @@ from pathlib import Path
 
 import numpy as np
 
-from cyclecorr.eval.datasets.base import EvalDataset, ImageRecord, PairRecord, image_read_errors, inside_image, read_image_size
+from cyclecorr.eval.datasets.base import (
+    EvalDataset,
+    ImageRecord,
+    PairRecord,
+    image_read_errors,
+    inside_image,
+    read_image_size,
+)
 from cyclecorr.utils import merge_conf
 
 IDENTITY_KEYS = ("track_id", "instance_id")

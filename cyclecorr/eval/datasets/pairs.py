@@ -13,7 +13,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from cyclecorr.data.pairs import CorrespondenceFormatError, read_correspondences, read_pair_index
-from cyclecorr.eval.datasets.base import EvalDataset, ImageRecord, PairRecord, image_read_errors, inside_image, read_image_size
+from cyclecorr.eval.datasets.base import (
+    EvalDataset,
+    ImageRecord,
+    PairRecord,
+    image_read_errors,
+    inside_image,
+    read_image_size,
+)
 from cyclecorr.utils import merge_conf
 
 INDEX_NAMES = ("pairs.txt", "index.txt")

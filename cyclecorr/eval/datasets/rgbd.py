@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cyclecorr.data.rgbd import RGBDFolder, RGBDFrameError, _LRU, pair_correspondences
+from cyclecorr.data.rgbd import _LRU, RGBDFolder, RGBDFrameError, pair_correspondences
 from cyclecorr.eval.datasets.base import EvalDataset, ImageRecord, PairRecord
 from cyclecorr.utils import merge_conf
 
