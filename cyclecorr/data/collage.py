@@ -591,7 +591,7 @@ class CollageDataset(torch.utils.data.Dataset):
         length: items per epoch (default: the number of crops).
         seed: seed of every random choice.
         backgrounds: a folder (or list file) of background images; ``None``: random textures
-            (``cyclecorr.foreground.randomize.random_textures``).
+            (``cyclecorr.data.textures.random_textures``).
         conf: overrides of :data:`default_conf`.
 
     Attributes:
@@ -738,7 +738,7 @@ class CollageDataset(torch.utils.data.Dataset):
     def _background(self, rng: np.random.Generator, avoid: int | None) -> tuple[np.ndarray, int | None]:
         H, W = self.size
         if rng.random() < self.texture_probability:
-            from cyclecorr.foreground.randomize import random_textures
+            from cyclecorr.data.textures import random_textures
 
             gen = torch.Generator().manual_seed(int(rng.integers(2**62)))
             return random_textures(1, H, W, generator=gen)[0].permute(1, 2, 0).numpy(), None

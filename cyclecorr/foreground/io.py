@@ -1,7 +1,7 @@
 """Reading images as ``uint8`` RGB arrays for the foreground tools.
 
-Uses the project's robust loader (``cyclecorr.data.images``) when it is installed, OpenCV
-otherwise, so the foreground tools work on their own.
+Reads through the project's loader (``cyclecorr.data.images``: EXIF orientation, 16 bit, clear
+errors); ``foreground`` sits above ``data`` in the layer order (``docs/architecture.md``).
 """
 
 from __future__ import annotations
@@ -11,6 +11,8 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+
+from cyclecorr.data.images import find_images, load_image
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 
@@ -42,19 +44,7 @@ def to_uint8_rgb(image: np.ndarray, name: str = "image") -> np.ndarray:
 def read_rgb(path: str | Path) -> np.ndarray:
     """Read an image file as ``H, W, 3`` uint8 RGB; ``ValueError`` naming the file when unreadable."""
     path = Path(path)
-    try:
-        from cyclecorr.data.images import load_image  # the project's loader (EXIF, 16 bit, ...)
-    except ImportError:
-        load_image = None
-    if load_image is not None:
-        return to_uint8_rgb(load_image(path), str(path))
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
-    data = np.fromfile(str(path), dtype=np.uint8)  # imdecode also handles non-ASCII paths
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    if img is None:
-        raise ValueError(f"{path}: not a readable image (empty, corrupt or unknown format)")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return to_uint8_rgb(load_image(path), str(path))
 
 
 def list_images(folder: str | Path) -> list[Path]:
@@ -62,14 +52,7 @@ def list_images(folder: str | Path) -> list[Path]:
     folder = Path(folder)
     if not folder.is_dir():
         raise FileNotFoundError(f"{folder}: not a folder")
-    try:
-        from cyclecorr.data.images import find_images
-    except ImportError:
-        find_images = None
-    if find_images is not None:
-        paths = [Path(p) for p in find_images(folder)]
-    else:
-        paths = sorted(p for p in folder.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    paths = [Path(p) for p in find_images(folder)]
     if not paths:
         raise FileNotFoundError(f"{folder}: no images found")
     return paths

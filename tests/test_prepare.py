@@ -11,8 +11,8 @@ import pytest
 from skimage import data as skdata
 
 from cyclecorr.cli import main
-from cyclecorr.data.prepare import prepare
 from cyclecorr.foreground.synthetic import pasted_object_sequence
+from cyclecorr.prepare import prepare
 
 H, W = 180, 240
 
