@@ -227,3 +227,130 @@ def test_foreground_cycle_closes_the_static_shortcut():
         loss(data)
     with pytest.raises(ValueError, match="foreground_b"):
         loss({**data, "foreground_b": data["foreground_b"][:, :3], "on_foreground": on_fg})
+
+
+def reference_cycle(a, b, ahat, cells, tau):
+    """The cycle written out independently of ``cyclecorr.ops``: points at cell centres ``cells``
+    ``(B, N, 2)`` (x, y) of A; returns predicted pixels in A^ and X in stride cells squared."""
+    bsz, d, h, w = a.shape
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    px, py = (S * xs + (S - 1) / 2).flatten(), (S * ys + (S - 1) / 2).flatten()
+
+    def match(query, target):  # query (D,), target (D, h, w) -> mean (2,), summed variance (pixels^2), prob
+        p = torch.softmax((target.double().reshape(d, -1).T @ query.double()) / tau, dim=0)
+        mx, my = (p * px).sum(), (p * py).sum()
+        return torch.stack([mx, my]), (p * ((px - mx) ** 2 + (py - my) ** 2)).sum(), p
+
+    means, xs_out = torch.zeros(bsz, cells.shape[1], 2, dtype=torch.float64), torch.zeros(bsz, cells.shape[1], dtype=torch.float64)
+    for i in range(bsz):
+        for n, (cx, cy) in enumerate(cells[i].long().tolist()):
+            _, var_b, p = match(a[i, :, cy, cx], b[i])
+            e = b[i].double().reshape(d, -1) @ p
+            mean, var_ahat, _ = match(e / e.norm(), ahat[i])
+            means[i, n], xs_out[i, n] = mean, (var_b + var_ahat) / S**2
+    return means, xs_out
+
+
+def random_cycle(seed=0, batch=1, n=30, tau=0.3):
+    g = torch.Generator().manual_seed(seed)
+    a, b, ahat = (F.normalize(torch.randn(batch, 16, 6, 8, generator=g), dim=1) for _ in range(3))
+    cells = torch.stack([torch.randint(0, 8, (batch, n), generator=g), torch.randint(0, 6, (batch, n), generator=g)], -1)
+    pa = C.cell_to_pixel(cells.float(), S)
+    pahat = torch.rand(batch, n, 2, generator=g) * torch.tensor([63.0, 47.0])
+    data = {"desc_a": a, "desc_b": b, "desc_ahat": ahat, "points_a": pa, "points_ahat": pahat,
+            "valid": torch.ones(batch, n, dtype=torch.bool)}
+    return data, cells
+
+
+def test_weights_and_errors_match_an_independently_computed_cycle():
+    data, cells = random_cycle(batch=2)
+    out = CycleLoss({"temperature": 0.3})(data)
+    means, x = reference_cycle(data["desc_a"], data["desc_b"], data["desc_ahat"], cells, 0.3)
+    torch.testing.assert_close(out.per_point["variance"].double(), x, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(out.per_point["weights"].double(), 1 / (1 + x), rtol=1e-4, atol=1e-5)
+    errors = (means - data["points_ahat"].double()).norm(dim=-1)
+    torch.testing.assert_close(out.per_point["errors"].double(), errors, rtol=1e-4, atol=1e-4)
+    assert float(x.std()) > 0.05  # the weights really differ between points
+
+
+def test_reduction_mean_and_sum_as_documented():
+    """mean: weighted sum over kept points / number kept; sum: the weighted sum itself."""
+    data, cells = random_cycle(batch=2)
+    mean = CycleLoss({"temperature": 0.3})(data)
+    total = CycleLoss({"temperature": 0.3, "reduction": "sum"})(data)
+    means, x = reference_cycle(data["desc_a"], data["desc_b"], data["desc_ahat"], cells, 0.3)
+    keep = mean.per_point["keep"]
+    weighted = ((means - data["points_ahat"].double()).norm(dim=-1) / (1 + x))[keep]
+    assert int(keep.sum()) == 2 * math.ceil(0.35 * 30)
+    assert math.isclose(float(total.loss), float(weighted.sum()), rel_tol=1e-4)
+    assert math.isclose(float(mean.loss), float(weighted.sum()) / int(keep.sum()), rel_tol=1e-4)
+
+
+def test_gradient_reaches_the_descriptors_of_b():
+    """B's descriptor values are on the path A -> B -> A^: the loss has a gradient on desc_b,
+    equal to a finite difference."""
+    data, _ = random_cycle()
+    b = data["desc_b"].clone().requires_grad_(True)
+    loss = CycleLoss({"temperature": 0.3, "quantile_drop": False, "variance_scaling": False})
+
+    def f(desc_b):
+        return loss({**data, "desc_b": desc_b}).loss
+
+    (grad,) = torch.autograd.grad(f(b), b)
+    assert grad.abs().max() > 0.1 and (grad.abs().flatten(2) > 1e-6).float().mean() > 0.5
+    base = data["desc_b"]
+    idx = int(grad.abs().argmax())
+    step = torch.zeros_like(base).flatten()
+    step[idx] = 1e-2
+    numeric = (f(base + step.view_as(base)) - f(base - step.view_as(base))) / 2e-2
+    assert math.isclose(float(numeric), float(grad.flatten()[idx]), rel_tol=0.1)
+
+
+def test_quantile_is_applied_per_image():
+    """An image whose points all have small variance does not take the whole quota: each image
+    keeps ceil(q N) of its own points, although a quantile over the batch would keep only image 0's."""
+    a, ahat, b = views(batch=1)
+    pa = points_in_overlap(n=20, batch=1)
+    sharp = {"desc_a": a, "desc_b": b, "desc_ahat": ahat, "points_a": pa, "points_ahat": shift_px(pa, 2, 1)}
+    blurred = {k: v.clone() for k, v in sharp.items()}
+    blurred["desc_b"] = world(seed=5)[:, :, :12, :16].contiguous()  # unrelated B: spread matches
+    data = {k: torch.cat([sharp[k], blurred[k]]) for k in sharp}
+    data["valid"] = torch.ones(2, 20, dtype=torch.bool)
+    out = CycleLoss()(data)
+    x, keep = out.per_point["variance"], out.per_point["keep"]
+    assert x[0].max() < x[1].min()  # every point of image 0 is more confident than any of image 1
+    assert keep.sum(dim=1).tolist() == [7, 7]  # ceil(0.35 * 20) each
+
+
+def test_unrelated_b_breaks_the_cycle_and_b_equal_a_closes_it():
+    """At q = 1 (every point kept): B = A closes the cycle exactly; a B unrelated to A (random
+    descriptors in the directions A does not use) leaves the prediction at random: a large error."""
+    a, ahat, _ = views()
+    a, ahat = F.pad(a, (0, 0, 0, 0, 0, 64)), F.pad(ahat, (0, 0, 0, 0, 0, 64))  # A's descriptors: dims 0-63 of 128
+    pa = points_in_overlap()
+    base = {"desc_a": a, "desc_ahat": ahat, "points_a": pa, "points_ahat": shift_px(pa, 2, 1),
+            "valid": torch.ones(pa.shape[:2], dtype=torch.bool)}
+    loss = CycleLoss({"quantile": 1.0})
+    closed = loss({**base, "desc_b": a})
+    g = torch.Generator().manual_seed(11)
+    unrelated = F.pad(F.normalize(torch.randn(2, 64, 12, 16, generator=g), dim=1), (0, 0, 0, 0, 64, 0))
+    broken = loss({**base, "desc_b": unrelated})
+    assert closed.diagnostics["kept_fraction"] == 1.0 and broken.diagnostics["kept_fraction"] == 1.0
+    assert closed.diagnostics["error"] < 0.05
+    assert broken.diagnostics["error"] > 20  # pixels; A^ is 128 x 96
+    assert broken.diagnostics["variance"] > 100 * max(closed.diagnostics["variance"], 1e-3)
+
+
+def test_random_b_in_the_same_space_still_carries_the_query():
+    """A known property of the soft expected descriptor: with random B descriptors in A's own
+    space, the cells of B that P favours are those most similar to the query, so the expected
+    descriptor keeps a component along it and the cycle nearly closes without any true
+    correspondence. The loss alone cannot tell such a B from a matching one."""
+    a, ahat, _ = views()
+    pa = points_in_overlap()
+    g = torch.Generator().manual_seed(11)
+    data = {"desc_a": a, "desc_ahat": ahat, "points_a": pa, "points_ahat": shift_px(pa, 2, 1),
+            "valid": torch.ones(pa.shape[:2], dtype=torch.bool),
+            "desc_b": F.normalize(torch.randn(a.shape, generator=g), dim=1)}
+    out = CycleLoss({"quantile": 1.0})(data)
+    assert out.diagnostics["error"] < 10  # pixels, against > 20 for an unrelated subspace above

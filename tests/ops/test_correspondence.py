@@ -54,6 +54,19 @@ def test_expected_descriptor_of_one_hot_is_that_descriptor():
     assert torch.allclose(out.norm(dim=-1), torch.ones(1, 2))
 
 
+def test_expected_descriptor_of_a_spread_distribution_is_the_normalised_mean():
+    """Spread probabilities give a mean descriptor shorter than 1: the re-normalisation is needed."""
+    desc = unique_descriptors(4, 5)
+    g = torch.Generator().manual_seed(1)
+    prob = torch.softmax(torch.randn(1, 3, 20, generator=g), dim=-1).view(1, 3, 4, 5)
+    mean = torch.einsum("bnhw,bdhw->bnd", prob, desc)
+    assert (mean.norm(dim=-1) < 0.9).all()  # not unit: deleting the normalisation fails below
+    out = C.expected_descriptor(prob, desc)
+    torch.testing.assert_close(out.norm(dim=-1), torch.ones(1, 3))
+    torch.testing.assert_close(out, mean / mean.norm(dim=-1, keepdim=True))
+    torch.testing.assert_close(C.expected_descriptor(prob, desc, normalize=False), mean)
+
+
 @pytest.mark.parametrize("stride", [1, 8])
 def test_sample_at_cell_centres_is_exact(stride, dtype):
     desc = unique_descriptors(4, 6, dtype=dtype)
@@ -110,13 +123,25 @@ def test_shape_errors_are_clear():
         C.heatmap_softmax(torch.zeros(1, 1, 2, 2), 0.0)
 
 
-def test_gradients_flow_through_expectation():
-    desc = unique_descriptors(5, 5).requires_grad_(True)
-    q = C.sample_descriptors(desc, torch.tensor([[[10.0, 12.0]]]), 8)
-    dist = C.match_distribution(q, desc, 8)
-    dist.mean.sum().backward()
-    assert desc.grad is not None and torch.isfinite(desc.grad).all()
-    assert math.isfinite(float(dist.var.sum().detach()))
+def test_gradient_of_the_expectation_equals_a_finite_difference():
+    """The analytic gradient of the predicted location w.r.t. the descriptors (query and map)."""
+    desc = unique_descriptors(3, 4, d=8).double()
+    point = torch.tensor([[[10.0, 12.0]]], dtype=torch.float64)
+
+    def f(d):
+        dist = C.match_distribution(C.sample_descriptors(d, point, 8), d, 8, temperature=0.3)
+        return (dist.mean * torch.tensor([1.0, 0.5], dtype=torch.float64)).sum()
+
+    leaf = desc.clone().requires_grad_(True)
+    (grad,) = torch.autograd.grad(f(leaf), leaf)
+    assert math.isfinite(float(grad.abs().sum())) and grad.abs().max() > 1.0
+    g = torch.Generator().manual_seed(3)
+    for idx in torch.randint(0, desc.numel(), (12,), generator=g).tolist() + [int(grad.abs().argmax())]:
+        step = torch.zeros_like(desc).flatten()
+        step[idx] = 1e-3
+        step = step.view_as(desc)
+        numeric = (f(desc + step) - f(desc - step)) / 2e-3
+        assert abs(float(numeric) - float(grad.flatten()[idx])) < 0.02 + 0.02 * abs(float(numeric)), idx
 
 
 @pytest.mark.parametrize("size", [(48, 64), (45, 61)])
