@@ -63,12 +63,19 @@ def test_cycle_run_from_identical_model_logs_kept_fraction_and_variances(identic
     _, model_path = identical_run
     conf = tiny_conf(photo_folder, tmp_path, **{"loss.name": "cycle", "trainer.batches_per_epoch": 4})
     conf["init"] = str(model_path)
-    train(conf, resume=None)
+    cycle_path = train(conf, resume=None)
     rows = read_metrics(tmp_path)
     kept = column(rows, "train/kept_fraction")
     assert kept and all(abs(k - 0.35) < 0.02 for k in kept)
     assert all(v > 0 for v in column(rows, "train/variance"))
     assert column(rows, "train/weight")
+    # The run learned something: the trained parameters moved away from the identical-view start
+    # (a run whose optimizer does nothing would only change BatchNorm's running statistics).
+    start, end = load_model(model_path).state_dict(), load_model(cycle_path).state_dict()
+    names = [k for k, v in start.items() if v.is_floating_point() and "running_" not in k]
+    moved = sum(float((end[k] - start[k]).pow(2).sum()) for k in names) ** 0.5
+    size = sum(float(start[k].pow(2).sum()) for k in names) ** 0.5
+    assert moved > 1e-3 * size, (moved, size)
 
 
 class Crash(pl.Callback):
