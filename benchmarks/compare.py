@@ -333,18 +333,9 @@ def pca_start(run_dir: Path, train_dir: Path, a: argparse.Namespace) -> dict[str
     return record
 
 
-@contextlib.contextmanager
-def dataset_override(dataset):
-    """``cyclecorr.train.run.train`` builds its dataset from the config; training sets the config
-    cannot describe (7-Scenes frame ranges, several sim RGB-D scenes, collages) are handed in here."""
-    import cyclecorr.train.run as run
-
-    original = run.build_dataset
-    run.build_dataset = lambda conf: dataset
-    try:
-        yield
-    finally:
-        run.build_dataset = original
+def keep_checkpoints(a: argparse.Namespace) -> bool:
+    """``--keep-checkpoints`` (sub-commands without the flag keep none)."""
+    return bool(getattr(a, "keep_checkpoints", False))
 
 
 def run_key(conf: dict[str, Any], section: Path) -> str:
@@ -360,9 +351,13 @@ def run_key(conf: dict[str, Any], section: Path) -> str:
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
-def train_model(run_dir: Path, overrides: dict[str, Any], dataset=None) -> dict[str, Any]:
+def train_model(run_dir: Path, overrides: dict[str, Any], dataset=None, keep_checkpoints: bool = False) -> dict[str, Any]:
     """Train once (a finished run with the same configuration is reused); returns a record with the
-    model path, time and a summary of the logged diagnostics."""
+    model path, time and a summary of the logged diagnostics.
+
+    ``dataset``: a training set the config cannot describe (7-Scenes frame ranges, several sim
+    RGB-D scenes, collages), handed to ``train()``. ``keep_checkpoints``: keep the training
+    checkpoints (by default only the exported model is kept; weights + AdamW states are large)."""
     from cyclecorr.train.config import build_config
     from cyclecorr.train.run import train
     conf = build_config("cpu", [deep_merge(overrides, {"out": str(run_dir)})])
@@ -374,9 +369,8 @@ def train_model(run_dir: Path, overrides: dict[str, Any], dataset=None) -> dict[
             log.info("reusing %s", run_dir)
             return record
     clock = Clock()
-    with dataset_override(dataset) if dataset is not None else contextlib.nullcontext():
-        model = train(conf, resume=None)
-    if not getattr(train_model, "keep_checkpoints", False):
+    model = train(conf, resume=None, dataset=dataset)
+    if not keep_checkpoints:
         # only the exported model is used later; the training states (weights + AdamW) are large
         for ckpt in (run_dir / "checkpoints").glob("*.ckpt"):
             ckpt.unlink()
@@ -421,10 +415,12 @@ def unordered_suite(runs: Path, train_dir: Path, a: argparse.Namespace, extra: d
                                                   "loss": {"name": loss}, "init": init})
         return deep_merge(c, extra) if extra else c
 
-    iv = train_model(runs / f"iv{suffix}", conf("identical", a.steps))
-    out = {f"identical view{label}": iv, f"CCL{label}": train_model(runs / f"ccl{suffix}", conf("cycle", a.ccl_steps, iv["model"]))}
+    keep = keep_checkpoints(a)
+    iv = train_model(runs / f"iv{suffix}", conf("identical", a.steps), keep_checkpoints=keep)
+    out = {f"identical view{label}": iv, f"CCL{label}": train_model(runs / f"ccl{suffix}", conf("cycle", a.ccl_steps, iv["model"]), keep_checkpoints=keep)}
     if getattr(a, "combined", True):
-        out[f"CCL + identical view{label}"] = train_model(runs / f"ccl_iv{suffix}", conf("cycle+identical", a.ccl_steps, iv["model"]))
+        out[f"CCL + identical view{label}"] = train_model(runs / f"ccl_iv{suffix}", conf("cycle+identical", a.ccl_steps, iv["model"]),
+                                                             keep_checkpoints=keep)
     return out
 
 
@@ -444,7 +440,7 @@ def rgbd_dataset(roots: list[Path], a: argparse.Namespace, frames=None, steps: i
 def supervised(run_dir: Path, dataset, a: argparse.Namespace, kind: str) -> dict[str, Any]:
     c = deep_merge(base_overrides(a, a.steps), {"data": {"root": "(dataset given by compare.py)", "kind": kind},
                                                "loss": {"name": "distributional"}})
-    return train_model(run_dir, c, dataset)
+    return train_model(run_dir, c, dataset, keep_checkpoints=keep_checkpoints(a))
 
 
 def collage_dataset(rgbd_root: Path, a: argparse.Namespace):
@@ -706,7 +702,8 @@ def run_ablation(a: argparse.Namespace) -> str:
                 "data": {"root": str(Path(json.loads((sim_out / "summary.json").read_text())["sets"]["train"]["out"])), "kind": "unordered"},
                 "loss": {"name": "cycle", "quantile": q, "variance_scaling": scaling}, "init": iv["model"]})
             label = f"CCL q={q:g}, " + ("1/(1+X) scaling" if scaling else "no scaling")
-            records[label] = train_model(out / "runs" / f"q{q:g}_{'s' if scaling else 'n'}", c)
+            records[label] = train_model(out / "runs" / f"q{q:g}_{'s' if scaling else 'n'}", c,
+                                         keep_checkpoints=keep_checkpoints(a))
     test = cross_scene_coco(Path(json.loads((sim_out / "summary.json").read_text())["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
     c = clock()
@@ -753,7 +750,8 @@ def run_variants(a: argparse.Namespace) -> str:
         c = deep_merge(base_overrides(a, steps or a.ccl_steps), {
             "data": {"root": summary["sets"]["train"]["out"], "kind": "unordered"},
             "loss": {"name": loss}, "init": iv["model"]})
-        records[label] = train_model(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), deep_merge(c, over))
+        records[label] = train_model(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), deep_merge(c, over),
+                                     keep_checkpoints=keep_checkpoints(a))
     test = cross_scene_coco(Path(summary["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
     c = clock()
@@ -949,7 +947,6 @@ def main(argv: list[str] | None = None) -> int:
     warnings.filterwarnings("ignore", ".*LeafSpec.*")
     import torch
 
-    train_model.keep_checkpoints = a.keep_checkpoints
     threads = torch.get_num_threads()
     torch.set_num_threads(a.threads)
     try:
