@@ -7,7 +7,7 @@ between ``<!-- compare:begin -->`` and ``<!-- compare:end -->``):
                    benchmark: ImageNet, identical view (IV), CCL (from IV, weights only, fresh optimizer),
                    CCL + IV, GT-supervised (distributional loss on reprojected sim RGB-D correspondences),
                    collage-supervised (``cyclecorr.data.collage`` crops of the same RGB-D scenes).
-``static``         issue 7: fixed top-down camera, static table, 1-3 small objects; ImageNet, IV, CCL,
+``static``         static background: fixed top-down camera, static table, 1-3 small objects; ImageNet, IV, CCL,
                    CCL + IV without and with the remedies (foreground masks computed from the set itself
                    by ``cyclecorr.foreground``, foreground-fraction sampling, background randomisation);
                    test on object keypoints across re-arrangements of the same static scene.
@@ -41,8 +41,9 @@ import sys
 import time
 import warnings
 from collections import defaultdict
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -146,7 +147,7 @@ def unordered_scenes(out: Path, a: argparse.Namespace, conf: dict[str, int]) -> 
 
 
 def make_static_sets(data: Path, a: argparse.Namespace) -> dict[str, Any]:
-    """The issue 7 regime: training frames (sim ``--top-down --small-objects``) and a test set of
+    """The static-background regime: training frames (sim ``--top-down --small-objects``) and a test set of
     object keypoints in *the same static scene* with the objects re-arranged (frames never used for
     training), as COCO keypoints with one "scene" per arrangement."""
     from cyclecorr.sim import writers
@@ -332,18 +333,9 @@ def pca_start(run_dir: Path, train_dir: Path, a: argparse.Namespace) -> dict[str
     return record
 
 
-@contextlib.contextmanager
-def dataset_override(dataset):
-    """``cyclecorr.train.run.train`` builds its dataset from the config; training sets the config
-    cannot describe (7-Scenes frame ranges, several sim RGB-D scenes, collages) are handed in here."""
-    import cyclecorr.train.run as run
-
-    original = run.build_dataset
-    run.build_dataset = lambda conf: dataset
-    try:
-        yield
-    finally:
-        run.build_dataset = original
+def keep_checkpoints(a: argparse.Namespace) -> bool:
+    """``--keep-checkpoints`` (sub-commands without the flag keep none)."""
+    return bool(getattr(a, "keep_checkpoints", False))
 
 
 def run_key(conf: dict[str, Any], section: Path) -> str:
@@ -359,9 +351,13 @@ def run_key(conf: dict[str, Any], section: Path) -> str:
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
-def train_model(run_dir: Path, overrides: dict[str, Any], dataset=None) -> dict[str, Any]:
+def train_model(run_dir: Path, overrides: dict[str, Any], dataset=None, keep_checkpoints: bool = False) -> dict[str, Any]:
     """Train once (a finished run with the same configuration is reused); returns a record with the
-    model path, time and a summary of the logged diagnostics."""
+    model path, time and a summary of the logged diagnostics.
+
+    ``dataset``: a training set the config cannot describe (7-Scenes frame ranges, several sim
+    RGB-D scenes, collages), handed to ``train()``. ``keep_checkpoints``: keep the training
+    checkpoints (by default only the exported model is kept; weights + AdamW states are large)."""
     from cyclecorr.train.config import build_config
     from cyclecorr.train.run import train
     conf = build_config("cpu", [deep_merge(overrides, {"out": str(run_dir)})])
@@ -373,9 +369,8 @@ def train_model(run_dir: Path, overrides: dict[str, Any], dataset=None) -> dict[
             log.info("reusing %s", run_dir)
             return record
     clock = Clock()
-    with dataset_override(dataset) if dataset is not None else contextlib.nullcontext():
-        model = train(conf, resume=None)
-    if not getattr(train_model, "keep_checkpoints", False):
+    model = train(conf, resume=None, dataset=dataset)
+    if not keep_checkpoints:
         # only the exported model is used later; the training states (weights + AdamW) are large
         for ckpt in (run_dir / "checkpoints").glob("*.ckpt"):
             ckpt.unlink()
@@ -420,10 +415,12 @@ def unordered_suite(runs: Path, train_dir: Path, a: argparse.Namespace, extra: d
                                                   "loss": {"name": loss}, "init": init})
         return deep_merge(c, extra) if extra else c
 
-    iv = train_model(runs / f"iv{suffix}", conf("identical", a.steps))
-    out = {f"identical view{label}": iv, f"CCL{label}": train_model(runs / f"ccl{suffix}", conf("cycle", a.ccl_steps, iv["model"]))}
+    keep = keep_checkpoints(a)
+    iv = train_model(runs / f"iv{suffix}", conf("identical", a.steps), keep_checkpoints=keep)
+    out = {f"identical view{label}": iv, f"CCL{label}": train_model(runs / f"ccl{suffix}", conf("cycle", a.ccl_steps, iv["model"]), keep_checkpoints=keep)}
     if getattr(a, "combined", True):
-        out[f"CCL + identical view{label}"] = train_model(runs / f"ccl_iv{suffix}", conf("cycle+identical", a.ccl_steps, iv["model"]))
+        out[f"CCL + identical view{label}"] = train_model(runs / f"ccl_iv{suffix}", conf("cycle+identical", a.ccl_steps, iv["model"]),
+                                                             keep_checkpoints=keep)
     return out
 
 
@@ -443,7 +440,7 @@ def rgbd_dataset(roots: list[Path], a: argparse.Namespace, frames=None, steps: i
 def supervised(run_dir: Path, dataset, a: argparse.Namespace, kind: str) -> dict[str, Any]:
     c = deep_merge(base_overrides(a, a.steps), {"data": {"root": "(dataset given by compare.py)", "kind": kind},
                                                "loss": {"name": "distributional"}})
-    return train_model(run_dir, c, dataset)
+    return train_model(run_dir, c, dataset, keep_checkpoints=keep_checkpoints(a))
 
 
 def collage_dataset(rgbd_root: Path, a: argparse.Namespace):
@@ -564,7 +561,7 @@ def settings_line(a: argparse.Namespace) -> str:
     return (f"EfficientNet-Lite0 (ImageNet init), {a.size[0]}x{a.size[1]}, batch {a.batch}, N={a.points}, "
             f"AdamW lr {a.lr:g}, IV/supervised {a.steps} steps, CCL phases {a.ccl_steps} steps, seed {a.seed}"
             + (", every training with " + ", ".join(f"`{x}`" for x in sets) if sets else "") + ". "
-            f"**Very short CPU runs**: read the numbers as a smoke-level comparison, not as the paper's result.")
+            "**Very short CPU runs**: read the numbers as a smoke-level comparison, not as the paper's result.")
 
 
 # -- experiments --------------------------------------------------------------------------------
@@ -609,7 +606,7 @@ def run_sim(a: argparse.Namespace) -> str:
 
 
 def failure_modes(results: list, dataset, annotations_file: Path, tolerance: float = 10.0) -> str:
-    """Where the wrong matches of object keypoints land (issue 7's failure): a markdown table.
+    """Where the wrong matches of object keypoints land (the static-background failure): a markdown table.
 
     Per keypoint whose prediction is more than ``tolerance`` px off: *old position* when the
     prediction is within ``tolerance`` of the keypoint's location in the *source* image while the
@@ -683,8 +680,8 @@ def run_static(a: argparse.Namespace) -> str:
              + "With remedies every phase uses them (IV + remedies is the init of CCL + remedies).\n\n"
              "Where the wrong matches land (fractions of all object keypoints; *old position*: within 10 px of "
              "the keypoint's place in the source image although the object moved, i.e. the static-scene "
-             "shortcut of issue 7; *same* / *other object*: inside the target's annotated box of that object / of another one):\n\n" + failures)
-    text = section_text("Static background (issue 7): fixed top-down camera, small objects", a, c, table, notes, records)
+             "shortcut; *same* / *other object*: inside the target's annotated box of that object / of another one):\n\n" + failures)
+    text = section_text("Static background: fixed top-down camera, small objects", a, c, table, notes, records)
     print(table)
     return text
 
@@ -705,7 +702,8 @@ def run_ablation(a: argparse.Namespace) -> str:
                 "data": {"root": str(Path(json.loads((sim_out / "summary.json").read_text())["sets"]["train"]["out"])), "kind": "unordered"},
                 "loss": {"name": "cycle", "quantile": q, "variance_scaling": scaling}, "init": iv["model"]})
             label = f"CCL q={q:g}, " + ("1/(1+X) scaling" if scaling else "no scaling")
-            records[label] = train_model(out / "runs" / f"q{q:g}_{'s' if scaling else 'n'}", c)
+            records[label] = train_model(out / "runs" / f"q{q:g}_{'s' if scaling else 'n'}", c,
+                                         keep_checkpoints=keep_checkpoints(a))
     test = cross_scene_coco(Path(json.loads((sim_out / "summary.json").read_text())["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
     c = clock()
@@ -752,7 +750,8 @@ def run_variants(a: argparse.Namespace) -> str:
         c = deep_merge(base_overrides(a, steps or a.ccl_steps), {
             "data": {"root": summary["sets"]["train"]["out"], "kind": "unordered"},
             "loss": {"name": loss}, "init": iv["model"]})
-        records[label] = train_model(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), deep_merge(c, over))
+        records[label] = train_model(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), deep_merge(c, over),
+                                     keep_checkpoints=keep_checkpoints(a))
     test = cross_scene_coco(Path(summary["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
     c = clock()
@@ -891,7 +890,7 @@ def parser() -> argparse.ArgumentParser:
         s.add_argument("--jitter", type=float, default=0.0,
                        help="move the unordered camera by about this many metres per frame (0: one fixed camera)")
         s.set_defaults(func=func)
-    s = sub.add_parser("static", help="issue 7: static-background regime, without and with remedies")
+    s = sub.add_parser("static", help="static-background regime, without and with remedies")
     common(s, 60, 40)
     s.add_argument("--train-frames", type=int, default=100)
     s.add_argument("--test-scenes", type=int, default=12, help="test arrangements of the static scene")
@@ -948,7 +947,6 @@ def main(argv: list[str] | None = None) -> int:
     warnings.filterwarnings("ignore", ".*LeafSpec.*")
     import torch
 
-    train_model.keep_checkpoints = a.keep_checkpoints
     threads = torch.get_num_threads()
     torch.set_num_threads(a.threads)
     try:
