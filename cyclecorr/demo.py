@@ -34,9 +34,10 @@ import shutil
 import time
 import warnings
 from collections import defaultdict
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import yaml
@@ -318,7 +319,14 @@ def _quiet_lightning() -> Iterator[None]:
 
 
 def train_model(conf: dict[str, Any], train_conf: dict[str, Any], description: str, console) -> Path:
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     from cyclecorr.train.run import train
 

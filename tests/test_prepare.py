@@ -194,7 +194,7 @@ def test_frames_of_different_sizes_blur_test_per_size(tmp_path, capsys):
     full = [np.ascontiguousarray(big[10 + 20 * k: 10 + 20 * k + 720, 15 + 25 * k: 15 + 25 * k + 960]) for k in range(8)]
     crops = [np.ascontiguousarray(big[100 + 30 * k: 100 + 30 * k + 240, 200 + 30 * k: 200 + 30 * k + 320])
              for k in range(8)]
-    from cyclecorr.data.prepare import sharpness
+    from cyclecorr.prepare import sharpness
 
     # the premise: one threshold relative to all frames would drop the sharp crops
     assert max(sharpness(c) for c in crops) < 0.4 * np.percentile([sharpness(f) for f in full], 75)

@@ -26,9 +26,10 @@ from __future__ import annotations
 import json
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -200,10 +201,9 @@ def heatmap_figure(model: torch.nn.Module, dataset, resize: int | None):
     import matplotlib
 
     matplotlib.use("Agg")
+    import cv2
     import matplotlib.pyplot as plt
     import torch.nn.functional as F
-
-    import cv2
 
     from cyclecorr.data.images import to_tensor
 
