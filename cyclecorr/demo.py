@@ -543,9 +543,16 @@ def validation_lines(runs: dict[str, dict[str, Any]], results: list, others: lis
             continue
         start_pck = f"{f(pck[start_label])} / {f(auc[start_label])}" if start_label in pck else "n/a"
         row_last = last[name]
+        score, values = s["score"], [s["start"], s["best"]["value"], s["last"]["value"]]
+        if score == "start":  # the rule keeps the start; show the cycle score for information
+            by_step = {h["step"]: h for h in s["history"]}
+            score = "none reliable: start kept (cycle shown)"
+            values = [by_step[k].get("cycle") if k in by_step else None
+                      for k in (0, s["best"]["step"], s["last"]["step"])]
+        cells = [f(v) if v is not None else "n/a" for v in values]
         lines.append(
-            f"| {name} | {s['score']} | {f(s['start']) if s['start'] is not None else 'n/a'} | "
-            f"{f(s['best']['value'])} ({s['best']['step']}) | {f(s['last']['value'])} ({s['last']['step']}) | "
+            f"| {name} | {score} | {cells[0]} | "
+            f"{cells[1]} ({s['best']['step']}) | {cells[2]} ({s['last']['step']}) | "
             f"{s['written']} | {start_pck} | {f(pck[written[name]])} / {f(auc[written[name]])} | "
             f"{f(pck[row_last]) if row_last in pck else 'n/a'} / {f(auc[row_last]) if row_last in auc else 'n/a'} |")
     lines += [""] + [f"- {name}: {r['summary']['sentence']}." for name, r in runs.items()] + [""]

@@ -71,7 +71,9 @@ def test_tiny_demo_reports_validation_beside_the_true_numbers(tiny_run):
     demo = json.loads((report.parent / "demo.json").read_text())
     for name in ("identical view", "CCL"):
         summary = demo["validation"][name]
-        assert summary["score"] == "cycle" and summary["start"] is not None
+        # no masks, no labels: no label-free score is trusted, the start is kept (docs/validation.md)
+        assert summary["score"] == "start" and summary["written"] == "start"
+        assert all("cycle" in h for h in summary["history"])
         assert [h["step"] for h in summary["history"]][0] == 0
         assert summary["sentence"] in text
     # the start and both last models were evaluated too: true numbers next to the label-free ones

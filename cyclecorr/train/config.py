@@ -88,7 +88,10 @@ DEFAULT_CONF: dict[str, Any] = {
         "keypoints": None,  # COCO keypoints file: labelled validation (PCK@10, AUC) instead
         "max_pairs": 100,  # labelled pairs scored per validation
         "resize": None,  # long side for labelled validation images (None: the training size's)
-        "score": "auto",  # auto | cycle | mutual | identical | fg_to_fg | cycle_fg | ... | pck@10 | auc
+        # auto: pck@10 with keypoints, fg_to_fg with masks, else "start" (keep the start: no label-free
+        # score predicted accuracy there); or a score by name: cycle | mutual | identical | fg_to_fg |
+        # cycle_fg | mutual_fg | identical_fg | pck@10 | auc
+        "score": "auto",
         "radius": 8.0,  # pixels (training size) within which a label-free cycle counts as closed
         "points": 300,  # points per held-out image
         "patience": 0,  # early stop after this many validations without improvement (0: never)
@@ -199,7 +202,7 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "validation.radius": _interval(0, low_open=True),
     "validation.points": _POSITIVE,
     "validation.patience": _interval(0),
-    "validation.score": _one_of("auto", "cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg",
+    "validation.score": _one_of("auto", "start", "cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg",
                                 "identical_fg", "pck@10", "auc"),
 }
 

@@ -43,8 +43,11 @@ log = logging.getLogger("cyclecorr.train")
 
 LABEL_FREE_SCORES = ("cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg", "identical_fg")
 LABELLED_SCORES = ("pck@10", "auc")
-# The label-free score that selects the model by default (benchmarks/README.md, "Validation").
-DEFAULT_SCORE = "cycle"
+# What ``validation.score: auto`` selects by, as measured (benchmarks/README.md, "Validation
+# scores"): labels when given; with foreground masks (a fixed camera) fg_to_fg, the one label-free
+# score that rose and fell with the true accuracy; otherwise no label-free score did (the
+# self-consistency scores rose while cross-scene accuracy fell), so the start is kept: "start".
+SELECTION_RULES = ("start",)
 
 
 # -- the split ---------------------------------------------------------------------------------
@@ -250,6 +253,10 @@ def summary_sentence(score: str, start: float | None, best: float, best_step: in
     fmt = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"  # noqa: E731
     if last_step == 0:
         return f"no training steps: wrote the start (the {score} score {fmt(start)})"
+    if score == "start":
+        return ("without labels or foreground masks no validation score tells whether training helped "
+                f"(docs/validation.md), so the start was kept; the network after step {last_step} is in "
+                "last.safetensors (--val-keypoints selects by labelled keypoints)")
     if best_step == 0:
         tail = "" if last_step == 0 else f" (last: {fmt(last)} at step {last_step}, in last.safetensors)"
         return f"training did not improve on the start by the {score} score ({fmt(start)}){tail}; wrote the start"
@@ -300,20 +307,25 @@ class Validation(Callback):
             out.update(labelled_scores(model, self.keypoints, self.resize))
         return out
 
+    def selection_value(self, step: int, scores: dict[str, float]) -> float:
+        if self.score == "start":  # the rule, not a measurement: the start is the model
+            return 1.0 if step == 0 else 0.0
+        value = scores[self.score]
+        return -math.inf if math.isnan(value) else value
+
     def validate(self, trainer, module) -> None:
         step = int(trainer.global_step)
         if self.history and self.history[-1]["step"] >= step:
             return  # this step was scored already (skipped steps, the end of a run at a checkpoint step)
         scores = self.scores(module.model)
-        if self.score not in scores:
+        if self.score not in scores and self.score not in SELECTION_RULES:
             raise ValueError(f"validation.score {self.score!r} is not available here; computed: {sorted(scores)}")
         self.history.append({"step": step, **scores})
         for logger in trainer.loggers:
             logger.log_metrics({f"val/{k}": v for k, v in scores.items()}, step=step)
         if self.keypoints is not None:
             self._log_figure(trainer, module, step)
-        value = scores[self.score]
-        value = -math.inf if math.isnan(value) else value
+        value = self.selection_value(step, scores)
         improved = self.best is None or value > self.best["value"] + 1e-9
         if improved:
             self.best = {"step": step, "value": value}
@@ -325,8 +337,9 @@ class Validation(Callback):
             self.since_best += 1
         if self.save_models and trainer.is_global_zero:
             save_model(module.model, self.out / "validation" / f"step={step}.safetensors", extra={"step": step})
-        log.info("validation at step %d: %s %.3f (best %.3f at step %d)", step, self.score, value,
-                 self.best["value"], self.best["step"])
+        shown = ", ".join(f"{k} {v:.3f}" for k, v in scores.items())
+        log.info("validation at step %d: %s (selecting by %s: best at step %d)", step, shown, self.score,
+                 self.best["step"])
         if self.patience and self.since_best >= self.patience:
             log.info("early stop: %d validations without improvement of %s", self.since_best, self.score)
             trainer.should_stop = True
@@ -365,6 +378,8 @@ class Validation(Callback):
 
     def make_summary(self) -> dict[str, Any]:
         first, last = self.history[0], self.history[-1]
+        for h in self.history:  # the selection rule's value beside the measured scores
+            h.setdefault(self.score, self.selection_value(h["step"], h))
         start = first[self.score] if first["step"] == 0 else None
         best_step = int(self.best["step"])
         best = next(h for h in self.history if h["step"] == best_step)
@@ -402,8 +417,8 @@ def choose_score(conf: dict[str, Any], has_masks: bool, labelled: bool) -> str:
     """``validation.score``; ``auto``: PCK@10 with keypoints, else the measured label-free default."""
     name = conf["validation"]["score"]
     if name == "auto":
-        return "pck@10" if labelled else DEFAULT_SCORE
-    known = LABEL_FREE_SCORES + LABELLED_SCORES
+        return "pck@10" if labelled else "fg_to_fg" if has_masks else "start"
+    known = LABEL_FREE_SCORES + LABELLED_SCORES + SELECTION_RULES
     if name not in known:
         raise ValueError(f"validation.score must be auto or one of {', '.join(known)}; got {name!r}")
     if name in LABELLED_SCORES and not labelled:
