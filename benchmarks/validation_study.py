@@ -50,8 +50,8 @@ MATRIX: dict[str, dict[str, Any]] = {
     "sim-fixed": {
         "args": ["static", "--size", "144x192", "--bench-scenes", "40"],
         "runs": [
-            ("CCL lr 1e-3, plain", "cycle", 1e-3, (0, 1, 2), [], False),
             ("CCL + IV lr 3e-4, fixed-camera recipe", "cycle+identical", 3e-4, (0, 1, 2), [], True),
+            ("CCL lr 1e-3, plain", "cycle", 1e-3, (0, 1, 2), [], False),
             ("IV lr 3e-4, plain", "identical", 3e-4, (0,), [], False),
         ],
     },

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import logging
 import math
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -285,6 +286,7 @@ class Validation(Callback):
         self.best: dict[str, float] | None = None
         self.since_best = 0
         self.summary: dict[str, Any] | None = None
+        self.seconds = 0.0  # time spent scoring in this process (the cost of validation)
 
     # Lightning keeps this in every checkpoint (plain types only: loads with weights_only=True).
     def state_dict(self) -> dict[str, Any]:
@@ -317,7 +319,9 @@ class Validation(Callback):
         step = int(trainer.global_step)
         if self.history and self.history[-1]["step"] >= step:
             return  # this step was scored already (skipped steps, the end of a run at a checkpoint step)
+        started = time.perf_counter()
         scores = self.scores(module.model)
+        self.seconds += time.perf_counter() - started
         if self.score not in scores and self.score not in SELECTION_RULES:
             raise ValueError(f"validation.score {self.score!r} is not available here; computed: {sorted(scores)}")
         self.history.append({"step": step, **scores})
@@ -394,6 +398,7 @@ class Validation(Callback):
             "last_model": str(self.out / "last.safetensors"),
             "sentence": summary_sentence(self.score, start, best[self.score], best_step, last[self.score],
                                          int(last["step"])),
+            "validation_seconds": round(self.seconds, 2),
             "history": self.history,
         }
 
