@@ -76,6 +76,7 @@ class DescriptorTrainer(pl.LightningModule):
             self.jitter_a = ColorJitter(brightness=0.2, contrast=0.2, p=1.0)
         self.skipped_steps = 0  # non-finite losses
         self.empty_steps = 0  # supervised batches without a valid correspondence
+        self.used_batches = 0  # batches that reached the loss (in this process)
 
     # model.freeze_batchnorm: every way into training mode puts the BatchNorm layers back in eval
     # mode (Lightning does not call train() at the start of fit, so the hooks do it too).
@@ -163,6 +164,7 @@ class DescriptorTrainer(pl.LightningModule):
         torch.manual_seed(step_seed(self.conf["trainer"]["seed"], self.global_step, self.global_rank))
         if self.supervised and not bool(batch["valid"].any()):
             return self.skip_empty_batch()
+        self.used_batches += 1
         data = self.supervised_inputs(batch) if self.supervised else self.unordered_inputs(batch)
         out = self.loss(data)
         logs = {f"train/{k}": v for k, v in out.diagnostics.items()}
@@ -185,7 +187,7 @@ class DescriptorTrainer(pl.LightningModule):
 
     def skip_empty_batch(self):
         self.empty_steps += 1
-        if self.global_step == 0 and self.empty_steps >= self.EMPTY_STEPS_LIMIT:
+        if self.used_batches == 0 and self.empty_steps >= self.EMPTY_STEPS_LIMIT:
             raise ValueError(
                 f"the first {self.empty_steps} batches hold no valid correspondence (all points empty, outside "
                 "the images or filtered out): check the correspondence files / depth and poses, or the image size"

@@ -275,5 +275,5 @@ def report_skipped_steps(module: DescriptorTrainer, trainer: pl.Trainer) -> None
     """Say at the end how many steps did not update the network, and why."""
     for count, why in ((module.skipped_steps, "a non-finite loss"), (module.empty_steps, "no valid correspondence")):
         if count:
-            total = int(trainer.global_step) + module.skipped_steps + module.empty_steps
+            total = int(trainer.global_step)  # a skipped batch still counts as a step
             log.warning("%d of %d steps were skipped (%s)", count, total, why)

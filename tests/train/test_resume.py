@@ -76,3 +76,31 @@ def test_a_finished_run_continues_to_a_larger_length_and_refuses_a_smaller(photo
         train(conf_for(photo_set, tmp_path, "trainer.max_steps=5"), resume="auto")
     with pytest.raises(ValueError, match="already finished"):
         train(conf_for(photo_set, tmp_path, "trainer.max_steps=6"), resume="auto")
+
+
+def test_a_checkpoint_that_is_not_written_is_an_error(photo_set, tmp_path, monkeypatch):
+    """Lightning reports a failed checkpoint write only as a log line; the run must stop instead."""
+    from lightning.pytorch.plugins.io.torch_plugin import TorchCheckpointIO
+
+    monkeypatch.setattr(TorchCheckpointIO, "save_checkpoint", lambda self, *a, **k: None)  # the write "fails"
+    with pytest.raises(OSError, match="could not write the training checkpoint"):
+        train(conf_for(photo_set, tmp_path, "trainer.max_steps=4"), resume=None)
+
+
+class NoCorrespondences(torch.utils.data.Dataset):
+    """Supervised items whose points are all invalid (e.g. depth without any valid pixel)."""
+
+    def __len__(self):
+        return 64
+
+    def __getitem__(self, i):
+        g = torch.Generator().manual_seed(i)
+        return {"image_a": torch.rand(3, 64, 80, generator=g), "image_b": torch.rand(3, 64, 80, generator=g),
+                "points_a": torch.zeros(16, 2), "points_b": torch.zeros(16, 2), "valid": torch.zeros(16, dtype=torch.bool)}
+
+
+def test_supervised_training_without_a_single_correspondence_is_an_error(tmp_path):
+    conf = conf_for(tmp_path, tmp_path / "run", "loss.name=distributional", "data.kind=correspondences",
+                    "trainer.max_steps=30", "trainer.batches_per_epoch=30")
+    with pytest.raises(ValueError, match="hold no valid correspondence"):
+        train(conf, resume=None, dataset=NoCorrespondences())
