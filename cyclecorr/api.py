@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from cyclecorr.geometry.homography import inside_image
 from cyclecorr.models import DescriptorNet, load_any
 from cyclecorr.ops.coarse_to_fine import argmax_match_coarse_to_fine
 from cyclecorr.ops.correspondence import match_distribution, sample_descriptors
@@ -112,7 +113,7 @@ def check_points(points: Any, size: tuple[int, int], name: str = "reference_poin
         raise ValueError(f"{name}: {int((~finite).sum())} point(s) with NaN or infinite coordinates, "
                          f"e.g. {pts[~finite][:3].tolist()}")
     h, w = size
-    outside = (pts[:, 0] < -0.5) | (pts[:, 0] > w - 0.5) | (pts[:, 1] < -0.5) | (pts[:, 1] > h - 0.5)
+    outside = ~inside_image(pts, (h, w))
     if outside.any():
         bad = pts[outside][:3].tolist()
         raise ValueError(f"{name}: {int(outside.sum())} point(s) outside the {w}x{h} image "

@@ -45,6 +45,7 @@ import torch
 import torch.utils.data
 
 from cyclecorr.data.images import ImageReadError, apply_resize, find_images, load_image, plan_resize
+from cyclecorr.geometry.homography import inside_image_np, transform_points_np
 from cyclecorr.utils import merge_conf
 
 __all__ = [
@@ -436,10 +437,9 @@ def similarity_matrix(
 
 
 def apply_matrix(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply a ``3 x 3`` homogeneous map to ``(N, 2)`` points."""
-    p = points @ matrix[:2, :2].T + matrix[:2, 2]
-    w = points @ matrix[2, :2] + matrix[2, 2]
-    return p / w[:, None]
+    """Apply a ``3 x 3`` homogeneous map to ``(N, 2)`` points (``geometry.transform_points_np``:
+    a point sent to infinity comes back as NaN)."""
+    return transform_points_np(matrix, points)
 
 
 def warp_crop(image: np.ndarray, matrix: np.ndarray, size: Sequence[int], prescale_below: float = 0.75) -> np.ndarray:
@@ -518,9 +518,9 @@ def sample_map(values: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 
 def inside(points: np.ndarray, size: Sequence[int]) -> np.ndarray:
-    """``(N,)`` bool: the point lies in the image, ``-0.5 <= x < W - 0.5`` and the same for ``y``."""
-    H, W = size
-    return (points[:, 0] >= -0.5) & (points[:, 0] < W - 0.5) & (points[:, 1] >= -0.5) & (points[:, 1] < H - 0.5)
+    """``(N,)`` bool: the point lies in the image (``geometry.inside_image_np``: ``-0.5 <= x <= W - 0.5``
+    and the same for ``y``)."""
+    return inside_image_np(points, size)
 
 
 # -- one item -------------------------------------------------------------------------------------

@@ -23,6 +23,7 @@ import torch
 import torch.utils.data
 
 from cyclecorr.data.images import apply_resize, load_image, plan_resize, text_lines, to_tensor
+from cyclecorr.geometry.homography import inside_image_np, transform_points_np
 
 
 class CorrespondenceFormatError(ValueError):
@@ -156,12 +157,9 @@ class CorrespondenceDataset(torch.utils.data.Dataset):
         corr = read_correspondences(path_c)
         plan_a = plan_resize(image_a.shape[:2], self.size, self.mode)
         plan_b = plan_resize(image_b.shape[:2], self.size, self.mode)
-        pts_a = _apply_matrix(plan_a.matrix(), corr[:, :2])
-        pts_b = _apply_matrix(plan_b.matrix(), corr[:, 2:])
-        h, w = self.size
-        inside = np.ones(len(corr), dtype=bool)
-        for pts in (pts_a, pts_b):
-            inside &= (pts[:, 0] >= -0.5) & (pts[:, 0] <= w - 0.5) & (pts[:, 1] >= -0.5) & (pts[:, 1] <= h - 0.5)
+        pts_a = transform_points_np(plan_a.matrix(), corr[:, :2])
+        pts_b = transform_points_np(plan_b.matrix(), corr[:, 2:])
+        inside = inside_image_np(pts_a, self.size) & inside_image_np(pts_b, self.size)
         usable = np.flatnonzero(inside)
         n = self.num_points
         if len(usable) > n:
@@ -184,7 +182,3 @@ class CorrespondenceDataset(torch.utils.data.Dataset):
             "path_b": str(path_b),
         }
 
-
-def _apply_matrix(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Apply an affine ``3 x 3`` map to ``(N, 2)`` points."""
-    return points @ matrix[:2, :2].T + matrix[:2, 2]

@@ -2,11 +2,14 @@
 
 from cyclecorr.geometry.augment import AugmentedView, KeypointSample, PairAugmentation, sample_keypoints
 from cyclecorr.geometry.homography import (
+    W_EPS,
     inside_image,
+    inside_image_np,
     resize_homography,
     resize_scale_matrix,
     scale_matrix,
     transform_points,
+    transform_points_np,
 )
 
 __all__ = [
@@ -14,9 +17,12 @@ __all__ = [
     "KeypointSample",
     "PairAugmentation",
     "sample_keypoints",
+    "W_EPS",
     "inside_image",
+    "inside_image_np",
     "resize_homography",
     "resize_scale_matrix",
     "scale_matrix",
     "transform_points",
+    "transform_points_np",
 ]

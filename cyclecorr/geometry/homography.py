@@ -2,30 +2,42 @@
 
 A map ``M`` sends a point ``(x, y)`` of one image to ``M @ [x, y, 1]^T`` (divided by its third
 coordinate) in another; ``(0, 0)`` is the centre of the top-left pixel in both images.
+
+The one place for applying such maps and for the "inside the image" rule: each function has a
+torch and a numpy twin side by side (``transform_points`` / ``transform_points_np``,
+``inside_image`` / ``inside_image_np``) with the same behaviour, and :func:`scale_matrix` returns
+numpy with ``dtype=np.float64``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
-from kornia.geometry.linalg import transform_points as _kornia_transform_points
 
 from cyclecorr.utils import check_shape
 
+W_EPS = 1e-8
+"""``|w| <= W_EPS``: the point maps to infinity (the line at infinity of the target image)."""
 
-def transform_points(matrix: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """Apply homogeneous ``3 x 3`` maps to 2D points.
+
+def transform_points(
+    matrix: torch.Tensor, points: torch.Tensor, *, drop_negative_w: bool = False
+) -> torch.Tensor:
+    """Apply homogeneous ``3 x 3`` maps to 2D points (torch twin of :func:`transform_points_np`).
 
     Args:
         matrix: ``(B, 3, 3)`` (or ``(3, 3)``, applied to every batch element).
         points: ``(B, N, 2)`` points ``(x, y)`` in pixels.
+        drop_negative_w: also return NaN where ``w < 0`` (a camera-plane homography: the point is
+            behind the camera). A pure 2-D warp keeps them (they are real correspondences there).
 
     Returns:
         ``(B, N, 2)`` mapped points, in the dtype of ``points``. A point whose homogeneous
-        coordinate is ~0 (``|w| <= 1e-8``, it maps to infinity) is returned undivided instead of as
-        ``inf`` / ``nan`` (kornia's convention, as OpenCV); such points are far outside any image,
-        so :func:`inside_image` rejects them in practice.
+        coordinate is ~0 (``|w| <= W_EPS``, it maps to infinity) comes back as ``NaN`` (never
+        as a huge finite number or a division error), so :func:`inside_image` rejects it.
+        Gradients stay finite for the other points.
     """
     check_shape("points", points, (None, None, 2))
     if matrix.ndim == 2:
@@ -35,24 +47,52 @@ def transform_points(matrix: torch.Tensor, points: torch.Tensor) -> torch.Tensor
         matrix = matrix.expand(points.shape[0], 3, 3)
     if matrix.shape[0] != points.shape[0]:
         raise ValueError(f"matrix batch {matrix.shape[0]} does not match points batch {points.shape[0]}")
-    # kornia computes in the matrix dtype; keep the points' dtype for the result.
-    return _kornia_transform_points(matrix.to(points.dtype), points)
+    matrix = matrix.to(points.dtype)
+    xy = points @ matrix[:, :2, :2].transpose(1, 2) + matrix[:, None, :2, 2]
+    w = (points @ matrix[:, 2:3, :2].transpose(1, 2)).squeeze(-1) + matrix[:, None, 2, 2]
+    ok = w.abs() > W_EPS
+    if drop_negative_w:
+        ok = ok & (w > 0)
+    safe = torch.where(ok, w, torch.ones_like(w))
+    return torch.where(ok[..., None], xy / safe[..., None], torch.full_like(xy, float("nan")))
+
+
+def transform_points_np(matrix: np.ndarray, points: np.ndarray, *, drop_negative_w: bool = False) -> np.ndarray:
+    """Apply one ``3 x 3`` map to ``(N, 2)`` points (numpy twin of :func:`transform_points`).
+
+    Same rule: ``|w| <= W_EPS`` gives ``NaN``, and so does ``w < 0`` with ``drop_negative_w``.
+    Returns ``(N, 2)`` float64.
+    """
+    matrix = np.asarray(matrix, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if matrix.shape != (3, 3):
+        raise ValueError(f"matrix: expected shape (3, 3), got {matrix.shape}")
+    xy = points @ matrix[:2, :2].T + matrix[:2, 2]
+    w = points @ matrix[2, :2] + matrix[2, 2]
+    ok = np.abs(w) > W_EPS
+    if drop_negative_w:
+        ok &= w > 0
+    out = np.full_like(xy, np.nan)
+    out[ok] = xy[ok] / w[ok, None]
+    return out
 
 
 def inside_image(points: torch.Tensor, size: Sequence[int], margin: float = 0.0) -> torch.Tensor:
-    """Whether points lie inside an image of ``size = (H, W)``.
+    """Whether points lie inside an image of ``size = (H, W)`` (torch twin of :func:`inside_image_np`).
 
-    The image covers ``[-0.5, W - 0.5] x [-0.5, H - 0.5]`` (pixel centres at integers). A point is
-    inside when it is at least ``margin`` pixels away from that border, so ``margin=0.5`` keeps
-    points between the outermost pixel centres (where bilinear sampling needs no padding).
+    The one rule (``docs/conventions.md``): pixel centres are at integers, so the image covers the
+    **closed** rectangle ``-0.5 <= x <= W - 0.5``, ``-0.5 <= y <= H - 0.5``. A point is inside when
+    it is at least ``margin`` pixels away from that border (both bounds inclusive), so
+    ``margin=0.5`` keeps points between the outermost pixel centres (where bilinear sampling needs
+    no padding) and a negative margin allows slack.
 
     Args:
-        points: ``(B, N, 2)`` (or ``(N, 2)``) points ``(x, y)``.
+        points: ``(..., 2)`` points ``(x, y)``, e.g. ``(B, N, 2)`` or ``(N, 2)``.
         size: ``(H, W)``.
-        margin: distance to keep from the border, in pixels (may be negative to allow slack).
+        margin: distance to keep from the border, in pixels.
 
     Returns:
-        ``(B, N)`` (or ``(N,)``) bool; ``False`` for non-finite points.
+        ``(...)`` bool (``(B, N)`` or ``(N,)``); ``False`` for non-finite points.
     """
     if points.shape[-1] != 2:
         raise ValueError(f"points: expected last axis of size 2 (x, y), got shape {tuple(points.shape)}")
@@ -68,12 +108,30 @@ def inside_image(points: torch.Tensor, size: Sequence[int], margin: float = 0.0)
     )
 
 
+def inside_image_np(points: np.ndarray, size: Sequence[int], margin: float = 0.0) -> np.ndarray:
+    """Numpy twin of :func:`inside_image` (same rule): ``(..., 2)`` points -> ``(...)`` bool."""
+    points = np.asarray(points)
+    if points.shape[-1] != 2:
+        raise ValueError(f"points: expected last axis of size 2 (x, y), got shape {points.shape}")
+    height, width = int(size[0]), int(size[1])
+    x, y = points[..., 0], points[..., 1]
+    lo = -0.5 + margin
+    with np.errstate(invalid="ignore"):
+        return (
+            np.isfinite(points).all(-1)
+            & (x >= lo)
+            & (y >= lo)
+            & (x <= width - 0.5 - margin)
+            & (y <= height - 0.5 - margin)
+        )
+
+
 def scale_matrix(
     sx: float | torch.Tensor,
     sy: float | torch.Tensor,
     device: torch.device | str | None = None,
-    dtype: torch.dtype = torch.float32,
-) -> torch.Tensor:
+    dtype: torch.dtype | type | np.dtype = torch.float32,
+) -> torch.Tensor | np.ndarray:
     """The map of a resize by factors ``sx, sy`` (``W' / W``, ``H' / H``), pixel-centre aware.
 
     Resizing keeps pixel *edges* aligned: ``x -> (x + 0.5) * sx - 0.5`` (and the same for ``y``).
@@ -81,10 +139,14 @@ def scale_matrix(
 
     Args:
         sx, sy: floats (returns ``(3, 3)``) or ``(B,)`` tensors (returns ``(B, 3, 3)``).
+        dtype: a torch dtype (returns a tensor) or a numpy dtype such as ``np.float64`` (returns
+            a numpy array: the one scale map for numpy code too).
 
     Returns:
         The ``3 x 3`` map(s) from the original to the resized image's pixels.
     """
+    if not isinstance(dtype, torch.dtype):
+        return scale_matrix(sx, sy, device="cpu", dtype=torch.float64).numpy().astype(dtype)
     batched = isinstance(sx, torch.Tensor) and sx.ndim > 0 or isinstance(sy, torch.Tensor) and sy.ndim > 0
     ref = sx if isinstance(sx, torch.Tensor) else sy if isinstance(sy, torch.Tensor) else None
     if ref is not None:

@@ -26,6 +26,7 @@ import torch
 from kornia.geometry.camera import project_points, unproject_points
 from kornia.geometry.linalg import transform_points
 
+from cyclecorr.geometry.homography import inside_image
 from cyclecorr.utils import check_shape
 
 __all__ = [
@@ -158,7 +159,7 @@ def reproject_points(
         non-finite values are replaced by 0) and ``valid (B, N)`` bool, True where all hold:
         the source depth is valid, both poses are finite (and ``T_b`` invertible), the point is
         in front of camera ``b``,
-        lands inside image ``b`` (``-0.5 <= x < W_b - 0.5``, same for ``y``) and, with
+        lands inside image ``b`` (``inside_image``: ``-0.5 <= x <= W_b - 0.5``, same for ``y``) and, with
         ``depth_b``, ``b``'s depth there is valid and agrees within the tolerance.
     """
     check_shape("points_a", points_a, (None, None, 2))
@@ -190,10 +191,7 @@ def reproject_points(
     xyz_b = transform_points(relative_pose(T_a, T_b), xyz_a)
     points_b, z_b = project(xyz_b, K_b)
     H_b, W_b = image_size_b
-    inside = (
-        (points_b[..., 0] >= -0.5) & (points_b[..., 0] < W_b - 0.5)
-        & (points_b[..., 1] >= -0.5) & (points_b[..., 1] < H_b - 0.5)
-    )
+    inside = inside_image(points_b, (H_b, W_b))
     valid = valid & (z_b > 0) & inside
     if depth_b is not None:
         measured, _ = sample_depth_nearest(depth_b.to(dtype), points_b)

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from cyclecorr.geometry.homography import inside_image_np
+
 VISIBLE, OCCLUDED, OUTSIDE = 2, 1, 0
 
 
@@ -96,7 +98,7 @@ def visibility(
         within ``abs_tol + rel_tol * z`` metres), 1 in the image but hidden, 0 outside the image.
     """
     H, W = depth.shape
-    inside = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < W - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < H - 0.5)
+    inside = (z > 0) & inside_image_np(uv, (H, W))
     col = np.clip(np.rint(uv[:, 0]), 0, W - 1).astype(int)
     row = np.clip(np.rint(uv[:, 1]), 0, H - 1).astype(int)
     same = (instance[row, col] == instance_id) & (np.abs(depth[row, col] - z) <= abs_tol + rel_tol * z)

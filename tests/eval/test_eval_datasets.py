@@ -10,7 +10,9 @@ import pytest
 
 from cyclecorr.eval.datasets import load_dataset
 from cyclecorr.eval.datasets.coco import COCOFormatError, COCOKeypoints
-from cyclecorr.eval.datasets.homography import HomographySequences, apply_homography, scale_matrix
+from cyclecorr.eval.datasets.homography import HomographySequences
+from cyclecorr.geometry.homography import scale_matrix
+from cyclecorr.geometry.homography import transform_points_np as apply_homography
 
 from eval_helpers import texture, write_coco, write_image, write_shift_sequence
 
@@ -150,7 +152,7 @@ def test_homography_resize_adjusts_points(tmp_path):
         k = int(p.target[0]) - 1
         assert np.allclose(p.points_target - p.points_source, [3.0 * k, 2.0 * k])
     assert len(full.pairs) == len(half.pairs) == 2
-    s = scale_matrix(0.5, 0.5)
+    s = scale_matrix(0.5, 0.5, dtype=np.float64)
     assert np.allclose(apply_homography(s, np.array([[-0.5, -0.5], [79.5, 59.5]])), [[-0.5, -0.5], [39.5, 29.5]])
 
 

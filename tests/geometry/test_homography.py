@@ -11,9 +11,11 @@ import torch.nn.functional as F
 
 from cyclecorr.geometry.homography import (
     inside_image,
+    inside_image_np,
     resize_homography,
     scale_matrix,
     transform_points,
+    transform_points_np,
 )
 
 
@@ -38,7 +40,7 @@ def test_transform_points_single_matrix_and_safe_division():
     m = torch.tensor([[1.0, 0, 0], [0, 1, 0], [1, 0, 0]])  # w = x: x = 0 maps to infinity
     pts = torch.tensor([[[0.0, 3.0], [2.0, 4.0]], [[1.0, 1.0], [4.0, 4.0]]])
     out = transform_points(m, pts)
-    assert torch.isfinite(out).all()
+    assert torch.isnan(out[0, 0]).all() and torch.isfinite(out.reshape(-1, 2)[1:]).all()  # infinity -> NaN
     torch.testing.assert_close(out[0, 1], torch.tensor([1.0, 2.0]))
     with pytest.raises(ValueError, match="points"):
         transform_points(m, torch.zeros(2, 3, 3))
@@ -111,3 +113,41 @@ def test_resize_homography_on_hpatches():
     warped_wrong = warp_perspective(r1, wrong[None], size, align_corners=True)
     err_wrong = (warped_wrong - rk).abs().mean(1, keepdim=True)[valid].mean().item()
     assert err < 0.06 and err_wrong > 1.5 * err, (err, err_wrong)
+
+
+def test_transform_points_twins_agree_and_nan_at_infinity():
+    rng = np.random.default_rng(0)
+    m = np.eye(3) + rng.normal(0, 0.01, (3, 3))
+    m[2] = [0.01, -0.02, 1.0]
+    pts = rng.uniform([-10, -10], [200, 40], (50, 2))  # w > 0 here
+    pts[0] = [0.0, 50.0]  # w = 0.01 * 0 - 0.02 * 50 + 1 = 0: maps to infinity
+    pts[1] = [0.0, 100.0]  # w < 0
+    out_np = transform_points_np(m, pts)
+    out_t = transform_points(torch.from_numpy(m), torch.from_numpy(pts)[None])[0].numpy()
+    np.testing.assert_allclose(out_np, out_t, rtol=1e-12, atol=1e-9, equal_nan=True)
+    assert np.isnan(out_np[0]).all() and np.isfinite(out_np[1:]).all()
+    assert np.isnan(transform_points_np(m, pts, drop_negative_w=True)[1]).all()
+    dropped = transform_points(torch.from_numpy(m), torch.from_numpy(pts)[None], drop_negative_w=True)[0]
+    assert torch.isnan(dropped[:2]).all() and torch.isfinite(dropped[2:]).all()
+    # gradients stay finite for the other points
+    p = torch.from_numpy(pts)[None].clone().requires_grad_(True)
+    out = transform_points(torch.from_numpy(m), p)
+    out[:, 1:].sum().backward()
+    assert torch.isfinite(p.grad).all()
+
+
+def test_inside_image_twins_agree():
+    pts = np.array([[-0.5, 0.0], [-0.51, 0.0], [9.5, 4.5], [9.5, 4.6], [np.nan, 1.0], [4.0, 2.0], [0.0, -0.5]])
+    for margin in (-1.0, 0.0, 0.5, 2.0):
+        a = inside_image_np(pts, (5, 10), margin=margin)
+        b = inside_image(torch.from_numpy(pts), (5, 10), margin=margin).numpy()
+        assert a.tolist() == b.tolist()
+    assert inside_image_np(pts, (5, 10)).tolist() == [True, False, True, False, False, True, True]
+    assert inside_image_np(pts[None], (5, 10)).shape == (1, len(pts))
+
+
+def test_scale_matrix_numpy():
+    s = scale_matrix(0.5, 0.5, dtype=np.float64)
+    assert isinstance(s, np.ndarray) and s.dtype == np.float64
+    np.testing.assert_allclose(transform_points_np(s, [[-0.5, -0.5], [79.5, 59.5]]), [[-0.5, -0.5], [39.5, 29.5]])
+    np.testing.assert_allclose(s, scale_matrix(0.5, 0.5, dtype=torch.float64).numpy())

@@ -244,11 +244,3 @@ class EvalDataset:
             f"{type(self).__name__}({self.name!r}: {len(self.images)} images, {len(self.pairs)} pairs, "
             f"{self.num_points} points, {len(self.skipped)} skipped)"
         )
-
-
-def inside_image(points: np.ndarray, size: tuple[int, int], margin: float = 0.5) -> np.ndarray:
-    """``(N,)`` bool: points ``(N, 2)`` within an ``(H, W)`` image, i.e. ``-margin <= x <=
-    W - 1 + margin`` (with the default ``0.5`` exactly the pixel area) and likewise for ``y``."""
-    h, w = size
-    x, y = points[:, 0], points[:, 1]
-    return np.isfinite(points).all(1) & (x >= -margin) & (x <= w - 1 + margin) & (y >= -margin) & (y <= h - 1 + margin)

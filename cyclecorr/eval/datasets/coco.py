@@ -43,9 +43,9 @@ from cyclecorr.eval.datasets.base import (
     ImageRecord,
     PairRecord,
     image_read_errors,
-    inside_image,
     read_image_size,
 )
+from cyclecorr.geometry.homography import inside_image_np
 from cyclecorr.utils import merge_conf
 
 IDENTITY_KEYS = ("track_id", "instance_id")
@@ -202,7 +202,7 @@ class COCOKeypoints(EvalDataset):
             record = records[ann["image_id"]]
             kps[:, :2] -= shift
             labelled = kps[:, 2] > 0
-            outside = labelled & ~inside_image(kps[:, :2], record.size)
+            outside = labelled & ~inside_image_np(kps[:, :2], record.size)
             if outside.any():
                 self.skipped.add(
                     "keypoint outside the image",

@@ -30,31 +30,14 @@ from cyclecorr.eval.datasets.base import (
     ImageRecord,
     PairRecord,
     image_read_errors,
-    inside_image,
     read_image,
     read_image_size,
 )
+from cyclecorr.geometry.homography import inside_image_np, scale_matrix, transform_points_np
 from cyclecorr.utils import merge_conf
 
 LAYOUTS = ("hpatches", "oxford")
 IMAGE_SUFFIXES = (".ppm", ".png", ".jpg", ".jpeg", ".pgm", ".bmp", ".tif", ".tiff")
-
-
-def scale_matrix(scale_x: float, scale_y: float) -> np.ndarray:
-    """3x3 map of pixel-centre coordinates under an image resize by ``(scale_x, scale_y)``."""
-    return np.array(
-        [[scale_x, 0.0, 0.5 * scale_x - 0.5], [0.0, scale_y, 0.5 * scale_y - 0.5], [0.0, 0.0, 1.0]]
-    )
-
-
-def apply_homography(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Map ``(N, 2)`` points by a 3x3 homography; points sent to infinity or behind become NaN."""
-    homogeneous = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ matrix.T
-    w = homogeneous[:, 2:3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = homogeneous[:, :2] / w
-    out[(np.abs(w[:, 0]) < 1e-12) | (w[:, 0] < 0)] = np.nan
-    return out
 
 
 def read_homography(path: Path) -> np.ndarray:
@@ -186,7 +169,7 @@ class HomographySequences(EvalDataset):
         if first is None:
             return
         queries = self._query_points(first.size, rng)
-        s1 = scale_matrix(*self._scales[first.id])
+        s1 = scale_matrix(*self._scales[first.id], dtype=np.float64)
         added = []
         for k in range(2, 7):
             stem = str(k) if layout == "hpatches" else f"img{k}"
@@ -204,10 +187,12 @@ class HomographySequences(EvalDataset):
             record = self._image_record(folder, stem)
             if record is None:
                 continue
-            sk = scale_matrix(*self._scales[record.id])
+            sk = scale_matrix(*self._scales[record.id], dtype=np.float64)
             matrix = sk @ matrix @ np.linalg.inv(s1)
-            projected = apply_homography(matrix, queries)
-            keep = inside_image(projected, record.size, margin=-float(self.conf["border"]))
+            # camera-plane homographies: points sent to infinity or behind the camera become NaN
+            projected = transform_points_np(matrix, queries, drop_negative_w=True)
+            # ``border`` pixels from the outermost pixel centres, i.e. 0.5 + border from the image edge
+            keep = inside_image_np(projected, record.size, margin=0.5 + float(self.conf["border"]))
             if not keep.any():
                 self.skipped.add("no common visible keypoint", f"{folder.name}/1->{k}", "no query point lands in image k")
                 continue

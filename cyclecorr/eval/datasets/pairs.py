@@ -18,9 +18,9 @@ from cyclecorr.eval.datasets.base import (
     ImageRecord,
     PairRecord,
     image_read_errors,
-    inside_image,
     read_image_size,
 )
+from cyclecorr.geometry.homography import inside_image_np
 from cyclecorr.utils import merge_conf
 
 INDEX_NAMES = ("pairs.txt", "index.txt")
@@ -68,7 +68,7 @@ class CorrespondencePairs(EvalDataset):
                 self.skipped.add("malformed correspondence file", item, str(err))
                 continue
             src, tgt = corr_array[:, :2], corr_array[:, 2:]
-            keep = inside_image(src, ends[0].size) & inside_image(tgt, ends[1].size)
+            keep = inside_image_np(src, ends[0].size) & inside_image_np(tgt, ends[1].size)
             if (~keep).any():
                 self.skipped.add(
                     "keypoint outside the image", item, f"{int((~keep).sum())} correspondence(s) outside an image",
