@@ -45,7 +45,14 @@ from typing import Any
 import cv2
 import numpy as np
 
-from cyclecorr.data.images import IMAGE_EXTENSIONS, ImageReadError, find_images, load_image
+from cyclecorr.data.images import (
+    IMAGE_EXTENSIONS,
+    ImageReadError,
+    find_images,
+    load_image,
+    long_side_size,
+    resize_long_side,
+)
 from cyclecorr.foreground.io import format_sizes, main_size
 from cyclecorr.utils import merge_conf
 
@@ -123,18 +130,15 @@ def _folder_frames(paths: list[Path], root: Path, stride: int, decode: Callable[
 def sharpness(image: np.ndarray) -> float:
     """Variance of the Laplacian of the grayscale image, shrunk to at most 512 pixels long side."""
     gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    scale = ANALYSIS_SIZE / max(gray.shape)
-    if scale < 1:
-        gray = cv2.resize(gray, (max(1, round(gray.shape[1] * scale)), max(1, round(gray.shape[0] * scale))),
-                          interpolation=cv2.INTER_AREA)
+    gray = resize_long_side(gray, ANALYSIS_SIZE, upscale=False)
     return float(cv2.Laplacian(gray, cv2.CV_64F).var())
 
 
 def _thumbnail(image: np.ndarray, size: int = THUMB_SIZE) -> np.ndarray:
     gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    scale = size / max(gray.shape)
-    dsize = (max(1, round(gray.shape[1] * scale)), max(1, round(gray.shape[0] * scale)))
-    return cv2.resize(gray, dsize, interpolation=cv2.INTER_AREA).astype(np.float32)
+    h, w = long_side_size(gray.shape, size)
+    # always area averaging, also when enlarging (a thumbnail for frame comparison, not an image)
+    return cv2.resize(gray, (w, h), interpolation=cv2.INTER_AREA).astype(np.float32)
 
 
 def change_fraction(thumb: np.ndarray, reference: np.ndarray, level: float) -> float:
@@ -178,11 +182,7 @@ def blur_thresholds(values: np.ndarray, conf: dict[str, Any], window: int,
 
 
 def _resize_long_side(image: np.ndarray, long_side: int | None) -> np.ndarray:
-    if not long_side or max(image.shape[:2]) <= long_side:
-        return image
-    s = long_side / max(image.shape[:2])
-    dsize = (max(1, round(image.shape[1] * s)), max(1, round(image.shape[0] * s)))
-    return cv2.resize(image, dsize, interpolation=cv2.INTER_AREA)
+    return resize_long_side(image, long_side, upscale=False)  # prepare never enlarges frames
 
 
 class _Sheet:

@@ -1,7 +1,14 @@
 """Robust image loading, image lists and aspect-preserving resizing.
 
+The one module that reads image and mask files (training, evaluation, ``prepare`` and the
+foreground tools all read through it):
+
 * :func:`load_image` reads any common file (grayscale, palette, RGBA, 16-bit, CMYK, EXIF-rotated)
   into ``uint8 (H, W, 3)`` RGB, or raises :class:`ImageReadError` naming the file.
+* :func:`read_image_size` reads ``(H, W)`` from the header (EXIF rotation applied).
+* :func:`read_mask` / :func:`load_mask` read a mask file by the one mask rule (see
+  :func:`read_mask` and ``docs/data.md``).
+* :func:`resize_long_side` scales an image so its long side has a given length.
 * :func:`find_images` lists the images of a folder (recursively) or of a list file.
 * :func:`resize_to` scales an image to cover ``(H, W)`` and crops it, and can return the ``3 x 3``
   map from original to output pixels so points and masks follow the same geometry.
@@ -25,8 +32,12 @@ IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp", "
 RESIZE_MODES = ("crop", "random_crop", "stretch")
 
 
-class ImageReadError(ValueError):
-    """An image file that cannot be read (missing, not an image, corrupt or truncated)."""
+class ImageReadError(ValueError, OSError):
+    """An image file that cannot be read (missing, not an image, corrupt or truncated).
+
+    The only such class in cyclecorr; it is both a ``ValueError`` and an ``OSError`` so that
+    callers catching either keep working.
+    """
 
     def __init__(self, path: str | os.PathLike, reason: str) -> None:
         self.path = Path(path)
@@ -112,23 +123,85 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
     return np.ascontiguousarray(out, dtype=np.uint8)
 
 
-def load_mask(path: str | os.PathLike) -> np.ndarray:
-    """Read a mask file as ``float32 (H, W)`` in [0, 1] (foreground where > 0.5).
+def _mask_values(array: np.ndarray) -> np.ndarray:
+    """One channel of a mask -> bool: 0/1 data (maximum <= 1) is foreground where non-zero;
+    otherwise values are brought to 8 bit and foreground is > 127. 16-bit data whose maximum is
+    at most 255 holds 8-bit values; above, it is scaled by 1/257 (``_to_uint8``)."""
+    if array.dtype == np.bool_:
+        return array.copy()
+    if np.issubdtype(array.dtype, np.integer):
+        if array.max(initial=0) <= 1:
+            return array > 0
+        if array.max() <= 255:
+            return array > 127
+    return _to_uint8(array) > 127
 
-    Palette (index) masks and 0/1-valued masks: any non-zero value is foreground. Otherwise the image is read as
-    grayscale (RGB is converted with PIL's luminance), 16-bit scaled to [0, 1]; an alpha channel
-    is ignored.
+
+def read_mask(path: str | os.PathLike) -> np.ndarray:
+    """Read a mask file as ``bool (H, W)`` (True = foreground): **the** mask rule of cyclecorr.
+
+    In this order:
+
+    1. An image with a non-trivial alpha channel (``RGBA``, ``LA``, ``PA``, a palette with a
+       transparent entry, whose alpha is not the same everywhere): the alpha channel is the mask.
+    2. A palette (index) image: any non-zero index is foreground.
+    3. Otherwise the grey value: grey images as stored, colour images by luminance (PIL's ``L``,
+       ``0.299 R + 0.587 G + 0.114 B``); a constant alpha channel is ignored.
+
+    The channel chosen is then read by one threshold: 0/1-valued masks are foreground where
+    non-zero; otherwise foreground is > 127 in 8 bit (16-bit masks: values as 8 bit when their
+    maximum is at most 255, else scaled by 1/257, i.e. > 32767).
+
+    Raises:
+        ImageReadError: missing, unreadable, corrupt or truncated file (the message names it).
     """
     path = Path(path)
     img = _open(path)
-    if img.mode == "P":
-        return (np.asarray(img) > 0).astype(np.float32)
-    if img.mode in ("1", "L") or img.mode.startswith("I") or img.mode == "F":
-        arr = np.asarray(img)
-        if img.mode != "1" and np.issubdtype(arr.dtype, np.integer) and arr.max() <= 1:
-            return (arr > 0).astype(np.float32)  # a 0/1 mask (not 0/255)
-        return _to_uint8(arr).astype(np.float32) / 255.0
-    return np.asarray(img.convert("L"), dtype=np.float32) / 255.0
+    try:
+        if img.mode == "P" and "transparency" in img.info or img.mode == "PA":
+            alpha = np.asarray(img.convert("RGBA"))[..., 3]
+            if alpha.min() != alpha.max():
+                return _mask_values(alpha)
+        if img.mode == "P":
+            return np.asarray(img) > 0
+        if img.mode in ("RGBA", "LA", "RGBa", "La"):
+            alpha = np.asarray(img.getchannel("A"))
+            if alpha.min() != alpha.max():
+                return _mask_values(alpha)
+            img = img.convert("RGB" if img.mode.startswith("RGB") else "L")
+        if img.mode in ("1", "L") or img.mode.startswith("I") or img.mode == "F":
+            return _mask_values(np.asarray(img))
+        rgb = np.asarray(img.convert("RGB"))
+        if rgb.max(initial=0) <= 1:  # a 0/1 colour mask: any non-zero channel
+            return rgb.max(axis=-1) > 0
+        return np.asarray(Image.fromarray(rgb).convert("L")) > 127
+    except (OSError, ValueError) as err:
+        raise ImageReadError(path, f"cannot read mode {img.mode!r} as a mask ({err})") from err
+
+
+def load_mask(path: str | os.PathLike) -> np.ndarray:
+    """Read a mask file as ``float32 (H, W)`` in ``{0, 1}`` by the rule of :func:`read_mask`."""
+    return read_mask(path).astype(np.float32)
+
+
+def read_image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """``(H, W)`` of an image from its header (no full decode), EXIF rotation applied as
+    :func:`load_image` applies it.
+
+    Raises:
+        ImageReadError: missing or unreadable file, naming it.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ImageReadError(path, "no such file")
+    try:
+        with Image.open(path) as pil:
+            width, height = pil.size
+            if pil.getexif().get(0x0112) in (5, 6, 7, 8):  # EXIF rotation by 90 degrees: loading transposes
+                width, height = height, width
+    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as err:
+        raise ImageReadError(path, f"not a readable image ({err})") from err
+    return int(height), int(width)
 
 
 def text_lines(path: Path, what: str = "text file", error: type[Exception] = ValueError):
@@ -301,6 +374,29 @@ def resize_to(
     plan = plan_resize(image.shape[:2], size, mode, rng)
     out = apply_resize(image, plan, interpolation)
     return (out, plan.matrix()) if return_transform else out
+
+
+def long_side_size(size: Sequence[int], long_side: int) -> tuple[int, int]:
+    """``(H', W')`` of an ``(H, W)`` image scaled so its long side is ``long_side`` (aspect kept,
+    each side rounded, at least 1)."""
+    h, w = int(size[0]), int(size[1])
+    s = float(long_side) / max(h, w)
+    return max(1, round(h * s)), max(1, round(w * s))
+
+
+def resize_long_side(image: np.ndarray, long_side: int | None, upscale: bool = True) -> np.ndarray:
+    """Resize ``image (h, w[, C])`` so its long side is ``long_side`` (:func:`long_side_size`),
+    area averaging when shrinking and bilinear when enlarging (:func:`apply_resize`'s ``"auto"``).
+
+    ``long_side=None`` (or 0) and an image already of that size return ``image`` itself; with
+    ``upscale=False`` an image whose long side is already at most ``long_side`` is returned as is.
+    """
+    if not long_side or (not upscale and max(image.shape[:2]) <= long_side):
+        return image
+    size = long_side_size(image.shape[:2], long_side)
+    if size == tuple(image.shape[:2]):
+        return image
+    return resize_to(image, size, mode="stretch")
 
 
 def to_tensor(image: np.ndarray) -> torch.Tensor:

@@ -35,10 +35,10 @@ from collections import Counter, OrderedDict, defaultdict
 from dataclasses import dataclass, field
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 
+from cyclecorr.data.images import long_side_size, resize_long_side
 from cyclecorr.eval.datasets.base import EvalDataset, SkipLog, image_read_errors
 from cyclecorr.eval.methods import is_dense
 from cyclecorr.eval.metrics import pixel_errors, summarize
@@ -226,11 +226,8 @@ class _Run:
             self.skipped.add("image size mismatch", image_id, f"loaded {w}x{h}, dataset says {self.dataset.image(image_id).size}")
             return None
         if self.conf["resize"]:
-            s = float(self.conf["resize"]) / max(h, w)
-            new_w, new_h = max(1, round(w * s)), max(1, round(h * s))
-            if (new_w, new_h) != (w, h):
-                interpolation = cv2.INTER_AREA if s < 1 else cv2.INTER_LINEAR
-                image = cv2.resize(image, (new_w, new_h), interpolation=interpolation)
+            new_h, new_w = long_side_size((h, w), self.conf["resize"])
+            image = resize_long_side(image, self.conf["resize"])
             self.scales[image_id] = (new_w / w, new_h / h)
         else:
             self.scales[image_id] = (1.0, 1.0)

@@ -35,6 +35,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from cyclecorr.data.images import long_side_size
 from cyclecorr.foreground.io import format_sizes, image_size, iter_rgb, main_size, resize_to, size_label
 
 ImageSource = Sequence[str | Path | np.ndarray] | Iterable[str | Path | np.ndarray]
@@ -74,8 +75,7 @@ def _subset(images: ImageSource, max_frames: int, size: tuple[int, int] | None, 
             return int(size[0]), int(size[1])
         h, w = hw
         if long_side is not None:
-            s = long_side / max(h, w)
-            h, w = max(1, round(h * s)), max(1, round(w * s))
+            h, w = long_side_size((h, w), long_side)
         return h, w
 
     if isinstance(images, (Sequence, np.ndarray)) and not isinstance(images, (str, bytes)):

@@ -1,7 +1,8 @@
 """Reading images as ``uint8`` RGB arrays for the foreground tools.
 
-Reads through the project's loader (``cyclecorr.data.images``: EXIF orientation, 16 bit, clear
-errors); ``foreground`` sits above ``data`` in the layer order (``docs/architecture.md``).
+Reads through the project's one image reader (``cyclecorr.data.images``: EXIF orientation, 16 bit,
+clear errors, ``ImageReadError``); ``foreground`` sits above ``data`` in the layer order
+(``docs/architecture.md``). Nothing here decodes a file itself.
 """
 
 from __future__ import annotations
@@ -9,12 +10,12 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from cyclecorr.data.images import find_images, load_image
+from cyclecorr.data.images import IMAGE_EXTENSIONS, find_images, load_image, read_image_size
+from cyclecorr.data.images import resize_to as _resize
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
+IMAGE_SUFFIXES = IMAGE_EXTENSIONS
 
 
 def to_uint8_rgb(image: np.ndarray, name: str = "image") -> np.ndarray:
@@ -42,7 +43,8 @@ def to_uint8_rgb(image: np.ndarray, name: str = "image") -> np.ndarray:
 
 
 def read_rgb(path: str | Path) -> np.ndarray:
-    """Read an image file as ``H, W, 3`` uint8 RGB; ``ValueError`` naming the file when unreadable."""
+    """Read an image file as ``H, W, 3`` uint8 RGB (``data.images.load_image``); ``ImageReadError``
+    (a ``ValueError``) naming the file when unreadable."""
     path = Path(path)
     return to_uint8_rgb(load_image(path), str(path))
 
@@ -68,12 +70,12 @@ def iter_rgb(images: Iterable[str | Path | np.ndarray]) -> Iterable[np.ndarray]:
 
 
 def resize_to(image: np.ndarray, size: tuple[int, int] | Sequence[int]) -> np.ndarray:
-    """Resize an ``H, W, C`` array to ``size = (height, width)`` (area filter when shrinking)."""
+    """Resize an ``H, W, C`` array to ``size = (height, width)``, ignoring the aspect ratio (area
+    filter when shrinking, bilinear when enlarging: ``data.images.resize_to(mode="stretch")``)."""
     h, w = int(size[0]), int(size[1])
     if image.shape[:2] == (h, w):
         return image
-    shrink = h * w < image.shape[0] * image.shape[1]
-    return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return _resize(image, (h, w), mode="stretch")
 
 
 def image_size(item: str | Path | np.ndarray) -> tuple[int, int]:
@@ -84,16 +86,7 @@ def image_size(item: str | Path | np.ndarray) -> tuple[int, int]:
         if hasattr(item, "detach") and arr.ndim == 3 and arr.shape[0] in (1, 3):  # C, H, W tensor
             return int(arr.shape[1]), int(arr.shape[2])
         return int(arr.shape[0]), int(arr.shape[1])
-    from PIL import Image
-
-    try:
-        with Image.open(item) as im:
-            w, h = im.size
-            if (im.getexif() or {}).get(0x0112) in (5, 6, 7, 8):  # EXIF rotation swaps the sides
-                w, h = h, w
-    except Exception as err:
-        raise ValueError(f"{item}: not a readable image ({err})") from err
-    return h, w
+    return read_image_size(item)
 
 
 def size_label(hw: tuple[int, int]) -> str:

@@ -22,6 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from cyclecorr.data.images import read_mask
 from cyclecorr.foreground.background import camera_report, estimate_background
 from cyclecorr.foreground.io import (
     IMAGE_SUFFIXES,
@@ -308,21 +309,7 @@ def find_user_masks(mask_dir: str | Path, image_paths: Sequence[str | Path]) -> 
     return out
 
 
-def read_mask(path: str | Path) -> np.ndarray:
-    """Read a mask file as ``H, W`` bool: any non-zero value of a 0/1 mask, or > 127 otherwise."""
-    path = Path(path)
-    data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else np.empty(0, np.uint8)
-    m = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if m is None:
-        raise ValueError(f"{path}: not a readable mask image")
-    if m.ndim == 3:  # colour masks: a non-constant alpha channel if present, else the brightest channel
-        has_alpha = m.shape[2] == 4 and m[..., 3].min() != m[..., 3].max()
-        m = m[..., 3] if has_alpha else m[..., :3].max(axis=2)
-    if m.dtype == np.uint16:
-        m = (m >> 8).astype(np.uint8) if m.max() > 255 else m.astype(np.uint8)
-    return m > 0 if m.max() <= 1 else m > 127
-
-
 def load_user_masks(mask_dir: str | Path, image_paths: Sequence[str | Path]) -> list[np.ndarray]:
-    """Read the masks of ``image_paths`` from ``mask_dir`` (see :func:`find_user_masks`); ``H, W`` bool each."""
+    """Read the masks of ``image_paths`` from ``mask_dir`` (see :func:`find_user_masks`); ``H, W`` bool
+    each, by the one mask rule (``data.images.read_mask``, the reader training uses too)."""
     return [read_mask(p) for p in find_user_masks(mask_dir, image_paths)]

@@ -204,8 +204,10 @@ def test_to_tensor_and_masks(tmp_path, rgb):
     Image.fromarray(labels, mode="L").convert("P").save(tmp_path / "m.png")  # palette index mask
     mask = load_mask(tmp_path / "m.png")
     assert mask.dtype == np.float32 and np.array_equal(mask > 0.5, labels > 0)
-    Image.fromarray(labels * 80).save(tmp_path / "g.png")
-    np.testing.assert_allclose(load_mask(tmp_path / "g.png"), labels * 80 / 255.0)
+    Image.fromarray(labels * 80).save(tmp_path / "g.png")  # grey 240: foreground (> 127)
+    np.testing.assert_array_equal(load_mask(tmp_path / "g.png"), (labels > 0).astype(np.float32))
+    Image.fromarray(labels * 40).save(tmp_path / "dark.png")  # grey 120: background
+    assert not load_mask(tmp_path / "dark.png").any()
 
 
 def test_find_images_pattern_and_ppm(tmp_path, rgb):
@@ -249,3 +251,67 @@ def test_load_mask_accepts_zero_one_masks(tmp_path):
     Image.fromarray(m * 255).save(tmp_path / "m255.png")
     assert np.array_equal(load_mask(tmp_path / "m01.png"), m.astype(np.float32))
     assert np.array_equal(load_mask(tmp_path / "m255.png"), m.astype(np.float32))
+
+
+def _mask_files(tmp_path):
+    """The same mask ``m`` stored in the ways users store masks."""
+    m = np.zeros((12, 16), bool)
+    m[3:8, 4:12] = True
+    files = {}
+    rgba = np.zeros((12, 16, 4), np.uint8)
+    rgba[..., :3] = 255  # white everywhere: only the alpha channel holds the mask
+    rgba[..., 3] = m * 255
+    files["rgba.png"] = Image.fromarray(rgba, "RGBA")
+    files["grey.png"] = Image.fromarray(m.astype(np.uint8) * 255)
+    files["zero_one.png"] = Image.fromarray(m.astype(np.uint8))
+    files["palette.png"] = Image.fromarray(m.astype(np.uint8) * 3, "L").convert("P")
+    files["gray16.png"] = Image.fromarray(m.astype(np.uint16) * 65535)
+    files["gray16_8bit_values.png"] = Image.fromarray(m.astype(np.uint16) * 255)
+    colour = np.zeros((12, 16, 3), np.uint8)
+    colour[m] = 200
+    files["colour.png"] = Image.fromarray(colour)
+    opaque = np.dstack([colour, np.full((12, 16), 255, np.uint8)])
+    files["opaque_rgba.png"] = Image.fromarray(opaque, "RGBA")  # constant alpha: ignored
+    for name, img in files.items():
+        img.save(tmp_path / name)
+    return m, [tmp_path / name for name in files]
+
+
+def test_prepare_and_train_read_masks_the_same_way(tmp_path):
+    """One mask rule: ``prepare``'s user-mask reader (``foreground``) and training's (``data``)."""
+    from cyclecorr.foreground import read_mask as prepare_read_mask
+    from cyclecorr.foreground.masks import load_user_masks
+
+    m, paths = _mask_files(tmp_path)
+    for path in paths:
+        train_mask = load_mask(path) > 0.5
+        prepare_mask = prepare_read_mask(path)
+        assert prepare_mask.dtype == bool, path.name
+        assert np.array_equal(train_mask, m), path.name
+        assert np.array_equal(prepare_mask, m), path.name
+    images = tmp_path / "images"
+    images.mkdir()
+    Image.fromarray(np.zeros((12, 16, 3), np.uint8)).save(images / "rgba.jpg")
+    assert np.array_equal(load_user_masks(tmp_path, [images / "rgba.jpg"])[0], m)
+
+
+def test_image_read_error_is_value_and_os_error(tmp_path):
+    from cyclecorr.eval.datasets import ImageReadError as EvalImageReadError
+
+    assert EvalImageReadError is ImageReadError
+    for kind in (ValueError, OSError):
+        with pytest.raises(kind, match="nothing.png"):
+            load_image(tmp_path / "nothing.png")
+
+
+def test_resize_long_side(rgb):
+    from cyclecorr.data.images import long_side_size, resize_long_side
+
+    h, w = rgb.shape[:2]
+    assert long_side_size((h, w), 2 * max(h, w)) == (2 * h, 2 * w)
+    assert long_side_size((1000, 3), 10) == (10, 1)
+    small = resize_long_side(rgb, max(h, w) // 2)
+    assert max(small.shape[:2]) == max(h, w) // 2 and small.dtype == np.uint8
+    assert resize_long_side(rgb, 4 * max(h, w), upscale=False) is rgb
+    assert max(resize_long_side(rgb, 2 * max(h, w)).shape[:2]) == 2 * max(h, w)
+    assert resize_long_side(rgb, None) is rgb and resize_long_side(rgb, max(h, w)) is rgb

@@ -126,7 +126,7 @@ def test_read_mask_formats(tmp_path):
     cv2.imwrite(str(tmp_path / "alpha.png"), rgba)
     assert (read_mask(tmp_path / "alpha.png") == (m > 0)).all()
     (tmp_path / "broken.png").write_bytes(b"not a png")
-    with pytest.raises(ValueError, match="broken.png: not a readable mask"):
+    with pytest.raises(ValueError, match="broken.png: not a recognised image"):
         read_mask(tmp_path / "broken.png")
 
 

@@ -24,73 +24,24 @@ from pathlib import Path
 
 import numpy as np
 
+from cyclecorr.data.images import ImageReadError, load_image, read_image_size
+
+__all__ = [
+    "EvalDataset", "ImageReadError", "ImageRecord", "PairRecord", "SkipLog", "image_read_errors",
+    "read_image", "read_image_size",
+]
+
 logger = logging.getLogger("cyclecorr.eval")
 
 
-class ImageReadError(OSError):
-    """An image file that cannot be read or decoded (fallback when ``cyclecorr.data.images`` is
-    unavailable; the evaluation treats both the same)."""
-
-
-def read_image(path: str | Path) -> np.ndarray:
-    """Read an image file as ``uint8 (H, W, 3)`` RGB.
-
-    Uses ``cyclecorr.data.images.load_image`` (robust loading, EXIF orientation, grey/alpha
-    handling) when that module is present, otherwise PIL.
-
-    Raises:
-        ImageReadError (or ``cyclecorr.data.images.ImageReadError``): unreadable file, naming it.
-    """
-    path = Path(path)
-    try:
-        from cyclecorr.data.images import load_image
-    except ImportError:
-        load_image = None
-    if load_image is not None:
-        image = load_image(path)
-        image = np.asarray(image)
-        if image.dtype != np.uint8:  # tolerate a float [0, 1] return type
-            image = np.clip(np.round(image * 255.0), 0, 255).astype(np.uint8)
-        return image
-    from PIL import Image, UnidentifiedImageError
-
-    if not path.is_file():
-        raise ImageReadError(f"image file not found: {path}")
-    try:
-        with Image.open(path) as pil:
-            return np.asarray(pil.convert("RGB"))
-    except (UnidentifiedImageError, OSError, ValueError) as err:
-        raise ImageReadError(f"cannot read image {path}: {err}") from err
-
-
-def read_image_size(path: str | Path) -> tuple[int, int]:
-    """``(H, W)`` of an image from its header (no full decode).
-
-    Raises:
-        ImageReadError: missing or unreadable file, naming it.
-    """
-    from PIL import Image, UnidentifiedImageError
-
-    path = Path(path)
-    if not path.is_file():
-        raise ImageReadError(f"image file not found: {path}")
-    try:
-        with Image.open(path) as pil:
-            width, height = pil.size
-            if pil.getexif().get(0x0112) in (5, 6, 7, 8):  # EXIF rotation by 90 degrees: loading transposes
-                width, height = height, width
-    except (UnidentifiedImageError, OSError, ValueError) as err:
-        raise ImageReadError(f"cannot read image {path}: {err}") from err
-    return int(height), int(width)
+# The image readers are ``cyclecorr.data.images``'s (one reader, one ``ImageReadError``, which is
+# both a ValueError and an OSError); ``read_image`` is kept as the evaluation's name for it.
+read_image = load_image
 
 
 def image_read_errors() -> tuple[type[BaseException], ...]:
     """The exception types that mean "this image file is bad" (skip it, keep going)."""
-    try:
-        from cyclecorr.data.images import ImageReadError as DataImageReadError
-    except ImportError:
-        return (ImageReadError,)
-    return (ImageReadError, DataImageReadError)
+    return (ImageReadError,)
 
 
 @dataclass(frozen=True)
@@ -204,8 +155,9 @@ class EvalDataset:
         image = read_image(record.path)
         if tuple(image.shape[:2]) != tuple(record.size):
             raise ImageReadError(
-                f"{record.path}: image is {image.shape[1]}x{image.shape[0]} but the dataset says "
-                f"{record.size[1]}x{record.size[0]} (width x height)"
+                record.path,
+                f"image is {image.shape[1]}x{image.shape[0]} but the dataset says "
+                f"{record.size[1]}x{record.size[0]} (width x height)",
             )
         return image
 

@@ -21,9 +21,9 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import cv2
 import numpy as np
 
+from cyclecorr.data.images import long_side_size, resize_to
 from cyclecorr.eval.datasets.base import (
     EvalDataset,
     ImageReadError,
@@ -143,8 +143,7 @@ class HomographySequences(EvalDataset):
             return None
         sx = sy = 1.0
         if self.conf["resize"]:
-            scale = float(self.conf["resize"]) / max(h, w)
-            new = (max(1, round(h * scale)), max(1, round(w * scale)))
+            new = long_side_size((h, w), self.conf["resize"])
             sx, sy = new[1] / w, new[0] / h
             h, w = new
         image_id = f"{folder.name}/{path.name}" if folder != self.root else path.name
@@ -218,9 +217,8 @@ class HomographySequences(EvalDataset):
         image = read_image(record.path)
         if tuple(image.shape[:2]) != tuple(record.size):
             if not self.conf["resize"]:
-                raise ImageReadError(f"{record.path}: image is {image.shape[1]}x{image.shape[0]}, header said "
-                              f"{record.size[1]}x{record.size[0]}")
-            # cv2.INTER_AREA averages pixels when shrinking (no aliasing).
-            interpolation = cv2.INTER_AREA if image.shape[0] > record.size[0] else cv2.INTER_LINEAR
-            image = cv2.resize(image, (record.size[1], record.size[0]), interpolation=interpolation)
+                raise ImageReadError(record.path, f"image is {image.shape[1]}x{image.shape[0]}, header said "
+                                     f"{record.size[1]}x{record.size[0]}")
+            # area averaging when shrinking (no aliasing), bilinear when enlarging
+            image = resize_to(image, record.size, mode="stretch")
         return image
