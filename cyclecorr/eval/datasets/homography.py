@@ -21,40 +21,23 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import cv2
 import numpy as np
 
+from cyclecorr.data.images import long_side_size, resize_to
 from cyclecorr.eval.datasets.base import (
     EvalDataset,
     ImageReadError,
     ImageRecord,
     PairRecord,
     image_read_errors,
-    inside_image,
     read_image,
     read_image_size,
 )
+from cyclecorr.geometry.homography import inside_image_np, scale_matrix, transform_points_np
 from cyclecorr.utils import merge_conf
 
 LAYOUTS = ("hpatches", "oxford")
 IMAGE_SUFFIXES = (".ppm", ".png", ".jpg", ".jpeg", ".pgm", ".bmp", ".tif", ".tiff")
-
-
-def scale_matrix(scale_x: float, scale_y: float) -> np.ndarray:
-    """3x3 map of pixel-centre coordinates under an image resize by ``(scale_x, scale_y)``."""
-    return np.array(
-        [[scale_x, 0.0, 0.5 * scale_x - 0.5], [0.0, scale_y, 0.5 * scale_y - 0.5], [0.0, 0.0, 1.0]]
-    )
-
-
-def apply_homography(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Map ``(N, 2)`` points by a 3x3 homography; points sent to infinity or behind become NaN."""
-    homogeneous = np.concatenate([points, np.ones((len(points), 1))], axis=1) @ matrix.T
-    w = homogeneous[:, 2:3]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out = homogeneous[:, :2] / w
-    out[(np.abs(w[:, 0]) < 1e-12) | (w[:, 0] < 0)] = np.nan
-    return out
 
 
 def read_homography(path: Path) -> np.ndarray:
@@ -160,8 +143,7 @@ class HomographySequences(EvalDataset):
             return None
         sx = sy = 1.0
         if self.conf["resize"]:
-            scale = float(self.conf["resize"]) / max(h, w)
-            new = (max(1, round(h * scale)), max(1, round(w * scale)))
+            new = long_side_size((h, w), self.conf["resize"])
             sx, sy = new[1] / w, new[0] / h
             h, w = new
         image_id = f"{folder.name}/{path.name}" if folder != self.root else path.name
@@ -186,7 +168,7 @@ class HomographySequences(EvalDataset):
         if first is None:
             return
         queries = self._query_points(first.size, rng)
-        s1 = scale_matrix(*self._scales[first.id])
+        s1 = scale_matrix(*self._scales[first.id], dtype=np.float64)
         added = []
         for k in range(2, 7):
             stem = str(k) if layout == "hpatches" else f"img{k}"
@@ -204,10 +186,12 @@ class HomographySequences(EvalDataset):
             record = self._image_record(folder, stem)
             if record is None:
                 continue
-            sk = scale_matrix(*self._scales[record.id])
+            sk = scale_matrix(*self._scales[record.id], dtype=np.float64)
             matrix = sk @ matrix @ np.linalg.inv(s1)
-            projected = apply_homography(matrix, queries)
-            keep = inside_image(projected, record.size, margin=-float(self.conf["border"]))
+            # camera-plane homographies: points sent to infinity or behind the camera become NaN
+            projected = transform_points_np(matrix, queries, drop_negative_w=True)
+            # ``border`` pixels from the outermost pixel centres, i.e. 0.5 + border from the image edge
+            keep = inside_image_np(projected, record.size, margin=0.5 + float(self.conf["border"]))
             if not keep.any():
                 self.skipped.add("no common visible keypoint", f"{folder.name}/1->{k}", "no query point lands in image k")
                 continue
@@ -233,9 +217,8 @@ class HomographySequences(EvalDataset):
         image = read_image(record.path)
         if tuple(image.shape[:2]) != tuple(record.size):
             if not self.conf["resize"]:
-                raise ImageReadError(f"{record.path}: image is {image.shape[1]}x{image.shape[0]}, header said "
-                              f"{record.size[1]}x{record.size[0]}")
-            # cv2.INTER_AREA averages pixels when shrinking (no aliasing).
-            interpolation = cv2.INTER_AREA if image.shape[0] > record.size[0] else cv2.INTER_LINEAR
-            image = cv2.resize(image, (record.size[1], record.size[0]), interpolation=interpolation)
+                raise ImageReadError(record.path, f"image is {image.shape[1]}x{image.shape[0]}, header said "
+                                     f"{record.size[1]}x{record.size[0]}")
+            # area averaging when shrinking (no aliasing), bilinear when enlarging
+            image = resize_to(image, record.size, mode="stretch")
         return image
