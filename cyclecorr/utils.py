@@ -182,6 +182,40 @@ def merge_conf(
     return out
 
 
+def nested(key: str, value: Any) -> dict[str, Any]:
+    """``nested("a.b", 3)`` -> ``{"a": {"b": 3}}``."""
+    parts = key.strip().split(".")
+    if not all(p.strip() for p in parts):
+        raise ValueError(f"config key {key!r}: expected dotted names like loss.quantile")
+    *parents, last = (p.strip() for p in parts)
+    out: dict[str, Any] = {last: value}
+    for part in reversed(parents):
+        out = {part: out}
+    return out
+
+
+def parse_key_value(item: str, option: str = "--set") -> tuple[str, Any]:
+    """``"a.b=3"`` -> ``("a.b", 3)``: the one ``KEY=VALUE`` syntax of every command line option.
+
+    The value is parsed by :func:`load_yaml` (the config loader: ``16``, ``3e-4``, ``true``,
+    ``[96, 128]``, ``null``; an empty value is ``null``; quote to keep a string: ``'x="1:2"'``).
+    ``ValueError`` (one line naming ``option`` and the item) when there is no ``=``, no key, or the
+    value is malformed YAML.
+    """
+    if "=" not in item:
+        raise ValueError(f"{option} {item!r} must look like key.sub=value")
+    key, value = item.split("=", 1)
+    key = key.strip()
+    if not key:
+        raise ValueError(f"{option} {item!r}: no key before '='")
+    return key, load_yaml(value, f"{option} {item}")
+
+
+def parse_override(item: str, option: str = "--set") -> dict[str, Any]:
+    """``"a.b=3"`` -> ``{"a": {"b": 3}}``; values are parsed as YAML (:func:`parse_key_value`)."""
+    return nested(*parse_key_value(item, option))
+
+
 def check_shape(name: str, tensor: Any, shape: tuple) -> None:
     """Check ``tensor.shape`` against ``shape``, where ``None`` entries match any size.
 

@@ -10,17 +10,11 @@ from pathlib import Path
 HELP = "evaluate descriptor methods on annotated keypoints (PCK, AUC, normalised error; json/csv/md/png report)"
 
 
-def _key_value(text: str) -> tuple[str, object]:
-    from cyclecorr.utils import load_yaml
+def _key_values(items: list[str], option: str) -> list[tuple[str, object]]:
+    """``KEY=VALUE`` items parsed like ``cyclecorr train --set`` (values by the config's YAML loader)."""
+    from cyclecorr.utils import parse_key_value
 
-    if "=" not in text:
-        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
-    key, value = text.split("=", 1)
-    try:
-        parsed = load_yaml(value, text) if value else None  # the config loader: 1e-3 is a float
-    except ValueError:
-        parsed = value  # not YAML: the plain string (paths, names)
-    return key.strip(), parsed
+    return [parse_key_value(item, option) for item in items]
 
 
 def _method_options(pairs: list[tuple[str, object]], method: str) -> dict:
@@ -33,6 +27,27 @@ def _method_options(pairs: list[tuple[str, object]], method: str) -> dict:
         elif target == method:
             out[name.replace("-", "_")] = value
     return out
+
+
+def split_set(items: list[tuple[str, object]]) -> tuple[list[tuple[str, object]], list[tuple[str, object]]]:
+    """``--set`` items -> (dataset options, method options) in the ``--data-opt`` / ``--method-opt`` form.
+
+    ``data.KEY=V`` is a dataset loader option, ``method.KEY=V`` an option of every method and
+    ``method.METHOD.KEY=V`` one of ``METHOD`` only (which may hold dots itself, e.g. ``timm:`` names).
+    """
+    data, method = [], []
+    for key, value in items:
+        section, dot, rest = key.partition(".")
+        if not dot or not rest.strip(".") or section not in ("data", "method"):
+            raise ValueError(
+                f"--set {key}={value!r}: the key must be data.KEY, method.KEY or method.METHOD.KEY "
+                "(e.g. data.max_pairs=100, method.sift.grid_step=2)"
+            )
+        (data if section == "data" else method).append((rest, value))
+    for key, value in data:
+        if "." in key:
+            raise ValueError(f"--set data.{key}={value!r}: dataset options have no sub-keys")
+    return data, method
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,11 +73,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-pairs", type=int, default=None, metavar="N", help="seeded random sample of N pairs")
     parser.add_argument("--seed", type=int, default=0, help="seed for pair sampling and random query points")
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda, cuda:1, ...)")
-    parser.add_argument("--data-opt", action="append", type=_key_value, default=[], metavar="KEY=VALUE",
+    parser.add_argument("--data-opt", action="append", default=[], metavar="KEY=VALUE",
                         help="dataset loader option, e.g. grid_step=16, resize=640, min_visibility=1; repeatable")
-    parser.add_argument("--method-opt", action="append", type=_key_value, default=[], metavar="KEY=VALUE",
+    parser.add_argument("--method-opt", action="append", default=[], metavar="KEY=VALUE",
                         help="method option: KEY=VALUE for every --method, METHOD.KEY=VALUE for one "
                              "(e.g. sift.grid_step=2, dinov2-vitb14.weights=/models/dinov2-base); repeatable")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", dest="set",
+                        help="data.KEY=VALUE: a dataset option (like --data-opt), method.KEY=VALUE: an option of "
+                             "every method, method.METHOD.KEY=VALUE: of one (like --method-opt); repeatable")
     parser.add_argument("--cache-mb", type=int, default=2048, help="memory budget of the descriptor cache")
     parser.add_argument("--search", default="coarse_to_fine", choices=["coarse_to_fine", "implicit", "explicit"],
                         help="nearest-neighbour search of strided methods (same matches; docs/evaluation.md)")
@@ -85,6 +103,9 @@ def run(args: argparse.Namespace) -> int:
 
         print(format_listing(["methods", "formats"]))
         return 0
+    set_data, set_method = split_set(_key_values(args.set, "--set"))
+    data_opt = _key_values(args.data_opt, "--data-opt") + set_data
+    method_opt = _key_values(args.method_opt, "--method-opt") + set_method
     missing = [f"--{k}" for k in ("data", "format", "method", "out") if not getattr(args, k)]
     if missing:
         raise ValueError(f"{', '.join(missing)} required (or --list)")
@@ -107,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
                 failed[name] = str(err)
     if len(failed) == len(args.method):
         raise ValueError(f"no method can be evaluated: {'; '.join(failed.values())}")
-    data_opts = {key.replace("-", "_"): value for key, value in args.data_opt}
+    data_opts = {key.replace("-", "_"): value for key, value in data_opt}
     known = getattr(loader_class(args.format), "default_conf", {})
     # loaders that sample (pairs, query points) get the seed; those that can cap pairs before the
     # expensive part (e.g. RGB-D reprojection) get --max-pairs, the others are capped afterwards
@@ -127,7 +148,7 @@ def run(args: argparse.Namespace) -> int:
         if name in failed:
             continue
         try:
-            method = create_method(name, args.device, **_method_options(args.method_opt, name))
+            method = create_method(name, args.device, **_method_options(method_opt, name))
             if label is not None:
                 method.name = label
         except (ValueError, KeyError, FileNotFoundError, RuntimeError, TypeError) as err:

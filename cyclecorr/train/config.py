@@ -17,7 +17,14 @@ from pathlib import Path
 from typing import Any
 
 from cyclecorr.geometry.augment import PairAugmentation
-from cyclecorr.utils import ConfigKeyError, ConfigValueError, load_yaml, merge_conf
+from cyclecorr.utils import (  # noqa: F401 - nested and parse_override are re-exported
+    ConfigKeyError,
+    ConfigValueError,
+    load_yaml,
+    merge_conf,
+    nested,
+    parse_override,
+)
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
@@ -248,26 +255,6 @@ def load_preset(name_or_path: str) -> dict[str, Any]:
     if not isinstance(conf, dict):
         raise ValueError(f"{path}: a config file must hold a mapping, got {type(conf).__name__}")
     return conf
-
-
-def nested(key: str, value: Any) -> dict[str, Any]:
-    """``nested("a.b", 3)`` -> ``{"a": {"b": 3}}``."""
-    parts = key.strip().split(".")
-    if not all(p.strip() for p in parts):
-        raise ValueError(f"config key {key!r}: expected dotted names like loss.quantile")
-    *parents, last = parts
-    out: dict[str, Any] = {last: value}
-    for part in reversed(parents):
-        out = {part: out}
-    return out
-
-
-def parse_override(item: str) -> dict[str, Any]:
-    """``"a.b=3"`` -> ``{"a": {"b": 3}}``; values are parsed as YAML (numbers, lists, null, ...)."""
-    if "=" not in item:
-        raise ValueError(f"override {item!r} must look like key.sub=value")
-    key, value = item.split("=", 1)
-    return nested(key, load_yaml(value, f"--set {item}"))
 
 
 def build_config(

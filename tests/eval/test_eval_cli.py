@@ -117,3 +117,44 @@ def test_report_names_are_made_unique():
     assert unique_names(["model", "model", "model"]) == ["model", "model-2", "model-3"]
     assert unique_names(["a", "a", "a-2"]) == ["a", "a-3", "a-2"]
     assert unique_names(["x", "y"]) == ["x", "y"]
+
+
+def test_evaluate_set_takes_dataset_and_method_options(tmp_path, capsys, monkeypatch):
+    import cyclecorr.eval.methods as methods
+
+    seen = {}
+    create = methods.create_method
+
+    def spy(name, device, **options):
+        seen[name] = options
+        return create(name, device, **options)
+
+    monkeypatch.setattr(methods, "create_method", spy)
+    data = tmp_path / "seqs"
+    write_shift_sequence(data / "v_a", shift=(4, 2), size=(48, 64), blur=2.0)
+    out = tmp_path / "out"
+    rc = main(["evaluate", "--data", str(data), "--format", "hpatches", "--method", "sift", "--out", str(out),
+               "--set", "data.grid_step=9", "--set", "method.sift.grid_step=2", "--set", "method.other.x=1",
+               "--no-progress", "--quiet"])
+    assert rc == 0
+    (sift,) = json.loads((out / "results.json").read_text())["methods"]
+    assert sift["config"]["dataset"]["grid_step"] == 9
+    assert seen == {"sift": {"grid_step": 2}}
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize(
+    "item, message",
+    [("grid_step=9", "the key must be data.KEY, method.KEY or method.METHOD.KEY"),
+     ("data.grid_step=[1", "malformed YAML"),
+     ("data", "must look like key.sub=value"),
+     ("data.no_such_option=1", "no_such_option")],
+)
+def test_evaluate_bad_set_is_one_error_line(tmp_path, capsys, item, message):
+    data = tmp_path / "seqs"
+    write_shift_sequence(data / "v_a", shift=(4, 2), size=(48, 64), blur=2.0)
+    rc = main(["evaluate", "--data", str(data), "--format", "hpatches", "--method", "sift", "--out", str(tmp_path / "o"),
+               "--set", item, "--no-progress", "--quiet"])
+    assert rc == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert message in err[-1] and "Traceback" not in "\n".join(err)
