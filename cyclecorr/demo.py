@@ -109,6 +109,19 @@ def tiny_conf(conf: dict[str, Any] | None = None) -> dict[str, Any]:
     return merge_conf(merge_conf(default_conf, TINY), conf)
 
 
+def build_conf(overrides: list[dict[str, Any]] | None = None, tiny: bool = False) -> dict[str, Any]:
+    """``default_conf`` (with ``TINY`` when ``tiny``), then each override mapping in order (later wins).
+
+    Every value is checked against the type of its default (``merge_conf(check_types=True)``):
+    unknown keys are a ``KeyError``, wrongly typed values a ``ValueError``, both naming the key.
+    ``cyclecorr demo`` passes its flags and each ``--set key.sub=value`` through here.
+    """
+    conf = tiny_conf() if tiny else merge_conf(default_conf, None)
+    for override in overrides or []:
+        conf = merge_conf(conf, override, check_types=True)
+    return conf
+
+
 def default_cache() -> Path:
     base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
     return Path(base) / "cyclecorr" / "demo"

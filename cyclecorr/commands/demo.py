@@ -49,32 +49,37 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="cross-scene benchmark pairs evaluated (60)")
     parser.add_argument("--seed", type=int, default=None, help="seed of the data, the training and the pair sample (0)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="any demo setting (cyclecorr.demo.default_conf), e.g. train.steps_identical=40, "
+                             "sim.train_frames=50, eval.baseline=imagenet-resnet50; values are YAML, typed "
+                             "like the defaults; repeatable, after the flags (later wins)")
+
+
+# flag (argparse dest) -> the demo configuration key it sets (cyclecorr.demo.default_conf)
+FLAG_KEYS = {
+    "out": "out",
+    "cache": "cache",
+    "seed": "seed",
+    "steps_identical": "train.steps_identical",
+    "steps_cycle": "train.steps_cycle",
+    "size": "train.size",
+    "train_frames": "sim.train_frames",
+    "bench_scenes": "sim.bench_scenes",
+    "max_pairs": "eval.max_pairs",
+}
 
 
 def run(args: argparse.Namespace) -> int:
-    from cyclecorr.demo import default_conf, run_demo, tiny_conf
-    from cyclecorr.utils import merge_conf
+    from cyclecorr.demo import build_conf, run_demo
+    from cyclecorr.utils import nested, parse_override
 
-    conf = tiny_conf() if args.tiny else {}
-    given = {
-        ("out",): None if args.out is None else str(args.out),
-        ("cache",): None if args.cache is None else str(args.cache),
-        ("seed",): args.seed,
-        ("train", "steps_identical"): args.steps_identical,
-        ("train", "steps_cycle"): args.steps_cycle,
-        ("train", "size"): args.size,
-        ("sim", "train_frames"): args.train_frames,
-        ("sim", "bench_scenes"): args.bench_scenes,
-        ("eval", "max_pairs"): args.max_pairs,
-    }
-    overrides: dict = {"progress": not args.no_progress}
-    for keys, value in given.items():
-        if value is None:
-            continue
-        node = overrides
-        for key in keys[:-1]:
-            node = node.setdefault(key, {})
-        node[keys[-1]] = value
-    conf = merge_conf(conf if args.tiny else default_conf, overrides)
-    run_demo(conf)
+    overrides = []
+    for dest, key in FLAG_KEYS.items():
+        value = getattr(args, dest)
+        if value is not None:
+            overrides.append(nested(key, str(value) if isinstance(value, Path) else value))
+    if args.no_progress:
+        overrides.append({"progress": False})
+    overrides += [parse_override(item) for item in args.set]  # after the flags: --set wins
+    run_demo(build_conf(overrides, tiny=args.tiny))
     return 0
