@@ -34,8 +34,8 @@ def list_models() -> list[str]:
 
 
 def create_model(
-    backbone: str = "efficientnet_lite0",
-    dim: int = 64,
+    backbone: str = DescriptorNet.default_conf["backbone"],
+    dim: int = DescriptorNet.default_conf["dim"],
     pretrained: bool | str = True,
     weights: str | Path | None = None,
     **conf: Any,

@@ -11,12 +11,14 @@ type against the default's (``CONF_TYPES`` lists the keys that take several type
 
 from __future__ import annotations
 
+import copy
 import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from cyclecorr.geometry.augment import PairAugmentation
+from cyclecorr.models.descriptor import DescriptorNet
 from cyclecorr.utils import (  # noqa: F401 - nested and parse_override are re-exported
     ConfigKeyError,
     ConfigValueError,
@@ -30,8 +32,15 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
 DEFAULT_CONF: dict[str, Any] = {
     "model": {
+        # The training default is the paper's ResNet-50 (the ``paper`` preset's network); the library
+        # default for building a network, DescriptorNet.default_conf["backbone"], is EfficientNet-Lite0
+        # (its ImageNet weights ship in a PyPI package: offline, CPU-sized), and the ``cpu`` preset
+        # selects it for training. Every other architecture default comes from DescriptorNet.
         "backbone": "resnet50",
-        "dim": 64,
+        "dim": DescriptorNet.default_conf["dim"],
+        # DescriptorNet's head: hidden_dim 0 is a single 1x1 convolution (the paper's; needed by
+        # head_init=pca), > 0 adds a hidden 1x1 layer with batch norm and ReLU.
+        "head": copy.deepcopy(DescriptorNet.default_conf["head"]),
         "pretrained": True,
         "weights": None,
         # random | pca: the 1x1 head set to the top-D principal components of the backbone's
@@ -174,6 +183,7 @@ _FRACTION = _interval(0, 1)
 # Dotted key -> (test, description), checked by build_config on numbers (and the listed strings).
 RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
     "model.dim": _POSITIVE,
+    "model.head.hidden_dim": _interval(0),
     "model.head_init": _one_of("random", "pca"),
     "model.head_init_batches": _POSITIVE,
     "model.frozen_fraction": _FRACTION,
@@ -280,4 +290,10 @@ def build_config(
     for override in overrides or []:
         conf = merge_conf(conf, override, check_types=True, types=CONF_TYPES)
     check_ranges(conf)
+    if conf["model"]["head_init"] == "pca" and conf["model"]["head"]["hidden_dim"]:
+        raise ConfigValueError(
+            f"config model.head_init: pca sets a single 1x1 convolution head, but model.head.hidden_dim is "
+            f"{conf['model']['head']['hidden_dim']}; use model.head.hidden_dim=0 or model.head_init=random",
+            "model.head_init",
+        )
     return conf

@@ -29,7 +29,7 @@ from cyclecorr.foreground.randomize import randomize_background, shifted_replace
 from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
 from cyclecorr.losses import create_loss
 from cyclecorr.losses.base import masked_mean
-from cyclecorr.models import create_model
+from cyclecorr.models import DescriptorNet, create_model
 from cyclecorr.models.head_init import freeze_batchnorm, freeze_early_layers
 from cyclecorr.train.resume import step_seed
 
@@ -65,7 +65,10 @@ class DescriptorTrainer(pl.LightningModule):
         self.save_hyperparameters({"conf": conf})
         self.conf = conf
         m = conf["model"]
-        self.model = create_model(m["backbone"], dim=m["dim"], pretrained=m["pretrained"], weights=m["weights"])
+        # head: absent from configurations saved before it was a training key (their default)
+        head = dict(m.get("head") or DescriptorNet.default_conf["head"])
+        self.model = create_model(m["backbone"], dim=m["dim"], pretrained=m["pretrained"], weights=m["weights"],
+                                  head=head)
         if m.get("frozen_fraction"):
             freeze_early_layers(self.model, float(m["frozen_fraction"]))
         self.loss_name = conf["loss"]["name"]

@@ -107,3 +107,31 @@ def test_cli_print_config_prints_exponent_floats_as_floats(capsys):
     assert main(["train", "--config", "cpu", "--set", "optim.lr=3e-4", "--pattern", "*.color.jpg", "--print-config"]) == 0
     out = capsys.readouterr().out
     assert "lr: 0.0003" in out and "pattern: '*.color.jpg'" in out
+
+
+def test_model_defaults_come_from_the_network_class():
+    from cyclecorr.models import DescriptorNet
+
+    net = DescriptorNet.default_conf
+    assert DEFAULT_CONF["model"]["dim"] == net["dim"] and DEFAULT_CONF["model"]["head"] == net["head"]
+    # the training default is the paper's backbone; the cpu preset takes the library default
+    assert DEFAULT_CONF["model"]["backbone"] == "resnet50"
+    assert build_config("cpu")["model"]["backbone"] == net["backbone"]
+
+
+def test_head_hidden_dim_is_a_training_key_and_builds_that_head():
+    import torch
+
+    from cyclecorr.train.module import DescriptorTrainer
+
+    conf = build_config("cpu", [parse_override("model.head.hidden_dim=128"), parse_override("model.pretrained=false"),
+                                parse_override("model.dim=16")])
+    assert conf["model"]["head"] == {"hidden_dim": 128}
+    model = DescriptorTrainer(conf).model
+    assert model.config["head"]["hidden_dim"] == 128
+    convs = [m for m in model.head.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert [(c.in_channels, c.out_channels) for c in convs] == [(model.backbone.out_channels, 128), (128, 16)]
+    with pytest.raises(ValueError, match="model.head.hidden_dim: -1 is out of range"):
+        build_config("cpu", [parse_override("model.head.hidden_dim=-1")])
+    with pytest.raises(ValueError, match="model.head_init: pca sets a single 1x1 convolution head"):
+        build_config("cpu", [parse_override("model.head.hidden_dim=8"), parse_override("model.head_init=pca")])
