@@ -30,3 +30,27 @@ def test_parse_key_value_errors_name_the_option(item, message):
 def test_nested_rejects_empty_parts():
     with pytest.raises(ValueError, match="dotted names"):
         nested("a..b", 1)
+
+
+def test_registry_register_get_list():
+    from cyclecorr.utils import Registry, UnknownNameError
+
+    reg = Registry("widget", hint="(or a path)")
+    assert reg.register("b", 2) == 2
+
+    @reg.register("a")
+    def make():
+        return 1
+
+    assert reg.get("a") is make and reg["b"] == 2 and "a" in reg and list(reg) == ["b", "a"] and len(reg) == 2
+    assert reg.list() == ["a", "b"] and dict(reg.items()) == {"a": make, "b": 2}
+    with pytest.raises(ValueError, match="widget 'a' is already registered"):
+        reg.register("a", 3)
+    assert reg.get("a") is make  # not overwritten
+    with pytest.raises(UnknownNameError, match=r"unknown widget 'c'; registered: a, b \(or a path\)") as info:
+        reg.get("c")
+    assert isinstance(info.value, KeyError) and isinstance(info.value, ValueError)
+    assert str(info.value).startswith("unknown widget")  # not quoted like a KeyError
+    other = reg.copy()
+    other.register("c", 3)
+    assert "c" not in reg

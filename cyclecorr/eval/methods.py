@@ -35,7 +35,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from cyclecorr.utils import check_shape, merge_conf
+from cyclecorr.utils import Registry, check_shape, merge_conf
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -344,14 +344,16 @@ class SiftDescriber:
 # ----------------------------------------------------------------------------------------------
 # registry
 
-_FACTORIES: dict[str, tuple[Callable[..., Any], str]] = {}
+# name -> (factory(device, **options), one-line description); a name ending in "-" is a prefix
+_FACTORIES = Registry("method")
 
 
 def register_method(name: str, description: str) -> Callable:
-    """Register ``factory(device, **options)`` under ``name`` (a prefix when it ends with ``-``)."""
+    """Register ``factory(device, **options)`` under ``name`` (a prefix when it ends with ``-``);
+    a name that is already registered is a ``ValueError``."""
 
     def wrap(factory: Callable[..., Any]) -> Callable[..., Any]:
-        _FACTORIES[name] = (factory, description)
+        _FACTORIES.register(name, (factory, description))  # a taken name is a ValueError
         return factory
 
     return wrap
@@ -410,9 +412,9 @@ def create_method(name_or_path: str | Path, device: str | torch.device = "cpu", 
             raise ValueError(f"checkpoint {path}: takes no options but name, got {sorted(options)}")
         return CheckpointDescriber(path, device, name=None if label is None else str(label))
     if name in _FACTORIES:
-        return _FACTORIES[name][0](device, **options)
+        return _FACTORIES.get(name)[0](device, **options)
     if name.startswith("imagenet-") and len(name) > len("imagenet-"):
-        return _FACTORIES["imagenet-"][0](device, backbone=name[len("imagenet-") :], **options)
+        return _FACTORIES.get("imagenet-")[0](device, backbone=name[len("imagenet-") :], **options)
     if name.endswith((".safetensors", ".ckpt")) or "/" in name or "\\" in name:
         raise FileNotFoundError(f"checkpoint not found: {path}")
     raise ValueError(f"unknown method {name!r}; known: {', '.join(list_methods())} or a checkpoint path")
@@ -425,7 +427,7 @@ def describe_methods() -> dict[str, str]:
     out = {}
     for name in list_methods():
         if name in _FACTORIES:
-            out[name] = _FACTORIES[name][1]
+            out[name] = _FACTORIES.get(name)[1]
         else:
             out[name] = f"untrained ImageNet {name[len('imagenet-'):]} features at stride 8"
     out["imagenet-timm:<name>"] = "untrained ImageNet features of any timm model"

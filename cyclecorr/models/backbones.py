@@ -31,13 +31,16 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from cyclecorr.utils import Registry
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 TF_MEAN = (0.5, 0.5, 0.5)
 TF_STD = (0.5, 0.5, 0.5)
 TIMM_PREFIX = "timm:"
 
-_REGISTRY: dict[str, Callable[..., Backbone]] = {}
+# name -> constructor fn(pretrained=True, weights=None, **kwargs)
+_REGISTRY = Registry("backbone", hint="(or 'timm:<name>' for any timm model)")
 
 
 class Backbone(nn.Module):
@@ -154,16 +157,12 @@ def fuse_to_stride8(features: Sequence[torch.Tensor], factors: Sequence[int]) ->
 
 def register_backbone(fn: Callable[..., Backbone]) -> Callable[..., Backbone]:
     """Register a backbone constructor ``fn(pretrained=True, weights=None, **kwargs)`` under its name."""
-    name = fn.__name__
-    if name in _REGISTRY:
-        raise ValueError(f"backbone {name!r} is already registered")
-    _REGISTRY[name] = fn
-    return fn
+    return _REGISTRY.register(fn.__name__, fn)
 
 
 def list_backbones() -> list[str]:
     """Names of the registered backbones (any timm model is also available as ``timm:<name>``)."""
-    return sorted(_REGISTRY)
+    return _REGISTRY.list()
 
 
 def create_backbone(
@@ -181,11 +180,7 @@ def create_backbone(
     """
     if name.startswith(TIMM_PREFIX):
         return timm_backbone(name[len(TIMM_PREFIX) :], pretrained=pretrained, weights=weights, **kwargs)
-    if name not in _REGISTRY:
-        raise KeyError(
-            f"unknown backbone {name!r}; registered: {list_backbones()} (or 'timm:<name>' for any timm model)"
-        )
-    return _REGISTRY[name](pretrained=pretrained, weights=weights, **kwargs)
+    return _REGISTRY.get(name)(pretrained=pretrained, weights=weights, **kwargs)
 
 
 # ----------------------------------------------------------------------------------------------

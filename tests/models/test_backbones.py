@@ -88,7 +88,7 @@ def test_bad_inputs_are_rejected(bad, error, message, build_cached):
 
 
 def test_register_backbone(monkeypatch):
-    monkeypatch.setattr(bb, "_REGISTRY", dict(bb._REGISTRY))
+    monkeypatch.setattr(bb, "_REGISTRY", bb._REGISTRY.copy())
 
     class Tiny(bb.Backbone):
         def __init__(self):
