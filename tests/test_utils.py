@@ -1,0 +1,56 @@
+"""The shared configuration helpers: one ``KEY=VALUE`` syntax, one registry behaviour."""
+
+from __future__ import annotations
+
+import pytest
+
+from cyclecorr.utils import nested, parse_key_value, parse_override
+
+
+def test_parse_key_value_uses_the_config_yaml_loader():
+    assert parse_key_value("optim.lr=3e-4") == ("optim.lr", 3e-4)
+    assert parse_key_value(" data.size =[96, 128]") == ("data.size", [96, 128])
+    assert parse_key_value("data.root=") == ("data.root", None)
+    assert parse_key_value("a=x=y") == ("a", "x=y")
+    assert parse_key_value('a="1:2"') == ("a", "1:2")
+    assert parse_override("a.b.c=true") == {"a": {"b": {"c": True}}}
+    assert nested("a.b", 3) == {"a": {"b": 3}}
+
+
+@pytest.mark.parametrize(
+    "item, message",
+    [("a.b", "--opt 'a.b' must look like key.sub=value"), ("=3", "no key"),
+     ("a=[1", "--opt a=[1, line 1, column 3: malformed YAML")],
+)
+def test_parse_key_value_errors_name_the_option(item, message):
+    with pytest.raises(ValueError, match=message.replace("[", r"\[")):
+        parse_key_value(item, "--opt")
+
+
+def test_nested_rejects_empty_parts():
+    with pytest.raises(ValueError, match="dotted names"):
+        nested("a..b", 1)
+
+
+def test_registry_register_get_list():
+    from cyclecorr.utils import Registry, UnknownNameError
+
+    reg = Registry("widget", hint="(or a path)")
+    assert reg.register("b", 2) == 2
+
+    @reg.register("a")
+    def make():
+        return 1
+
+    assert reg.get("a") is make and reg["b"] == 2 and "a" in reg and list(reg) == ["b", "a"] and len(reg) == 2
+    assert reg.list() == ["a", "b"] and dict(reg.items()) == {"a": make, "b": 2}
+    with pytest.raises(ValueError, match="widget 'a' is already registered"):
+        reg.register("a", 3)
+    assert reg.get("a") is make  # not overwritten
+    with pytest.raises(UnknownNameError, match=r"unknown widget 'c'; registered: a, b \(or a path\)") as info:
+        reg.get("c")
+    assert isinstance(info.value, KeyError) and isinstance(info.value, ValueError)
+    assert str(info.value).startswith("unknown widget")  # not quoted like a KeyError
+    other = reg.copy()
+    other.register("c", 3)
+    assert "c" not in reg
