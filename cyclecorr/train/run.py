@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -245,7 +246,10 @@ def train(
     )
     if ckpt_path is not None:
         log.info("resuming from %s (step %d)", ckpt_path, start_step)
-    trainer.fit(module, loader, ckpt_path=ckpt_path, weights_only=True)
+    with warnings.catch_warnings():
+        # Lightning cannot see that StepSampler picks up the epoch where the run stopped.
+        warnings.filterwarnings("ignore", message=".*ended before the epoch ended.*")
+        trainer.fit(module, loader, ckpt_path=ckpt_path, weights_only=True)
     if validation is not None and validation.summary is None:  # 0 steps: the start is the model
         validation.finish(trainer, module)
     # The interval checkpoints miss the final steps: save the end state too (all ranks must call).
