@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from cyclecorr.utils import merge_conf
+from cyclecorr.utils import check_output_dir, merge_conf
 
 CACHE_VERSION = 1  # bump when the simulator's output for the same settings changes
 MARKER = "complete.json"  # written last into a finished cache folder
@@ -155,12 +155,9 @@ class Timer:
 # -- folders ------------------------------------------------------------------------------------
 def _writable(folder: Path, what: str) -> None:
     try:
-        folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / f".write-test-{os.getpid()}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as err:
-        raise DemoError(f"cannot write the {what} {folder}: {err.strerror or err}") from None
+        check_output_dir(folder, what)
+    except ValueError as err:
+        raise DemoError(str(err)) from None
 
 
 def prepare_out(out: Path) -> None:

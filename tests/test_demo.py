@@ -158,7 +158,7 @@ def test_half_written_cache_folder_is_rendered_again(tmp_path):
 def test_unwritable_or_foreign_output_folder_gives_a_clear_error(tmp_path, capsys):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
-    with pytest.raises(DemoError, match="cannot write the report folder"):
+    with pytest.raises(DemoError, match="report folder .* cannot be created: .* is a file"):
         prepare_out(blocker / "report")
     with pytest.raises(DemoError, match="is a file"):
         prepare_out(blocker)
@@ -175,6 +175,6 @@ def test_unwritable_or_foreign_output_folder_gives_a_clear_error(tmp_path, capsy
     # the command line: one line naming the folder, exit status 1, before any work
     assert main(["demo", "--tiny", "--out", str(blocker / "report"), "--cache", str(tmp_path / "c")]) == 1
     err = capsys.readouterr().err
-    assert "cannot write the report folder" in err and str(blocker / "report") in err
-    with pytest.raises(DemoError, match="cannot write the cache folder"):
+    assert "report folder" in err and "is a file, not a folder" in err and str(blocker / "report") in err
+    with pytest.raises(DemoError, match="cache folder .* cannot be created: .* is a file"):
         simulate(tiny_conf({"cache": str(blocker / "cache"), "progress": False}), _console()[0])

@@ -264,20 +264,13 @@ class UnorderedImageDataset(Dataset):
             logger.warning("skipping unreadable image: %s", problems[i])
             self.skipped.add(str(self.paths[i]))
         if bad:
-            keep = [i for i in range(len(self.paths)) if problems[i] is None]
-            remap = {old: new for new, old in enumerate(keep)}
-            self.paths = [self.paths[i] for i in keep]
-            if self.mask_paths is not None:
-                self.mask_paths = [self.mask_paths[i] for i in keep]
-            if self.pairs is not None:
-                self.pairs = [(remap[i], remap[j]) for i, j in self.pairs if i in remap and j in remap]
             logger.warning("%d of %d images unreadable in %s", len(bad), len(problems), self.source)
-        self._check_enough_images()
+        self.keep_images([i for i in range(len(self.paths)) if problems[i] is None])
         return len(bad)
 
     def keep_images(self, indices: Sequence[int]) -> None:
-        """Keep only the images at ``indices`` (a validation split holds the others out): their
-        masks with them, and only the pairs between kept images."""
+        """Keep only the images at ``indices`` (a validation split holds the others out, the scan
+        drops unreadable ones): their masks with them, and only the pairs between kept images."""
         keep = [int(i) for i in indices]
         remap = {old: new for new, old in enumerate(keep)}
         self.paths = [self.paths[i] for i in keep]

@@ -282,19 +282,25 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
     """
     from safetensors.torch import load_file
 
-    from cyclecorr.models.backbones import short_list, state_dict_differences
-    from cyclecorr.models.descriptor import DescriptorNet
-
     info = read_checkpoint_info(path)
     path = Path(info["path"])
-    try:
-        model = DescriptorNet(info["config"], pretrained=False)
-    except Exception as e:  # noqa: BLE001 - bad config in a file
-        raise ValueError(f"{path}: cannot build the model from its config {info['config']} ({e})") from e
     try:
         state = load_file(str(path), device="cpu")
     except Exception as e:  # noqa: BLE001 - a header that reads but tensor data that does not
         raise CheckpointError(path, f"tensor data cannot be read ({type(e).__name__}: {e})") from None
+    return _build_with_weights(path, info["config"], state, map_location)
+
+
+def _build_with_weights(path: Path, config: Mapping[str, Any], state: dict[str, torch.Tensor],
+                        map_location: str | torch.device):
+    """The ``DescriptorNet`` of ``config`` with exactly the tensors ``state`` (errors name ``path``)."""
+    from cyclecorr.models.backbones import short_list, state_dict_differences
+    from cyclecorr.models.descriptor import DescriptorNet
+
+    try:
+        model = DescriptorNet(dict(config), pretrained=False)
+    except Exception as e:  # noqa: BLE001 - bad config in a file
+        raise ValueError(f"{path}: cannot build the model from its config {config} ({e})") from e
     missing, unexpected, shapes = state_dict_differences(model.state_dict(), state)
     if missing or unexpected or shapes:
         problems = [f"missing tensors: {short_list(missing, 5)}" if missing else "",
@@ -354,9 +360,6 @@ def model_name(path: str | Path) -> str:
 def _training_checkpoint_model(path: Path, map_location: str | torch.device):
     """A ``DescriptorNet`` from a Lightning checkpoint of ``cyclecorr train``: ``hyper_parameters
     ["conf"]["model"]`` rebuilds the network, the ``state_dict`` entries ``model.*`` are its weights."""
-    from cyclecorr.models.backbones import short_list, state_dict_differences
-    from cyclecorr.models.descriptor import DescriptorNet
-
     ckpt = read_training_checkpoint(path)  # weights_only=True; clear errors naming the file
     hyper = ckpt.get("hyper_parameters") if isinstance(ckpt.get("hyper_parameters"), dict) else {}
     conf = hyper.get("conf") if isinstance(hyper.get("conf"), dict) else {}
@@ -367,18 +370,7 @@ def _training_checkpoint_model(path: Path, map_location: str | torch.device):
     state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
     if not state:
         raise ValueError(f"{path}: the checkpoint's state_dict has no 'model.*' entries")
-    try:
-        model = DescriptorNet(config, pretrained=False)
-    except Exception as e:  # noqa: BLE001 - bad config in a file
-        raise ValueError(f"{path}: cannot build the model from its config {config} ({e})") from e
-    missing, unexpected, shapes = state_dict_differences(model.state_dict(), state)
-    if missing or unexpected or shapes:
-        problems = [f"missing tensors: {short_list(missing, 5)}" if missing else "",
-                    f"unexpected tensors: {short_list(unexpected, 5)}" if unexpected else "",
-                    f"tensors of other shapes: {short_list(shapes, 5)}" if shapes else ""]
-        raise ValueError(f"{path}: tensors do not match the model config; " + "; ".join(p for p in problems if p))
-    model.load_state_dict(state, strict=True)
-    return model.to(map_location).eval()
+    return _build_with_weights(path, config, state, map_location)
 
 
 def load_any(path: str | Path, map_location: str | torch.device = "cpu"):
