@@ -65,3 +65,19 @@ def test_public_entry_points_keep_their_errors(monkeypatch):
     monkeypatch.setattr(ds, "FORMATS", ds.FORMATS.copy())
     ds.register_format("coco2", "cyclecorr.eval.datasets.coco", "COCOKeypoints")
     assert ds.loader_class("coco2") is ds.loader_class("coco")
+
+
+def test_every_loss_is_built_and_names_behave_as_in_the_other_registries():
+    from cyclecorr.losses import LOSSES, create_loss, list_losses
+    from cyclecorr.train.config import build_config
+    from cyclecorr.train.module import loss_conf
+    from cyclecorr.utils import UnknownNameError
+
+    for name in list_losses():
+        conf = build_config(None, [{"loss": {"name": name}}])
+        loss = create_loss(name, loss_conf(conf))
+        assert isinstance(loss, LOSSES.get(name))
+    with pytest.raises(UnknownNameError, match="unknown loss 'nope'; registered: cycle"):
+        create_loss("nope")
+    with pytest.raises(ValueError, match="already registered"):
+        LOSSES.register("cycle", object)

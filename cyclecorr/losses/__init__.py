@@ -5,20 +5,22 @@ from cyclecorr.losses.combined import CombinedLoss
 from cyclecorr.losses.cycle import CycleLoss, quantile_keep_mask
 from cyclecorr.losses.distributional import DistributionalLoss, distributional_errors
 from cyclecorr.losses.identical import IdenticalViewLoss
+from cyclecorr.utils import Registry
 
-LOSSES = {
-    "identical": IdenticalViewLoss,
-    "cycle": CycleLoss,
-    "cycle+identical": CombinedLoss,
-    "distributional": DistributionalLoss,
-}
+LOSSES = Registry("loss")
+LOSSES.register("identical", IdenticalViewLoss)
+LOSSES.register("cycle", CycleLoss)
+LOSSES.register("cycle+identical", CombinedLoss)
+LOSSES.register("distributional", DistributionalLoss)
+
+
+def list_losses() -> list[str]:
+    return LOSSES.list()
 
 
 def create_loss(name: str, conf: dict | None = None, stride: int = 8):
-    """Build the loss registered as ``name`` (one of ``LOSSES``)."""
-    if name not in LOSSES:
-        raise ValueError(f"unknown loss {name!r}; choose one of {sorted(LOSSES)}")
-    return LOSSES[name](conf, stride)
+    """Build the loss registered as ``name`` (``list_losses()``)."""
+    return LOSSES.get(name)(conf, stride)
 
 
 __all__ = [
@@ -29,6 +31,7 @@ __all__ = [
     "IdenticalViewLoss",
     "LossOutput",
     "create_loss",
+    "list_losses",
     "distributional_errors",
     "quantile_keep_mask",
 ]
