@@ -52,6 +52,7 @@ from cyclecorr.data.images import (
     load_image,
     long_side_size,
     resize_long_side,
+    tile_images,
 )
 from cyclecorr.foreground.io import format_sizes, main_size
 from cyclecorr.utils import merge_conf
@@ -204,17 +205,7 @@ class _Sheet:
         items = self.items[:: max(1, int(np.ceil(len(self.items) / self.max_items)))]
         if not items:
             return
-        cols = min(8, len(items))
-        h = max(t.shape[0] for t, _ in items)
-        rows = int(np.ceil(len(items) / cols))
-        sheet = np.full((rows * (h + 4) + 4, cols * (self.width + 4) + 4, 3), 255, np.uint8)
-        for k, (thumb, label) in enumerate(items):
-            r, c = divmod(k, cols)
-            y, x = 4 + r * (h + 4), 4 + c * (self.width + 4)
-            tile = thumb.copy()
-            tile[:14] = (0.4 * tile[:14]).astype(np.uint8)  # darkened strip behind the label
-            cv2.putText(tile, label, (3, 10), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (255, 255, 255), 1, cv2.LINE_AA)
-            sheet[y: y + thumb.shape[0], x: x + self.width] = tile
+        sheet = tile_images([t for t, _ in items], cols=8, gap=4, border=4, labels=[label for _, label in items])
         cv2.imwrite(str(path), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
 
 

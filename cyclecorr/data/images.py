@@ -412,3 +412,26 @@ def to_tensor(image: np.ndarray) -> torch.Tensor:
     if array.dtype == np.bool_:
         return tensor.float()
     return tensor.float()
+
+
+def tile_images(tiles: Sequence[np.ndarray], cols: int, gap: int = 2, border: int = 0,
+                labels: Sequence[str] | None = None) -> np.ndarray:
+    """A contact sheet: ``uint8 (H, W, 3)`` RGB tiles in rows of ``cols`` on white, ``gap`` pixels
+    after each tile and ``border`` before the first; each cell is as large as the largest tile.
+    ``labels``: a short text drawn on a darkened strip at the top of each tile."""
+    if not tiles:
+        raise ValueError("a contact sheet needs at least one image")
+    cols = max(1, min(int(cols), len(tiles)))
+    rows = -(-len(tiles) // cols)
+    h = max(t.shape[0] for t in tiles)
+    w = max(t.shape[1] for t in tiles)
+    sheet = np.full((border + rows * (h + gap), border + cols * (w + gap), 3), 255, np.uint8)
+    for k, tile in enumerate(tiles):
+        r, c = divmod(k, cols)
+        y, x = border + r * (h + gap), border + c * (w + gap)
+        if labels is not None:
+            tile = tile.copy()
+            tile[:14] = (0.4 * tile[:14]).astype(np.uint8)  # darkened strip behind the label
+            cv2.putText(tile, labels[k], (3, 10), cv2.FONT_HERSHEY_SIMPLEX, 0.33, (255, 255, 255), 1, cv2.LINE_AA)
+        sheet[y : y + tile.shape[0], x : x + tile.shape[1]] = tile
+    return sheet

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from cyclecorr.data.images import tile_images
 from cyclecorr.sim.assets import ObjectAsset, builtin_assets, load_obj
 from cyclecorr.sim.keypoints import OUTSIDE, boundary_distance, keypoint_names, mesh_keypoints, visibility
 from cyclecorr.sim.render import Camera, look_at, project
@@ -63,16 +64,7 @@ def _save_mask(path: Path, instance: np.ndarray) -> None:
 
 def contact_sheet(images: Iterable[np.ndarray], path: str | Path, cols: int = 4, max_images: int = 16) -> Path:
     """Tile up to ``max_images`` RGB images ``(H, W, 3)`` uint8 (same size) into one PNG."""
-    images = list(images)[:max_images]
-    if not images:
-        raise ValueError("contact sheet needs at least one image")
-    H, W = images[0].shape[:2]
-    cols = min(cols, len(images))
-    rows = -(-len(images) // cols)
-    sheet = np.full((rows * (H + 2), cols * (W + 2), 3), 255, np.uint8)
-    for k, img in enumerate(images):
-        r, c = divmod(k, cols)
-        sheet[r * (H + 2) : r * (H + 2) + H, c * (W + 2) : c * (W + 2) + W] = img
+    sheet = tile_images(list(images)[:max_images], cols, gap=2)
     path = Path(path)
     _save_png(path, sheet)
     return path
