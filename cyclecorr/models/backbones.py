@@ -31,6 +31,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from cyclecorr.models.weights import load_state_dict_file, load_strict, short_list, state_dict_differences
 from cyclecorr.utils import Registry
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -181,66 +182,6 @@ def create_backbone(
     if name.startswith(TIMM_PREFIX):
         return timm_backbone(name[len(TIMM_PREFIX) :], pretrained=pretrained, weights=weights, **kwargs)
     return _REGISTRY.get(name)(pretrained=pretrained, weights=weights, **kwargs)
-
-
-# ----------------------------------------------------------------------------------------------
-# weight files
-
-
-def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
-    """Read a state dict from ``.safetensors`` or a ``torch.save`` file (never unpickling code).
-
-    A checkpoint dictionary holding the weights under ``state_dict`` or ``model`` is unwrapped.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: weights file not found")
-    try:
-        if path.suffix == ".safetensors":
-            from safetensors.torch import load_file
-
-            sd = load_file(str(path), device="cpu")
-        else:
-            sd = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - re-raised with the file name
-        raise ValueError(f"{path}: cannot read weights ({type(e).__name__}: {e})") from e
-    for key in ("state_dict", "model"):
-        if isinstance(sd, dict) and isinstance(sd.get(key), dict):
-            sd = sd[key]
-    if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
-        raise ValueError(f"{path}: not a state dict (a mapping of names to tensors)")
-    return sd
-
-
-def state_dict_differences(
-    own: dict[str, torch.Tensor], other: dict[str, torch.Tensor]
-) -> tuple[list[str], list[str], list[str]]:
-    """Keys of ``own`` missing from ``other``, keys of ``other`` not in ``own``, and
-    ``"key: file (shape) vs model (shape)"`` for shared keys whose shapes differ (all sorted)."""
-    missing = sorted(set(own) - set(other))
-    unexpected = sorted(set(other) - set(own))
-    shapes = sorted(
-        f"{k}: file {tuple(other[k].shape)} vs model {tuple(own[k].shape)}"
-        for k in set(own) & set(other)
-        if own[k].shape != other[k].shape
-    )
-    return missing, unexpected, shapes
-
-
-def short_list(keys: list[str], limit: int = 8) -> str:
-    """The first ``limit`` keys, comma-separated, with the total when there are more."""
-    return ", ".join(keys[:limit]) + (f" ... ({len(keys)} in all)" if len(keys) > limit else "")
-
-
-def load_strict(module: nn.Module, state_dict: dict[str, torch.Tensor], source: str) -> None:
-    """``load_state_dict(strict=True)`` with an error that lists every missing / unexpected / mis-shaped key."""
-    missing, unexpected, shapes = state_dict_differences(module.state_dict(), state_dict)
-    if missing or unexpected or shapes:
-        parts = [f"{len(missing)} missing: {short_list(missing)}" if missing else "",
-                 f"{len(unexpected)} unexpected: {short_list(unexpected)}" if unexpected else "",
-                 f"{len(shapes)} with other shapes: {short_list(shapes)}" if shapes else ""]
-        raise RuntimeError(f"{source}: weights do not fit {type(module).__name__}; " + "; ".join(p for p in parts if p))
-    module.load_state_dict(state_dict, strict=True)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -491,5 +432,8 @@ __all__ = [
     "efficientnet_lite0_classifier",
     "list_backbones",
     "load_state_dict_file",
+    "load_strict",
     "register_backbone",
+    "short_list",
+    "state_dict_differences",
 ]

@@ -294,20 +294,14 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
 def _build_with_weights(path: Path, config: Mapping[str, Any], state: dict[str, torch.Tensor],
                         map_location: str | torch.device):
     """The ``DescriptorNet`` of ``config`` with exactly the tensors ``state`` (errors name ``path``)."""
-    from cyclecorr.models.backbones import short_list, state_dict_differences
     from cyclecorr.models.descriptor import DescriptorNet
+    from cyclecorr.models.weights import load_strict
 
     try:
         model = DescriptorNet(dict(config), pretrained=False)
     except Exception as e:  # noqa: BLE001 - bad config in a file
         raise ValueError(f"{path}: cannot build the model from its config {config} ({e})") from e
-    missing, unexpected, shapes = state_dict_differences(model.state_dict(), state)
-    if missing or unexpected or shapes:
-        problems = [f"missing tensors: {short_list(missing, 5)}" if missing else "",
-                    f"unexpected tensors: {short_list(unexpected, 5)}" if unexpected else "",
-                    f"tensors of other shapes: {short_list(shapes, 5)}" if shapes else ""]
-        raise ValueError(f"{path}: tensors do not match the model config; " + "; ".join(p for p in problems if p))
-    model.load_state_dict(state, strict=True)
+    load_strict(model, state, f"{path} (model config {dict(config).get('backbone')})", error=ValueError)
     return model.to(map_location).eval()
 
 

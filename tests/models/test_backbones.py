@@ -161,7 +161,7 @@ def test_resnet50_local_weights(tmp_path):
 
     del sd["layer2.0.conv1.weight"]
     torch.save(sd, tmp_path / "broken.pth")
-    with pytest.raises(RuntimeError, match="1 missing: layer2.0.conv1.weight"):
+    with pytest.raises(RuntimeError, match=r"missing tensors \(1\): layer2.0.conv1.weight"):
         create_backbone("resnet50", weights=tmp_path / "broken.pth")
     with pytest.raises(FileNotFoundError, match="not found"):
         create_backbone("resnet50", weights=tmp_path / "absent.pth")
@@ -258,7 +258,7 @@ def test_lite0_weights_argument_and_bad_file(tmp_path):
     sd = _package_state_dict()
     sd.pop("_blocks.5._depthwise_conv.weight")
     torch.save(sd, tmp_path / "lite0_broken.pth")
-    with pytest.raises(RuntimeError, match="missing: blocks.3.0.conv_dw.weight"):
+    with pytest.raises(RuntimeError, match="missing tensors .*: blocks.3.0.conv_dw.weight"):
         create_backbone("efficientnet_lite0", weights=tmp_path / "lite0_broken.pth")
     (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
     with pytest.raises(ValueError, match="junk.pth: cannot read weights"):

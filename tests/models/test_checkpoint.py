@@ -136,17 +136,17 @@ def test_bad_files_raise_clear_errors(tmp_path, trained_like_model):
 
     missing = tmp_path / "missing.safetensors"
     save_file({k: v for k, v in tensors.items() if k != "head.3.weight"}, str(missing), metadata=_metadata(config))
-    with pytest.raises(ValueError, match="missing.safetensors: .*missing tensors: head.3.weight"):
+    with pytest.raises(ValueError, match="missing.safetensors.*missing tensors .*head.3.weight"):
         load_model(missing)
 
     reshaped = tmp_path / "reshaped.safetensors"
     save_file({**tensors, "head.3.bias": torch.zeros(3)}, str(reshaped), metadata=_metadata(config))
-    with pytest.raises(ValueError, match="reshaped.safetensors: .*other shapes: head.3.bias"):
+    with pytest.raises(ValueError, match="reshaped.safetensors.*other shapes .*head.3.bias"):
         load_model(reshaped)
 
     extra = tmp_path / "extra.safetensors"
     save_file({**tensors, "stray": torch.zeros(1)}, str(extra), metadata=_metadata(config))
-    with pytest.raises(ValueError, match="extra.safetensors: .*unexpected tensors: stray"):
+    with pytest.raises(ValueError, match="extra.safetensors.*unexpected tensors .*stray"):
         load_model(extra)
 
     with pytest.raises(TypeError, match="no config dict"):
