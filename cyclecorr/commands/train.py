@@ -41,7 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--recipe", choices=["auto", "none"], default="auto",
                    help="auto (default): a fixed-camera recording trains with its foreground masks and the "
                         "fixed-camera preset (docs/validation.md); none: exactly the given settings")
-    p.add_argument("--resume", default="auto", help="auto (default: continue OUT/checkpoints/last.ckpt), a .ckpt path, or none")
+    p.add_argument("--resume", default="auto",
+                   help="auto (default: continue from the newest valid checkpoint in OUT/checkpoints), a .ckpt path, or none")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config value, e.g. loss.quantile=0.5")
     p.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
 
