@@ -91,11 +91,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
-    from cyclecorr.eval.datasets import load_dataset, loader_class
-    from cyclecorr.eval.matching import evaluate
-    from cyclecorr.eval.methods import create_method
-    from cyclecorr.eval.report import FILES, rich_table, unique_names, write_report
-    from cyclecorr.models.checkpoint import check_model_file
+    from cyclecorr.eval.benchmark import check_model_files, load_benchmark_dataset, run_benchmark
+    from cyclecorr.eval.report import FILES, rich_table, write_report
     from cyclecorr.utils import check_output_dir
 
     if args.list:
@@ -115,71 +112,41 @@ def run(args: argparse.Namespace) -> int:
     if not console.is_terminal:  # pipes and logs: do not squeeze the table to 80 columns
         console = Console(width=160)
     logging.basicConfig(level=logging.ERROR if args.quiet else logging.WARNING, format="%(message)s", stream=sys.stderr)
+
+    def skipped(name: str, message: str) -> None:
+        console.print(f"[red]method {name}: {message}[/red]")
+
     # before any work: an unusable --out, or checkpoint files that cannot load (those are skipped
     # like any failing method, but known before the dataset is read)
     check_output_dir(args.out, "output folder (--out)")
-    failed: dict[str, str] = {}
-    for name in args.method:
-        if Path(name).exists() or name.endswith((".safetensors", ".ckpt")):
-            try:
-                check_model_file(name)
-            except (ValueError, FileNotFoundError) as err:
-                console.print(f"[red]method {name}: skipped: {err}[/red]")
-                failed[name] = str(err)
+    failed = check_model_files(args.method)
+    for name, reason in failed.items():
+        skipped(name, f"skipped: {reason}")
     if len(failed) == len(args.method):
         raise ValueError(f"no method can be evaluated: {'; '.join(failed.values())}")
-    data_opts = {key.replace("-", "_"): value for key, value in data_opt}
-    known = getattr(loader_class(args.format), "default_conf", {})
-    # loaders that sample (pairs, query points) get the seed; those that can cap pairs before the
-    # expensive part (e.g. RGB-D reprojection) get --max-pairs, the others are capped afterwards
-    if "seed" in known:
-        data_opts.setdefault("seed", args.seed)
-    if "max_pairs" in known and args.max_pairs is not None:
-        data_opts.setdefault("max_pairs", args.max_pairs)
-    dataset = load_dataset(args.format, args.data, **data_opts)
-    dataset.limit_pairs(args.max_pairs, args.seed)
+    dataset = load_benchmark_dataset(args.format, args.data, dict(data_opt), args.max_pairs, args.seed)
     console.print(f"{dataset!r}")
     if not dataset.pairs:
         raise ValueError(f"{args.data}: no usable pair: {dataset.why_no_pairs()}")
 
-    methods = []
-    labels = args.name + [None] * (len(args.method) - len(args.name))
-    for name, label in zip(args.method, labels):
-        if name in failed:
-            continue
-        try:
-            method = create_method(name, args.device, **_method_options(method_opt, name))
-            if label is not None:
-                method.name = label
-        except (ValueError, KeyError, FileNotFoundError, RuntimeError, TypeError) as err:
-            # one bad method does not stop the comparison; it is listed in the report
-            console.print(f"[red]method {label or name}: skipped: {err}[/red]")
-            failed[label or name] = str(err)
-            continue
-        methods.append(method)
-    # rows are told apart by name: two models of runs called the same get suffixes
-    for method, unique in zip(methods, unique_names([m.name for m in methods])):
-        method.name = unique
-
-    results = []
-    for method in methods:
-        name = method.name
-        try:
-            result = evaluate(
-                method, dataset, resize=args.resize, cache_bytes=args.cache_mb * 1024**2, progress=not args.no_progress,
-                search=args.search,
-            )
-        except (RuntimeError, ValueError) as err:  # e.g. out of memory, a describer returning bad shapes
-            console.print(f"[red]method {name}: failed during the evaluation: {err}[/red]")
-            failed[name] = f"failed during the evaluation: {err}"
-            continue
+    def done(result) -> None:
         t = result.timing
         console.print(
             f"{result.method}: {result.metrics['num_pairs']} pairs, {result.metrics['num_keypoints']} keypoints, "
             f"{t['total']:.1f} s ({t['describe']:.1f} s in {t['describe_calls']} describe calls, "
             f"{100 * t['fraction_outside_describe']:.0f}% outside)"
         )
-        results.append(result)
+
+    labels = args.name + [None] * (len(args.method) - len(args.name))
+    todo = [(name, label) for name, label in zip(args.method, labels) if name not in failed]
+    bench = run_benchmark(
+        [name for name, _ in todo], dataset, names=[label for _, label in todo], device=args.device,
+        conf={"resize": args.resize, "cache_bytes": args.cache_mb * 1024**2, "search": args.search},
+        progress=not args.no_progress, method_options=lambda name: _method_options(method_opt, name),
+        on_result=done, on_failure=skipped,
+    )
+    failed.update(bench.failed)
+    results = bench.results
     if not results:
         raise ValueError(f"no method could be evaluated: {failed}")
     title = f"{dataset.name} ({args.format})"

@@ -8,15 +8,18 @@ Data flows one way::
     eval.metrics   -> PCK@k, AUC over k = 1..50, normalised pixel error
     eval.report    -> JSON, CSV, markdown table, PNG plot
 
-``evaluate`` (in ``eval.matching``) runs one method on one dataset; the ``cyclecorr evaluate``
-command strings these together for several methods.
+``evaluate`` (in ``eval.matching``) runs one method on one dataset; ``run_benchmark`` (in
+``eval.benchmark``) runs several, names the rows and collects the failures: the ``cyclecorr
+evaluate`` command, the demo and the benchmark scripts call it.
 """
 
+from cyclecorr.eval.benchmark import BenchmarkResults, run_benchmark
 from cyclecorr.eval.datasets import EvalDataset, ImageRecord, PairRecord, SkipLog, load_dataset
 from cyclecorr.eval.matching import EvalResult, evaluate
 from cyclecorr.eval.methods import Describer, SparseDescriber, create_method, list_methods
 
 __all__ = [
+    "BenchmarkResults",
     "Describer",
     "SparseDescriber",
     "EvalDataset",
@@ -28,4 +31,5 @@ __all__ = [
     "evaluate",
     "list_methods",
     "load_dataset",
+    "run_benchmark",
 ]

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -47,11 +48,18 @@ def image_read_errors() -> tuple[type[BaseException], ...]:
 @dataclass(frozen=True)
 class ImageRecord:
     """One image: ``id`` (unique in the dataset), ``path`` and ``size = (H, W)`` in pixels of the
-    image ``load_image`` returns (after a loader-level resize, if any)."""
+    image ``load_image`` returns (after a loader-level resize, if any). ``meta`` holds what the
+    format says about the image beyond that, e.g. ``scene_id`` (COCO files of the simulator)."""
 
     id: str
     path: Path
     size: tuple[int, int]
+    meta: dict = field(default_factory=dict, compare=False, hash=False)
+
+    @property
+    def scene(self):
+        """The image's ``scene_id`` (``None`` where the dataset does not say)."""
+        return self.meta.get("scene_id")
 
 
 @dataclass
@@ -170,8 +178,35 @@ class EvalDataset:
             raise ValueError(f"max_pairs must be positive, got {max_pairs}")
         keep = np.sort(np.random.default_rng(seed).choice(len(self.pairs), size=max_pairs, replace=False))
         self.pairs = [self.pairs[i] for i in keep]
+        self.drop_unused_images()
+
+    def drop_unused_images(self) -> None:
+        """Drop the images no pair uses (the others keep their order)."""
         used = {p.source for p in self.pairs} | {p.target for p in self.pairs}
         self.images = [record for record in self.images if record.id in used]
+
+    def keep_pairs(self, predicate: Callable[[PairRecord], bool]) -> EvalDataset:
+        """Keep the pairs for which ``predicate(pair)`` is true (in their order) and drop the images
+        no pair uses; returns the dataset."""
+        self.pairs = [pair for pair in self.pairs if predicate(pair)]
+        self.drop_unused_images()
+        return self
+
+    def cross_scene(self) -> EvalDataset:
+        """Keep the pairs whose two images have different scene ids (``ImageRecord.scene``): the
+        object moved and the background changed between them. ``ValueError`` if an image of a pair
+        has no scene id. Returns the dataset."""
+        missing = sorted({i for p in self.pairs for i in (p.source, p.target) if self.image(i).scene is None})
+        if missing:
+            shown = ", ".join(missing[:5]) + (", ..." if len(missing) > 5 else "")
+            raise ValueError(f"{self.name}: {len(missing)} image(s) have no scene id ({shown}); cannot tell cross-scene pairs")
+        return self.keep_pairs(lambda p: self.image(p.source).scene != self.image(p.target).scene)
+
+    def one_direction(self) -> EvalDataset:
+        """Keep one direction of each image pair: ``A -> B`` where ``A`` comes before ``B`` in
+        ``images`` (not also ``B -> A``); returns the dataset."""
+        order = {record.id: i for i, record in enumerate(self.images)}
+        return self.keep_pairs(lambda p: order[p.source] < order[p.target])
 
     def why_no_pairs(self) -> str:
         """Why ``pairs`` is empty, for error messages (subclasses say more)."""

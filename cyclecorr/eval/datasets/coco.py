@@ -145,7 +145,8 @@ class COCOKeypoints(EvalDataset):
                     f"file is {size[1]}x{size[0]} but the JSON says {int(declared[1])}x{int(declared[0])}",
                 )
                 continue
-            records[entry["id"]] = ImageRecord(id=str(entry["id"]), path=path, size=size)
+            meta = {"scene_id": entry["scene_id"]} if "scene_id" in entry else {}
+            records[entry["id"]] = ImageRecord(id=str(entry["id"]), path=path, size=size, meta=meta)
         return records
 
     # -- annotations ---------------------------------------------------------------------------
