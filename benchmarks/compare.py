@@ -256,13 +256,9 @@ def cross_scene_coco(path: Path, max_pairs: int | None, seed: int):
     """COCO pairs whose two images come from different scenes (object-pose and background change)."""
     from cyclecorr.eval.datasets import load_dataset
 
-    data = load_dataset("coco", path)  # the file says its pixel origin
-    scene = {r.id: re.search(r"scene-(\d+)", r.path.name).group(1) for r in data.images}
-    data.pairs = [p for p in data.pairs if scene[p.source] != scene[p.target]]
-    if max_pairs is not None and len(data.pairs) > max_pairs:
-        data.limit_pairs(max_pairs, seed)
-    used = {p.source for p in data.pairs} | {p.target for p in data.pairs}
-    data.images = [r for r in data.images if r.id in used]
+    data = load_dataset("coco", path)  # the file says its pixel origin and each image's scene_id
+    data.cross_scene()
+    data.limit_pairs(max_pairs, seed)
     return data
 
 
@@ -452,16 +448,14 @@ def collage_dataset(rgbd_root: Path, a: argparse.Namespace):
 
 # -- evaluation and report ----------------------------------------------------------------------
 def evaluate_all(methods: dict[str, str], dataset, resize: int | None = None) -> list:
-    from cyclecorr.eval import create_method, evaluate
+    from cyclecorr.eval import run_benchmark
 
-    results = []
-    for label, name in methods.items():
-        r = evaluate(create_method(name), dataset, resize=resize, progress=False)
-        r.method = label
-        results.append(r)
+    def done(r) -> None:
         m = r.metrics["keypoints"]
-        log.info("%s: PCK@10 %.3f AUC %.3f (%.0f s)", label, m["pck@10"]["mean"], m["auc"]["mean"], r.timing["total"])
-    return results
+        log.info("%s: PCK@10 %.3f AUC %.3f (%.0f s)", r.method, m["pck@10"]["mean"], m["auc"]["mean"], r.timing["total"])
+
+    return run_benchmark(list(methods.values()), dataset, {"resize": resize}, names=list(methods), progress=False,
+                         strict=True, on_result=done).results
 
 
 def result_table(results: list) -> str:

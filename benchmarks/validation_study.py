@@ -138,7 +138,7 @@ def train_run(run_dir: Path, data: dict[str, Any], loss: str, lr: float, seed: i
 
 
 def evaluate_checkpoints(run_dir: Path, data: dict[str, Any]) -> dict[int, dict[str, float]]:
-    from cyclecorr.eval import create_method, evaluate
+    from cyclecorr.eval import run_benchmark
 
     cache = run_dir / "eval.json"
     results = {int(k): v for k, v in json.loads(cache.read_text()).items()} if cache.exists() else {}
@@ -146,7 +146,7 @@ def evaluate_checkpoints(run_dir: Path, data: dict[str, Any]) -> dict[int, dict[
         step = int(path.stem.split("=")[1])
         if step in results:
             continue
-        r = evaluate(create_method(path), data["test"], resize=data["resize"], progress=False)
+        (r,) = run_benchmark([path], data["test"], {"resize": data["resize"]}, progress=False, strict=True)
         k = r.metrics["keypoints"]
         results[step] = {"pck@10": k["pck@10"]["mean"], "auc": k["auc"]["mean"]}
         cache.write_text(json.dumps(results, indent=1))

@@ -354,7 +354,6 @@ def load_benchmark(conf: dict[str, Any], bench: Path):
     """The benchmark's COCO pairs (cross-scene only by default), capped at ``eval.max_pairs``."""
     from cyclecorr.eval.datasets import load_dataset
 
-    coco = json.loads((bench / "annotations.json").read_text())
     # the loader names each pair without a common visible keypoint; in a sim benchmark that is normal
     eval_log = logging.getLogger("cyclecorr.eval")
     level = eval_log.level
@@ -363,19 +362,15 @@ def load_benchmark(conf: dict[str, Any], bench: Path):
         dataset = load_dataset("coco", bench / "annotations.json")
     finally:
         eval_log.setLevel(level)
-    scene = {str(im["id"]): im["scene_id"] for im in coco["images"]}
     if conf["eval"]["cross_scene"]:
-        dataset.pairs = [p for p in dataset.pairs if scene[p.source] != scene[p.target]]
+        dataset.cross_scene()  # the file gives each image's scene_id
     # one direction per image pair (A -> B, not also B -> A): the two are nearly the same test, and
     # with sources before targets no descriptor image has to wait in the evaluation's cache
-    order = {r.id: i for i, r in enumerate(dataset.images)}
-    dataset.pairs = [p for p in dataset.pairs if order[p.source] < order[p.target]]
-    used = {p.source for p in dataset.pairs} | {p.target for p in dataset.pairs}
-    dataset.images = [r for r in dataset.images if r.id in used]
+    dataset.one_direction()
     dataset.limit_pairs(conf["eval"]["max_pairs"], conf["seed"])
     if not dataset.pairs:
         raise DemoError(f"{bench}: the benchmark has no usable cross-scene pair; render more scenes (sim.bench_scenes)")
-    return dataset, coco
+    return dataset
 
 
 def run_record(run: Path, steps: int) -> dict[str, Any]:
@@ -386,20 +381,18 @@ def run_record(run: Path, steps: int) -> dict[str, Any]:
 
 
 def evaluate_methods(conf: dict[str, Any], dataset, models: dict[str, Path], console, baseline: bool = True) -> list:
-    from cyclecorr.eval import create_method, evaluate
+    from cyclecorr.eval import run_benchmark
 
-    resize = conf["eval"]["resize"] or max(conf["train"]["size"])
     methods = [(conf["eval"]["baseline"], conf["eval"]["baseline"])] if baseline else []
     methods += [(label, str(path)) for label, path in models.items()]
-    results = []
-    for label, name in methods:
-        method = create_method(name, "cpu")
-        method.name = label
-        result = evaluate(method, dataset, resize=resize, progress=conf["progress"])
-        console.print(f"  {label}: {result.metrics['num_pairs']} pairs, {result.metrics['num_keypoints']} keypoints, "
-                      f"{result.timing['total']:.1f} s")
-        results.append(result)
-    return results
+
+    def done(result) -> None:
+        console.print(f"  {result.method}: {result.metrics['num_pairs']} pairs, "
+                      f"{result.metrics['num_keypoints']} keypoints, {result.timing['total']:.1f} s")
+
+    resize = conf["eval"]["resize"] or max(conf["train"]["size"])
+    return run_benchmark([name for _, name in methods], dataset, {"resize": resize}, names=[label for label, _ in methods],
+                         progress=conf["progress"], strict=True, on_result=done).results
 
 
 # -- heatmaps -----------------------------------------------------------------------------------
@@ -660,7 +653,7 @@ def run_demo(conf: dict[str, Any] | None = None, console=None) -> Path:
              "identical-view, last step": iv.parent / "last.safetensors",
              "CCL, last step": ccl.parent / "last.safetensors"}
     with timer.stage("evaluation"):
-        dataset, coco = load_benchmark(conf, data["bench"])
+        dataset = load_benchmark(conf, data["bench"])
         console.print(f"  {dataset!r}")
         results = evaluate_methods(conf, dataset, models, console)
         others = evaluate_methods(conf, dataset, {k: v for k, v in extra.items() if v is not None}, console,
@@ -674,6 +667,7 @@ def run_demo(conf: dict[str, Any] | None = None, console=None) -> Path:
         title = "cross-scene keypoints (simulated benchmark)"
         paths = write_eval_report(results, out / "eval", title=title, extra={"demo": conf})
         shutil.copyfile(paths["plot"], out / "pck.png")
+        coco = json.loads((data["bench"] / "annotations.json").read_text())  # objects per scene, names
         queries = pick_queries(dataset, coco, conf["heatmaps"]["queries"], conf["seed"])
         heat = heatmap_figures(conf, data["bench"], queries, models, out)
         config_dir = out / "configs"

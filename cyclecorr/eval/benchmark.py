@@ -120,6 +120,11 @@ def run_benchmark(
     Returns:
         ``BenchmarkResults``: the results in the order of ``methods`` and ``failed`` (name ->
         reason) for the methods that could not be created (``label or name``) or evaluated.
+
+    Where every row's name is known before the methods are created (a label for each name or
+    path), the methods are created one at a time, right before their evaluation, so only one
+    model is held at once; otherwise all are created first (a model's name comes from its run
+    folder) and then evaluated.
     """
     conf = dict(conf or {})
     if progress is not None:
@@ -135,8 +140,7 @@ def run_benchmark(
         if on_failure is not None:
             on_failure(name, message)
 
-    created = []
-    for method, label in zip(methods, labels):
+    def create(method, label):
         if isinstance(method, (str, Path)):
             name = str(method)
             options = method_options(name) if callable(method_options) else method_options
@@ -147,23 +151,38 @@ def run_benchmark(
                 if strict:
                     raise
                 fail(label or name, str(err), f"skipped: {err}")
-                continue
+                return None
         if label is not None:
             method.name = label
-        created.append(method)
-    # rows are told apart by name: two models of runs called the same get suffixes
-    for method, unique in zip(created, unique_names([m.name for m in created])):
-        method.name = unique
+        return method
 
-    for method in created:
+    def run(method) -> None:
         try:
             result = evaluate(method, dataset, conf)
         except EVALUATE_ERRORS as err:
             if strict:
                 raise
             fail(method.name, f"failed during the evaluation: {err}", f"failed during the evaluation: {err}")
-            continue
+            return
         out.results.append(result)
         if on_result is not None:
             on_result(result)
+
+    # rows are told apart by name: two models of runs called the same get suffixes
+    known = [label if label is not None else None if isinstance(m, (str, Path)) else m.name
+             for m, label in zip(methods, labels)]
+    if all(name is not None for name in known):
+        # every row's name is known up front: create one method at a time (one model in memory)
+        for method, label in zip(methods, unique_names(known)):
+            method = create(method, label)
+            if method is not None:
+                run(method)
+                del method
+        return out
+    # a method's own name is only known once it is created: create all, then name and evaluate
+    created = [m for m in (create(m, label) for m, label in zip(methods, labels)) if m is not None]
+    for method, unique in zip(created, unique_names([m.name for m in created])):
+        method.name = unique
+    for method in created:
+        run(method)
     return out

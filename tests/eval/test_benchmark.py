@@ -126,3 +126,26 @@ def test_cross_scene_needs_scene_ids(tmp_path):
     plain = shifted_dataset(tmp_path)
     with pytest.raises(ValueError, match="no scene id"):
         plain.cross_scene()
+
+
+def test_methods_are_created_one_at_a_time_when_their_rows_are_named(tmp_path, monkeypatch):
+    import cyclecorr.eval.methods as methods
+
+    ds = shifted_dataset(tmp_path)
+    events = []
+    create = methods.create_method
+
+    def spy(name, device, **options):
+        events.append(f"create {name}")
+        return create(name, device, **options)
+
+    monkeypatch.setattr(methods, "create_method", spy)
+    done = lambda r: events.append(f"done {r.method}")  # noqa: E731
+    run_benchmark(["sift", "sift"], ds, names=["a", "b"], progress=False, method_options={"grid_step": 4},
+                  on_result=done)
+    assert events == ["create sift", "done a", "create sift", "done b"]
+    events.clear()
+    # unnamed: a method's own name is known once it exists, so all are created first
+    out = run_benchmark(["sift", "sift"], ds, progress=False, method_options={"grid_step": 4}, on_result=done)
+    assert events == ["create sift", "create sift", "done sift", "done sift-2"]
+    assert [r.method for r in out] == ["sift", "sift-2"]
