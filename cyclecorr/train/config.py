@@ -128,6 +128,10 @@ DEFAULT_CONF: dict[str, Any] = {
         "log_every": 10,  # steps
         "seed": 0,
         "progress_bar": True,
+        # Weights and activations in channels-last memory order: 1.35x faster training steps on a
+        # CPU at 240x320 with EfficientNet-Lite0, same losses up to rounding (benchmarks/README.md,
+        # "Throughput"); the cpu preset turns it on.
+        "channels_last": False,
     },
     # Start from an earlier model (weights only, fresh optimizer; docs/method.md, Pitfalls): a cyclecorr
     # .safetensors checkpoint or a training .ckpt.

@@ -69,6 +69,8 @@ class DescriptorTrainer(pl.LightningModule):
         head = dict(m.get("head") or DescriptorNet.default_conf["head"])
         self.model = create_model(m["backbone"], dim=m["dim"], pretrained=m["pretrained"], weights=m["weights"],
                                   head=head)
+        if conf["trainer"].get("channels_last"):
+            self.model.to(memory_format=torch.channels_last)  # saved weights stay in the standard order
         if m.get("frozen_fraction"):
             freeze_early_layers(self.model, float(m["frozen_fraction"]))
         self.loss_name = conf["loss"]["name"]
