@@ -54,3 +54,22 @@ def test_registry_register_get_list():
     other = reg.copy()
     other.register("c", 3)
     assert "c" not in reg
+
+
+def test_lru_cache_by_count_and_by_bytes():
+    from cyclecorr.utils import LRUCache
+
+    by_count = LRUCache(max_items=2)
+    loads = []
+    for key in ("a", "b", "a", "c", "b"):
+        by_count.get_or_load(key, lambda k=key: loads.append(k) or k.upper())
+    assert loads == ["a", "b", "c", "b"]  # "a" reused, "b" evicted by "c" (a was used more recently)
+    assert list(by_count.items) == ["c", "b"]
+    by_bytes = LRUCache(max_bytes=10, sizeof=len)
+    by_bytes.put("x", "12345")
+    by_bytes.put("y", "123456")  # 11 bytes: the oldest goes
+    assert "x" not in by_bytes and by_bytes.get("y") == "123456" and by_bytes.bytes == 6
+    by_bytes.put("z", "x" * 11)  # larger than the budget: not kept, nothing else either
+    assert len(by_bytes) == 0 and by_bytes.bytes == 0
+    with pytest.raises(ValueError, match="sizeof"):
+        LRUCache(max_bytes=1)

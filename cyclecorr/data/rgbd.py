@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import re
 import warnings
-from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +34,7 @@ import torch.nn.functional as F
 from PIL import Image
 
 from cyclecorr.geometry.reproject import reproject_points
-from cyclecorr.utils import merge_conf
+from cyclecorr.utils import LRUCache, merge_conf
 
 __all__ = [
     "RGBDFrameError",
@@ -428,23 +427,6 @@ def scale_points(points: torch.Tensor | np.ndarray, size_from: tuple[int, int], 
     return (points + 0.5) * scale - 0.5
 
 
-class _LRU:
-    """A tiny least-recently-used cache of per-frame arrays (depth maps, colour images)."""
-
-    def __init__(self, size: int) -> None:
-        self.size, self.items = size, OrderedDict()
-
-    def get(self, key, load):
-        if key in self.items:
-            self.items.move_to_end(key)
-            return self.items[key]
-        value = load()
-        self.items[key] = value
-        if len(self.items) > self.size:
-            self.items.popitem(last=False)
-        return value
-
-
 class RGBDCorrespondenceDataset(torch.utils.data.Dataset):
     """Random frame pairs of an RGB-D folder with ground-truth correspondences, for supervised training.
 
@@ -506,7 +488,7 @@ class RGBDCorrespondenceDataset(torch.utils.data.Dataset):
             )
         self.skipped = list(self.folder.skipped)
         self._bad: set[int] = set()
-        self._cache = _LRU(int(conf["cache_frames"]))
+        self._cache = LRUCache(max_items=int(conf["cache_frames"]))
 
     def __len__(self) -> int:
         return int(self.conf["length"] or len(self.starts))
@@ -517,7 +499,7 @@ class RGBDCorrespondenceDataset(torch.utils.data.Dataset):
         return np.random.default_rng(int(torch.randint(0, 2**62, (1,)).item()))
 
     def _frame(self, index: int) -> tuple[np.ndarray, np.ndarray]:
-        return self._cache.get(index, lambda: (self.folder.color(index), self.folder.depth(index)))
+        return self._cache.get_or_load(index, lambda: (self.folder.color(index), self.folder.depth(index)))
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         if not 0 <= index < len(self):

@@ -31,7 +31,7 @@ interpolation); query points are scaled into it and predictions scaled back
 from __future__ import annotations
 
 import time
-from collections import Counter, OrderedDict, defaultdict
+from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,7 +44,7 @@ from cyclecorr.eval.methods import is_dense
 from cyclecorr.eval.metrics import pixel_errors, summarize
 from cyclecorr.ops.coarse_to_fine import CellBounds, argmax_match_coarse_to_fine, cell_bounds
 from cyclecorr.ops.correspondence import argmax_match, argmax_match_upsampled, sample_descriptors
-from cyclecorr.utils import merge_conf
+from cyclecorr.utils import LRUCache, merge_conf
 
 SEARCHES = ("coarse_to_fine", "implicit", "explicit")
 
@@ -118,40 +118,10 @@ class EvalResult:
         }
 
 
-class _LRU:
-    """Descriptor images by image id, least recently used evicted beyond ``max_bytes``."""
-
-    def __init__(self, max_bytes: int) -> None:
-        self.max_bytes = int(max_bytes)
-        self.items: OrderedDict[str, tuple[Any, int]] = OrderedDict()
-        self.bytes = 0
-
-    def get(self, key: str):
-        if key not in self.items:
-            return None
-        self.items.move_to_end(key)
-        return self.items[key][0]
-
-    def put(self, key: str, value: Any) -> None:
-        if isinstance(value, CoarseFeatures):
-            tensors = value.tensors()
-        else:
-            tensors = value if isinstance(value, tuple) else (value,)
-        size = sum(t.numel() * t.element_size() for t in tensors)
-        if key in self.items:
-            self.bytes -= self.items.pop(key)[1]
-        self.items[key] = (value, size)
-        self.bytes += size
-        while self.bytes > self.max_bytes and len(self.items) > 1:
-            _, (_, freed) = self.items.popitem(last=False)
-            self.bytes -= freed
-        if self.bytes > self.max_bytes:  # a single item over budget is not kept either
-            self.items.clear()
-            self.bytes = 0
-
-    def discard(self, key: str) -> None:
-        if key in self.items:
-            self.bytes -= self.items.pop(key)[1]
+def _nbytes(value: Any) -> int:
+    """Bytes held by a cached descriptor image (``CoarseFeatures`` or tensors)."""
+    tensors = value.tensors() if isinstance(value, CoarseFeatures) else value if isinstance(value, tuple) else (value,)
+    return sum(t.numel() * t.element_size() for t in tensors)
 
 
 def _scaled(points: np.ndarray, scale: tuple[float, float]) -> np.ndarray:
@@ -200,7 +170,7 @@ class _Run:
             raise ValueError(f"search={conf['search']!r}: choose one of {SEARCHES}")
         self.coarse = self.dense and conf["search"] != "explicit" and hasattr(method, "describe_coarse")
         self.device = getattr(method, "device", torch.device("cpu"))
-        self.cache = _LRU(conf["cache_bytes"])
+        self.cache = LRUCache(max_bytes=int(conf["cache_bytes"]), sizeof=_nbytes)
         self.skipped = SkipLog()
         self.bad: set[str] = set()
         self.scales: dict[str, tuple[float, float]] = {}

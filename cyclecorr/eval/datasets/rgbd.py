@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cyclecorr.data.rgbd import _LRU, RGBDFolder, RGBDFrameError, pair_correspondences
+from cyclecorr.data.rgbd import RGBDFolder, RGBDFrameError, pair_correspondences
 from cyclecorr.eval.datasets.base import EvalDataset, ImageRecord, PairRecord
-from cyclecorr.utils import merge_conf
+from cyclecorr.utils import LRUCache, merge_conf
 
 __all__ = ["RGBDPairs", "RGBDPairRecord"]
 
@@ -106,14 +106,14 @@ class RGBDPairs(EvalDataset):
         # Pairs run in source-frame order, so a window of ~2 x the largest gap reuses most decodes;
         # capped to bound memory (a 640x480 frame is ~5 MB as float colour + depth).
         cache = min(2 * max(gaps) + 4, 64)
-        depth_cache, color_cache = _LRU(cache), _LRU(cache)
+        depth_cache, color_cache = LRUCache(max_items=cache), LRUCache(max_items=cache)
         bad: set[int] = set()
 
         def depth(i: int) -> np.ndarray:
-            return depth_cache.get(i, lambda: folder.depth(i))
+            return depth_cache.get_or_load(i, lambda: folder.depth(i))
 
         def color(i: int) -> np.ndarray:
-            return color_cache.get(i, lambda: folder.color(i))
+            return color_cache.get_or_load(i, lambda: folder.color(i))
 
         self.stats = {"candidates": 0, "geometric": 0, "photometric": 0}
         for source, target in sorted(chosen):  # frame order keeps the caches warm
