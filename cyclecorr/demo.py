@@ -430,14 +430,10 @@ def pick_queries(dataset, coco: dict, count: int, seed: int) -> list[dict[str, A
 
 
 def _resized(path: Path, long_side: int) -> tuple[np.ndarray, float]:
-    import cv2
+    from cyclecorr.data.images import load_image, resize_long_side
 
-    from cyclecorr.eval.datasets.base import read_image
-
-    image = read_image(path)
-    scale = long_side / max(image.shape[:2])
-    h, w = round(image.shape[0] * scale), round(image.shape[1] * scale)
-    return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA), scale
+    image = load_image(path)
+    return resize_long_side(image, long_side), long_side / max(image.shape[:2])
 
 
 def heatmap_figures(conf: dict[str, Any], bench: Path, queries: list[dict], models: dict[str, Path],

@@ -205,22 +205,18 @@ def heatmap_figure(model: torch.nn.Module, dataset, resize: int | None):
     import matplotlib
 
     matplotlib.use("Agg")
-    import cv2
     import matplotlib.pyplot as plt
     import torch.nn.functional as F
 
-    from cyclecorr.data.images import to_tensor
+    from cyclecorr.data.images import resize_long_side, to_tensor
 
     pair = dataset.pairs[0]
     src, tgt = dataset.load_image(pair.source), dataset.load_image(pair.target)
-    scale = 1.0
-    if resize:  # as evaluate(resize=...) sees the images
-        scale = resize / max(src.shape[:2])
-        src = cv2.resize(src, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-        tgt = cv2.resize(tgt, None, fx=resize / max(tgt.shape[:2]), fy=resize / max(tgt.shape[:2]),
-                         interpolation=cv2.INTER_AREA)
+    # as evaluate(resize=...) sees the images; pixel centres scale about the corner
+    src_r, tgt_r = resize_long_side(src, resize), resize_long_side(tgt, resize)
+    scale, tscale = src_r.shape[1] / src.shape[1], tgt_r.shape[1] / tgt.shape[1]
+    src, tgt = src_r, tgt_r
     point = (torch.as_tensor(pair.points_source[:1], dtype=torch.float32) + 0.5) * scale - 0.5
-    tscale = resize / max(dataset.image(pair.target).size) if resize else 1.0
     truth = (np.asarray(pair.points_target[0]) + 0.5) * tscale - 0.5
     was_training = model.training
     model.eval()

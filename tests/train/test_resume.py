@@ -4,23 +4,13 @@ from __future__ import annotations
 
 import json
 
-import lightning.pytorch as pl
 import pytest
 import torch
 
 from cyclecorr.models import load_model
 from cyclecorr.train.run import train
 
-from train_helpers import conf_for
-
-
-class Crash(pl.Callback):
-    def __init__(self, at_step: int):
-        self.at_step = at_step
-
-    def on_train_batch_start(self, trainer, module, batch, batch_idx):
-        if trainer.global_step == self.at_step:
-            raise RuntimeError("simulated kill")
+from train_helpers import Crash, conf_for
 
 
 def weights(path):
@@ -46,7 +36,7 @@ def test_killed_run_ends_with_the_weights_of_an_uninterrupted_one(photo_set, uni
     conf = conf_for(photo_set, tmp_path, "trainer.max_steps=6")
     kill_at = 5 if position == "during a write" else 3
     with pytest.raises(RuntimeError, match="simulated kill"):
-        train(conf, resume=None, extra_callbacks=[Crash(kill_at)])
+        train(conf, resume=None, extra_callbacks=[Crash(kill_at, "simulated kill")])
     ckpts = tmp_path / "checkpoints"
     if position == "between step=N.ckpt and last.ckpt":
         (ckpts / "last.ckpt").unlink()  # the kill came before last.ckpt was (first) written

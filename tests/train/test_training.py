@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import os
 import subprocess
 import sys
@@ -16,6 +15,8 @@ from cyclecorr.models import load_model
 from cyclecorr.train.config import build_config, parse_override
 from cyclecorr.train.run import train
 
+from train_helpers import Crash, read_metrics
+
 
 def tiny_conf(data: Path, out: Path, **sets) -> dict:
     overrides = [
@@ -27,14 +28,6 @@ def tiny_conf(data: Path, out: Path, **sets) -> dict:
     conf["data"]["root"] = str(data)
     conf["out"] = str(out)
     return conf
-
-
-def read_metrics(out: Path) -> list[dict[str, str]]:
-    rows = []
-    for path in sorted((out / "csv").glob("version_*/metrics.csv")):
-        with open(path) as f:
-            rows += list(csv.DictReader(f))
-    return rows
 
 
 def column(rows, key):
@@ -76,15 +69,6 @@ def test_cycle_run_from_identical_model_logs_kept_fraction_and_variances(identic
     moved = sum(float((end[k] - start[k]).pow(2).sum()) for k in names) ** 0.5
     size = sum(float(start[k].pow(2).sum()) for k in names) ** 0.5
     assert moved > 1e-3 * size, (moved, size)
-
-
-class Crash(pl.Callback):
-    def __init__(self, at_step: int):
-        self.at_step = at_step
-
-    def on_train_batch_start(self, trainer, module, batch, batch_idx):
-        if trainer.global_step == self.at_step:
-            raise RuntimeError("simulated crash")
 
 
 class Record(pl.Callback):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 
@@ -23,15 +22,7 @@ from cyclecorr.train.validation import (
     summary_sentence,
 )
 
-from train_helpers import conf_for, start_model
-
-
-def metrics(out: Path) -> list[dict[str, str]]:
-    rows = []
-    for path in sorted((out / "csv").glob("version_*/metrics.csv")):
-        with open(path) as f:
-            rows += list(csv.DictReader(f))
-    return rows
+from train_helpers import Crash, conf_for, read_metrics, start_model
 
 
 def same_weights(a: Path, b: Path) -> bool:
@@ -152,7 +143,7 @@ def test_a_run_made_worse_writes_the_start_and_says_so(photo_set, tmp_path):
     assert summary["last"]["value"] < summary["start"]
     assert same_weights(tmp_path / "run" / "model.safetensors", start)
     assert not same_weights(tmp_path / "run" / "last.safetensors", start)
-    logged = [float(r["val/identical"]) for r in metrics(tmp_path / "run") if r.get("val/identical")]
+    logged = [float(r["val/identical"]) for r in read_metrics(tmp_path / "run") if r.get("val/identical")]
     assert len(logged) == 3  # steps 0, 2, 4, in the CSV log
 
 
@@ -178,18 +169,12 @@ def test_early_stop_after_patience(photo_set, tmp_path):
     assert summary["last"]["step"] == 2  # the first validation without improvement stopped it
 
 
-class Crash(pl.Callback):
-    def on_train_batch_start(self, trainer, module, batch, batch_idx):
-        if trainer.global_step == 3:
-            raise RuntimeError("simulated crash")
-
-
 def test_resume_keeps_the_best_so_far(photo_set, tmp_path):
     start = start_model(tmp_path / "start.safetensors")
     conf = conf_for(photo_set, tmp_path / "run", "trainer.max_steps=6", "optim.lr=0.5", f"init={start}",
                     "validation.score=identical")
     with pytest.raises(RuntimeError, match="simulated crash"):
-        train(conf, resume=None, extra_callbacks=[Crash()])
+        train(conf, resume=None, extra_callbacks=[Crash(3)])
     train(conf, resume="auto")
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert [h["step"] for h in summary["history"]] == [0, 2, 4, 6]  # nothing scored twice, nothing lost
@@ -265,7 +250,7 @@ def test_val_keypoints_selects_by_pck_and_logs_it(photo_set, photo_folder, tmp_p
     assert summary["score"] == "pck@10"
     assert all(0.0 <= h["pck@10"] <= 1.0 and "auc" in h for h in summary["history"])
     assert summary["start"] > 0.5  # ImageNet features find a pure shift
-    logged = [float(r["val/pck@10"]) for r in metrics(tmp_path / "run") if r.get("val/pck@10")]
+    logged = [float(r["val/pck@10"]) for r in read_metrics(tmp_path / "run") if r.get("val/pck@10")]
     assert logged == pytest.approx([h["pck@10"] for h in summary["history"]])
     events = EventAccumulator(str(tmp_path / "run" / "tb"), size_guidance={"images": 0})
     events.Reload()

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 
+import lightning.pytorch as pl
 import torch
 
 from cyclecorr.models import create_model, save_model
@@ -26,3 +28,23 @@ def start_model(path: Path) -> Path:
     return save_model(create_model("efficientnet_lite0", dim=64, pretrained=True), path)
 
 
+
+
+def read_metrics(out: Path) -> list[dict[str, str]]:
+    """Every row the CSV logger wrote, over all (re)starts of the run in ``out``."""
+    rows = []
+    for path in sorted((out / "csv").glob("version_*/metrics.csv")):
+        with open(path) as f:
+            rows += list(csv.DictReader(f))
+    return rows
+
+
+class Crash(pl.Callback):
+    """Raises ``RuntimeError(message)`` before step ``at_step``: a killed run."""
+
+    def __init__(self, at_step: int, message: str = "simulated crash"):
+        self.at_step, self.message = at_step, message
+
+    def on_train_batch_start(self, trainer, module, batch, batch_idx):
+        if trainer.global_step == self.at_step:
+            raise RuntimeError(self.message)
