@@ -10,7 +10,7 @@ HELP = (
     "render tabletop scenes with pybullet: unordered RGB training sets, multi-view RGB-D folders, keypoint benchmarks"
 )
 
-DEFAULT_NUM = {"unordered": 200, "multiview": 60, "benchmark": 20}
+DEFAULT_NUM = {"unordered": 200, "multiview": 60, "benchmark": 20, "paper": 500}
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -37,19 +37,23 @@ def _range(text: str) -> tuple[int, int]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "mode",
-        choices=["unordered", "multiview", "benchmark"],
+        choices=["unordered", "multiview", "benchmark", "paper"],
         help="unordered: RGB only, one camera, objects re-arranged per frame; multiview: RGB-D "
-        "frames + poses per scene (7-Scenes layout); benchmark: many scenes with COCO keypoints",
+        "frames + poses per scene (7-Scenes layout); benchmark: many scenes with COCO keypoints; "
+        "paper: the paper's regime, a fixed top-down camera over 12 objects all shuffled every frame "
+        "(train/) and a keypoint test set of other scenes (test/)",
     )
     parser.add_argument("--out", required=True, type=Path, help="output folder")
     parser.add_argument(
         "--num",
         type=int,
         default=None,
-        help="unordered: frames (200); multiview: views per scene (60); benchmark: scenes (20)",
+        help="unordered: frames (200); multiview: views per scene (60); benchmark: scenes (20); "
+        "paper: training frames (500)",
     )
     parser.add_argument("--scenes", type=int, default=2, help="multiview: number of scene folders (2)")
     parser.add_argument("--views", type=int, default=3, help="benchmark: views per scene (3)")
+    parser.add_argument("--test", type=int, default=80, help="paper: test images, one scene each (80)")
     parser.add_argument("--seed", type=int, default=0, help="random seed: same seed, same files")
     parser.add_argument("--size", type=_size, default=(240, 320), metavar="HxW", help="image size (240x320)")
     parser.add_argument("--hfov", type=float, default=60.0, help="horizontal field of view in degrees (60)")
@@ -98,7 +102,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default="orbit",
         help="multiview: smooth orbit (small motion between frames) or random views",
     )
-    parser.add_argument("--keypoints", type=int, default=10, help="benchmark: keypoints per object (10)")
+    parser.add_argument("--keypoints", type=int, default=10, help="benchmark, paper: keypoints per object (10)")
     parser.add_argument("--no-masks", action="store_true", help="benchmark: do not write instance masks")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -123,9 +127,23 @@ def run(args: argparse.Namespace) -> int:
         ]
         if wrong:
             raise ValueError(f"{', '.join(wrong)} only apply to the unordered mode")
+    if args.mode == "paper":
+        wrong = [
+            flag
+            for flag, used in (
+                ("--num-objects", args.num_objects is not None),
+                ("--distractors", args.distractors is not None),
+                ("--only-objects", args.only_objects),
+            )
+            if used
+        ]
+        if wrong:
+            raise ValueError(f"{', '.join(wrong)} do not apply to the paper mode (its scenes are fixed by the mode)")
     assets = [] if args.only_objects else sim_assets.builtin_assets()
     if args.objects is not None:
-        assets += sim_assets.folder_assets(args.objects)
+        # the paper mode takes the first 12 objects: the user's meshes come first there
+        extra = sim_assets.folder_assets(args.objects)
+        assets = extra + assets if args.mode == "paper" else assets + extra
     elif args.only_objects:
         raise ValueError("--only-objects needs --objects DIR")
     if not assets:
@@ -159,6 +177,9 @@ def run(args: argparse.Namespace) -> int:
     elif args.mode == "multiview":
         summary = writers.generate_multiview(args.out, num, scenes=args.scenes, trajectory=args.trajectory, **common)
         frames = num * args.scenes
+    elif args.mode == "paper":
+        summary = writers.generate_paper(args.out, num, test=args.test, num_keypoints=args.keypoints, **common)
+        frames = num + args.test
     else:
         summary = writers.generate_benchmark(
             args.out, num, views=args.views, num_keypoints=args.keypoints, write_masks=not args.no_masks, **common

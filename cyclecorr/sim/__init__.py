@@ -8,7 +8,13 @@ from cyclecorr.sim.assets import ObjectAsset, builtin_assets, folder_assets, loa
 from cyclecorr.sim.keypoints import boundary_distance, mesh_keypoints, visibility
 from cyclecorr.sim.render import Camera, Light, backproject, intrinsics, intrinsics_from_projection, look_at, project
 from cyclecorr.sim.scene import TabletopSim
-from cyclecorr.sim.writers import contact_sheet, generate_benchmark, generate_multiview, generate_unordered
+from cyclecorr.sim.writers import (
+    contact_sheet,
+    generate_benchmark,
+    generate_multiview,
+    generate_paper,
+    generate_unordered,
+)
 
 __all__ = [
     "ObjectAsset",
@@ -29,5 +35,6 @@ __all__ = [
     "generate_unordered",
     "generate_multiview",
     "generate_benchmark",
+    "generate_paper",
     "contact_sheet",
 ]

@@ -32,6 +32,13 @@ default_conf = {
     "num_objects": (3, 6),  # objects per scene (inclusive range)
     "num_distractors": (0, 3),
     "place_radius": 0.2,  # objects are placed within this radius (m) of the table centre
+    # or, when set, in this rectangle [half_x, half_y] (m) around the table centre: each object's
+    # centre lies inside it shrunk by half the object's radius (most of every object inside it)
+    "place_box": None,
+    # every object of the scene on the table in every arrangement (placement retried up to
+    # arrange_tries times; an error when they do not fit): the paper's recording, all objects shuffled
+    "all_objects": False,
+    "arrange_tries": 50,
     "min_gap": 0.005,  # free space between the bounding circles of two objects (m)
     "camera_distance": (0.4, 0.8),  # m from the look-at target
     "camera_elevation": (25.0, 75.0),  # degrees above the table plane
@@ -252,15 +259,28 @@ class TabletopSim:
 
     def rearrange(self, rng: np.random.Generator, num_objects: tuple[int, int] | None = None) -> None:
         """New random resting poses for a random subset of the scene's objects and distractors;
-        the others are parked out of view. Objects do not intersect (bounding circles)."""
+        the others are parked out of view. Objects do not intersect (bounding circles, unless
+        ``min_gap`` < 0). With ``all_objects`` every object is placed (the arrangement is redrawn
+        until all fit)."""
         p, c = self.p, self.conf
-        lo, hi = num_objects or c["num_objects"]
+        lo, hi = (len(self.instances),) * 2 if c["all_objects"] else (num_objects or c["num_objects"])
         n = int(rng.integers(min(lo, len(self.instances)), min(hi, len(self.instances)) + 1))
         chosen = set(rng.choice(len(self.instances), size=n, replace=False).tolist())
-        placed: list[tuple[np.ndarray, float]] = []  # (centre xy, radius)
         hidden = np.array([0.0, 0.0, c["hide_z"]])
-        for k, inst in enumerate(self.instances):
-            pose = self._place(rng, self._vertices(inst.asset), inst.asset.rest_poses, placed) if k in chosen else None
+        for _ in range(c["arrange_tries"] if c["all_objects"] else 1):
+            placed: list[tuple[np.ndarray, float]] = []  # (centre xy, radius)
+            poses = [
+                self._place(rng, self._vertices(inst.asset), inst.asset.rest_poses, placed) if k in chosen else None
+                for k, inst in enumerate(self.instances)
+            ]
+            if not c["all_objects"] or all(pose is not None for pose in poses):
+                break
+        else:
+            raise ValueError(
+                f"{len(self.instances)} objects do not fit in the placement area in {c['arrange_tries']} tries: "
+                "use fewer or smaller objects (object_scale) or a larger place_box / place_radius"
+            )
+        for inst, pose in zip(self.instances, poses, strict=True):
             inst.visible = pose is not None
             inst.position, inst.quaternion = pose if pose is not None else (hidden.copy(), np.array([0.0, 0, 0, 1]))
             p.resetBasePositionAndOrientation(
@@ -278,10 +298,15 @@ class TabletopSim:
         lo, hi = v.min(0), v.max(0)
         centre = (lo[:2] + hi[:2]) / 2
         radius = float(np.linalg.norm(v[:, :2] - centre, axis=1).max())
+        box = self.conf["place_box"]
         for _ in range(tries):
-            r = self.conf["place_radius"] * np.sqrt(rng.uniform())
-            a = rng.uniform(0, 2 * np.pi)
-            xy = np.array([r * np.cos(a), r * np.sin(a)])
+            if box is None:
+                r = self.conf["place_radius"] * np.sqrt(rng.uniform())
+                a = rng.uniform(0, 2 * np.pi)
+                xy = np.array([r * np.cos(a), r * np.sin(a)])
+            else:
+                half = np.maximum(np.asarray(box, dtype=np.float64) - radius / 2, 0.0)
+                xy = rng.uniform(-half, half)
             if all(np.linalg.norm(xy - c) >= radius + rc + self.conf["min_gap"] for c, rc in placed):
                 placed.append((xy, radius))
                 return np.array([xy[0] - centre[0], xy[1] - centre[1], -lo[2] + 1e-4]), q

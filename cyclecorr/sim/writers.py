@@ -34,6 +34,27 @@ SMALL_OBJECTS_CONF = {"num_objects": (1, 3), "object_scale": 0.7, "num_distracto
 TOP_DOWN_HEIGHT = 0.7  # m above the table
 MULTIVIEW_CONF: dict = {}
 BENCHMARK_CONF = {"place_radius": 0.15, "camera_elevation": (20.0, 80.0), "num_distractors": (1, 3)}
+# The paper's recording (generate_paper): one fixed top-down camera over 12 objects that are all on
+# the table in every frame, shuffled between frames; at 0.55 m with a 60 degree field of view the
+# image sees 0.64 m x 0.48 m of table, and objects at 1.3x cover about a third of it.
+PAPER_NUM_OBJECTS = 12
+PAPER_HEIGHT = 0.55
+PAPER_BOX = (0.30, 0.225)  # m, placement rectangle: the visible table area, a little inside the borders
+PAPER_TRAIN_CONF = {**TOP_DOWN_CONF, "all_objects": True, "object_scale": 1.3, "min_gap": 0.0, "place_box": PAPER_BOX}
+# Its test scenes differ in everything but the objects: table and wall textures, light, random subsets
+# of the objects, distractors, overlapping placements (occlusion) and the camera (near top-down,
+# other heights, any rotation about the vertical).
+PAPER_TEST_CONF = {
+    "num_objects": (4, 12),
+    "num_distractors": (1, 4),
+    "object_scale": 1.3,
+    "place_box": PAPER_BOX,
+    "min_gap": -0.02,
+    "camera_distance": (0.45, 0.7),
+    "camera_elevation": (60.0, 85.0),
+    "target_jitter": 0.04,
+    "shadow_prob": 0.3,
+}
 
 
 def _progress(enabled: bool):
@@ -91,6 +112,7 @@ def generate_unordered(
     small_objects: bool = False,
     masks_dir: str | Path | None = None,
     progress: bool = True,
+    top_down_height: float = TOP_DOWN_HEIGHT,
 ) -> dict:
     """One fixed camera (optionally jittered per frame), objects re-arranged every frame.
 
@@ -117,7 +139,7 @@ def generate_unordered(
         sim.new_scene(rng)
         if top_down:
             camera = sim.camera(
-                look_at(np.array([0.0, 0.0, TOP_DOWN_HEIGHT]), np.zeros(3), up=np.array([0.0, 1.0, 0.0]))
+                look_at(np.array([0.0, 0.0, top_down_height]), np.zeros(3), up=np.array([0.0, 1.0, 0.0]))
             )
         else:
             camera = sim.random_camera(rng)
@@ -320,6 +342,7 @@ def generate_benchmark(
     num_keypoints: int = 10,
     write_masks: bool = True,
     progress: bool = True,
+    stream: int | None = None,
 ) -> dict:
     """Many scenes x a few random views, with mesh keypoints in COCO keypoints JSON.
 
@@ -330,7 +353,9 @@ def generate_benchmark(
     tools write them; ``cyclecorr.eval.datasets.coco`` subtracts 0.5 on reading. (Files written
     before carry ``info.pixel_origin = "center"`` and are still read correctly.) The identity of an object across images is its
     category (each object appears at most once per scene), so cross-scene pairs are object-pose
-    changes and same-scene pairs are viewpoint changes.
+    changes and same-scene pairs are viewpoint changes. ``stream`` (optional) gives the scenes a
+    random stream of their own, so a benchmark written beside a training set of the same seed
+    never repeats its scenes.
     """
     if scenes < 1 or views < 1:
         raise ValueError(f"need at least one scene and one view, got scenes={scenes}, views={views}")
@@ -348,7 +373,7 @@ def generate_benchmark(
         task = bar.add_task("sim benchmark", total=scenes * views)
         hi = sim.conf["num_objects"][1]
         for s in range(scenes):
-            rng = np.random.default_rng([seed, s])
+            rng = np.random.default_rng([seed, s] if stream is None else [seed, stream, s])
             subset = np.sort(rng.choice(len(assets), size=min(hi, len(assets)), replace=False)).tolist()
             sim.new_scene(rng, objects=subset)
             for vi in range(views):
@@ -439,3 +464,68 @@ def generate_benchmark(
         "annotations_file": str(out / "annotations.json"),
         "contact_sheet": str(contact),
     }
+
+
+# -- the paper's regime -------------------------------------------------------------------------
+def paper_assets(assets: list[ObjectAsset] | None = None, num: int = PAPER_NUM_OBJECTS) -> list[ObjectAsset]:
+    """The first ``num`` objects of ``assets`` (default: the built-in ones), the flat tray last."""
+    assets = _assets(assets)
+    ordered = [a for a in assets if a.name != "tray"] + [a for a in assets if a.name == "tray"]
+    if len(ordered) < num:
+        raise ValueError(
+            f"the paper mode needs {num} objects, found {len(ordered)} ({', '.join(a.name for a in ordered)}): "
+            "install robosuite's meshes (pip install --no-deps robosuite==1.5.2) or add meshes with --objects DIR"
+        )
+    return ordered[:num]
+
+
+def generate_paper(
+    out: str | Path,
+    num: int = 500,
+    test: int = 80,
+    seed: int = 0,
+    assets: list[ObjectAsset] | None = None,
+    scene_conf: dict | None = None,
+    num_keypoints: int = 10,
+    progress: bool = True,
+) -> dict:
+    """The paper's data regime: an unordered training set from one fixed top-down camera and a
+    keypoint test set of other scenes.
+
+    ``out/train/``: ``num`` frames; the 12 objects (:func:`paper_assets`) are all on the table in
+    every frame, each at a new position and orientation; fixed table, light and camera.
+    ``out/train-masks/`` the true foreground masks (for tests and benchmarks), ``out/train-contact.png``.
+    ``out/test/``: ``test`` images in the benchmark layout (one view per scene, so every pair is a
+    cross-scene pair), each a new scene (``PAPER_TEST_CONF``) with COCO keypoints, half near the
+    object boundaries and half inside. ``out/paper.json`` records the counts.
+    """
+    if num < 2 or test < 2:
+        raise ValueError(f"need at least 2 training frames and 2 test images, got num={num}, test={test}")
+    out = Path(out)
+    objects = paper_assets(assets)
+    size = {k: v for k, v in (scene_conf or {}).items() if k in ("width", "height", "hfov")}
+    train = generate_unordered(
+        out / "train", num, seed=seed, assets=objects, scene_conf={**PAPER_TRAIN_CONF, **(scene_conf or {})},
+        top_down=True, masks_dir=out / "train-masks", progress=progress, top_down_height=PAPER_HEIGHT,
+    )
+    bench = generate_benchmark(
+        out / "test", test, views=1, seed=seed, assets=objects, scene_conf={**PAPER_TEST_CONF, **size},
+        num_keypoints=num_keypoints, progress=progress, stream=2,
+    )
+    summary = {
+        "mode": "paper",
+        "objects": [a.name for a in objects],
+        "train": train["out"],
+        "train_frames": num,
+        "train_masks": train["masks"],
+        "train_contact_sheet": train["contact_sheet"],
+        "mean_foreground_fraction": train["mean_foreground_fraction"],
+        "test": str(out / "test"),
+        "test_images": bench["images"],
+        "test_annotations": bench["annotations"],
+        "test_keypoints_visible": bench["keypoints_visible"],
+        "test_contact_sheet": bench["contact_sheet"],
+        "seed": seed,
+    }
+    (out / "paper.json").write_text(json.dumps(summary, indent=1))
+    return summary
