@@ -299,6 +299,8 @@ class TabletopSim:
         centre = (lo[:2] + hi[:2]) / 2
         radius = float(np.linalg.norm(v[:, :2] - centre, axis=1).max())
         box = self.conf["place_box"]
+        if box is not None and not np.isfinite(radius):
+            return None  # a broken mesh (one of pybullet_data's random meshes has NaN vertices)
         for _ in range(tries):
             if box is None:
                 r = self.conf["place_radius"] * np.sqrt(rng.uniform())

@@ -7,8 +7,9 @@ Unordered images (identical view, cycle, cycle + identical):
   independently (its map is never needed).
 * ``N`` points are sampled in A where the map lands on real pixels of A^ (never on fill), and
   mapped exactly.
-* One backbone forward over the stacked ``[A, A^, B]`` gives stride-8 descriptor maps; the loss
-  is computed on those (the paper trains on the low-resolution maps).
+* One backbone forward over the stacked ``[A, A^, B]`` (``[A, A^]`` for identical view, which
+  never uses B) gives stride-8 descriptor maps; the loss is computed on those (the paper trains
+  on the low-resolution maps).
 
 Given correspondences (``data.kind`` ``correspondences`` or ``rgbd``): the distributional loss from
 A's points to their ground-truth locations in B.
@@ -128,11 +129,15 @@ class DescriptorTrainer(pl.LightningModule):
                 foreground_fraction=self.conf["sampling"]["foreground_fraction"] if mask_a is not None else 0.0,
             )
         n = image_a.shape[0]
-        desc = self.model(torch.cat([a, ahat, b]))
+        # Identical view never looks at B: describing it would cost a third of the step (B is
+        # still drawn and augmented above, so the step's random numbers stay the same). With
+        # BatchNorm in training mode its batch statistics then come from A and A^ alone.
+        uses_b = self.loss_name != "identical"
+        desc = self.model(torch.cat([a, ahat, b] if uses_b else [a, ahat]))
         data = {
             "desc_a": desc[:n],
             "desc_ahat": desc[n : 2 * n],
-            "desc_b": desc[2 * n :],
+            "desc_b": desc[2 * n :] if uses_b else None,
             "points_a": sample.points_a,
             "points_ahat": sample.points_b,
             "valid": sample.valid,

@@ -197,3 +197,20 @@ def test_pairs_format(tmp_path):
     assert c["malformed correspondence file"] == 1
     assert c["missing image file"] == 1 and c["pair with a bad image"] == 1
     assert len(ds.images) == 2
+
+
+def test_skip_log_logs_a_few_per_reason_and_counts_all(caplog):
+    import logging
+
+    from cyclecorr.eval.datasets.base import SkipLog
+
+    log = SkipLog()
+    with caplog.at_level(logging.WARNING):
+        for i in range(40):
+            log.add("no common visible keypoint", f"pair {i}", "none visible in both")
+        log.add("unreadable image", "img.png", "truncated")
+    assert log.counts["no common visible keypoint"] == 40 and len(log.items) == 41
+    lines = [r.getMessage() for r in caplog.records]
+    assert sum("pair" in m for m in lines) == SkipLog.LOG_LIMIT
+    assert sum("counted, not logged" in m for m in lines) == 1
+    assert any("img.png" in m for m in lines)  # another reason is logged on its own

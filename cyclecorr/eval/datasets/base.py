@@ -110,17 +110,28 @@ class SkipLog:
 
     counts: Counter = field(default_factory=Counter)
     items: list[dict] = field(default_factory=list)
+    occurrences: Counter = field(default_factory=Counter, repr=False)  # add() calls per reason
+
+    LOG_LIMIT = 5  # warnings logged per reason
 
     def add(self, reason: str, item: str, message: str = "", count: int = 1) -> None:
-        """Record ``count`` skipped things of kind ``reason`` at ``item`` and log a warning."""
+        """Record ``count`` skipped things of kind ``reason`` at ``item``; the first ``LOG_LIMIT``
+        of each reason are logged as warnings."""
         if count <= 0:
             return
         self.counts[reason] += count
         self.items.append({"reason": reason, "item": str(item), "message": message, "count": int(count)})
-        logger.warning("skipped %s (%s): %s%s", item, reason, message, f" [{count}]" if count > 1 else "")
+        # A test set of many images can skip thousands of pairs for one reason: log a few, count all.
+        self.occurrences[reason] += 1
+        logged = self.occurrences[reason]
+        if logged <= self.LOG_LIMIT:
+            logger.warning("skipped %s (%s): %s%s", item, reason, message, f" [{count}]" if count > 1 else "")
+        if logged == self.LOG_LIMIT:
+            logger.warning("further skips for %r are counted, not logged (the evaluation reports the counts)", reason)
 
     def merge(self, other: SkipLog) -> None:
         self.counts.update(other.counts)
+        self.occurrences.update(other.occurrences)
         self.items.extend(other.items)
 
     def __len__(self) -> int:

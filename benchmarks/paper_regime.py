@@ -1,0 +1,303 @@
+"""CCL against identical view (IV) in the paper's data regime, with the "IV continued" control.
+
+Per seed (the seed fixes the data and the training): ``cyclecorr sim paper`` data (500 frames of a
+fixed top-down camera over 12 objects that are all shuffled every frame; an 80-image test set of
+other scenes), foreground masks estimated from the frames as ``cyclecorr prepare`` does, then the
+runs below at the training size, all evaluated on the test set's cross-scene pairs:
+
+* ``ImageNet`` (untrained features) and ``PCA start`` (the start every run begins from);
+* ``IV (S)``: identical view for S steps from the PCA start;
+* ``IV continued (S + S)``: S more IV steps from IV's last weights: the control, trained exactly as
+  long as the CCL rows and started the same way (weights of ``IV (S)``, a fresh optimizer, as the
+  paper starts CCL);
+* ``CCL from IV (S + S)`` and ``CCL + IV (S + S)``: the paper's two CCL variants from the same weights;
+* further rows from ``--extra`` (``label=loss:KEY=VALUE,...``), e.g. the beyond-the-paper options.
+
+    python benchmarks/paper_regime.py --seeds 0 1 2 --steps 300          # the comparison
+    python benchmarks/paper_regime.py --seeds 0 --steps 300 --plain      # + the plain cpu preset
+    python benchmarks/paper_regime.py --report-only                      # tables from what is done
+
+Everything resumes: data, finished runs (``done.json``) and evaluations (``eval-*.json``) are
+reused, and a killed run continues from its newest checkpoint, so the study can span sittings (run
+the same command again). Results: ``benchmarks/results/<name>/``; the README section between
+``<!-- paper:begin -->`` and ``<!-- paper:end -->``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import shutil
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+BEGIN, END = "<!-- paper:begin -->", "<!-- paper:end -->"
+log = logging.getLogger("paper_regime")
+
+# name -> (label, loss, init run, steps multiple of S, extra overrides); "start" is 0 steps.
+RUNS: dict[str, tuple[str, str, str | None, int, list[str]]] = {
+    "start": ("PCA start", "identical", None, 0, []),
+    "iv": ("IV (S)", "identical", None, 1, []),
+    "iv2": ("IV continued (S + S)", "identical", "iv", 1, []),
+    "ccl": ("CCL from IV (S + S)", "cycle", "iv", 1, []),
+    "cclv": ("CCL + IV (S + S)", "cycle+identical", "iv", 1, []),
+}
+CONTROL = "iv2"
+COMPARED = [("ccl", "iv2"), ("cclv", "iv2"), ("iv2", "iv"), ("iv", "start"), ("ccl", "start")]
+COLUMNS = ["pck@3", "pck@5", "pck@10", "pck@25", "pck@50", "auc", "norm_error"]
+
+
+def make_data(folder: Path, seed: int, a: argparse.Namespace) -> dict[str, Any]:
+    """The paper-mode set of this seed and its estimated masks (reused when present)."""
+    from cyclecorr.foreground import compute_masks, read_mask
+    from cyclecorr.sim import generate_paper
+
+    if not (folder / "paper.json").exists():
+        if folder.exists():
+            shutil.rmtree(folder)  # a half-written set from a killed run
+        h, w = a.size
+        generate_paper(folder, num=a.frames, test=a.test, seed=seed, scene_conf={"height": h, "width": w},
+                       progress=False)
+    masks = folder / "masks-estimated"
+    info = folder / "masks.json"
+    if not info.exists():
+        summary = compute_masks(folder / "train", masks)
+        ious = []
+        for p in sorted((folder / "train").glob("*.png")):
+            est, true = read_mask(masks / p.name), read_mask(folder / "train-masks" / p.name)
+            ious.append(float((est & true).sum() / max((est | true).sum(), 1)))
+        keep = {k: summary[k] for k in ("fixed_camera", "mean_foreground_fraction") if k in summary}
+        info.write_text(json.dumps({**keep, "iou_mean": float(np.mean(ious)), "iou_min": float(np.min(ious))}, indent=1))
+    return {"train": folder / "train", "masks": masks, "test": folder / "test" / "annotations.json",
+            "masks_info": json.loads(info.read_text()), "paper": json.loads((folder / "paper.json").read_text())}
+
+
+def test_set(path: Path, a: argparse.Namespace):
+    from cyclecorr.eval.datasets import load_dataset
+
+    data = load_dataset("coco", path)
+    data.cross_scene()  # one view per scene: every pair is cross-scene already
+    data.limit_pairs(a.max_pairs, 0)
+    return data
+
+
+def run_specs(a: argparse.Namespace, seed: int) -> dict[str, tuple[str, str, str | None, int, list[str], list[str]]]:
+    """name -> (label, loss, init, steps, overrides, presets) for this seed."""
+    recipe = ["cpu", "fixed-camera"]
+    specs = {k: (lab, loss, init, mult * a.steps, list(sets), recipe) for k, (lab, loss, init, mult, sets) in RUNS.items()}
+    if a.plain and seed == a.seeds[0]:
+        plain = ["cpu"]
+        pca = ["model.head_init=pca", "model.freeze_batchnorm=true"]
+        specs["plain-iv"] = ("IV (S), plain cpu preset", "identical", None, a.steps, pca, plain)
+        specs["plain-ccl"] = ("CCL from IV (S + S), plain cpu preset", "cycle", "plain-iv", a.steps, pca, plain)
+    for item in a.extra or []:
+        label, rest = item.split("=", 1)
+        loss, _, sets = rest.partition(":")
+        key = "x-" + "".join(c if c.isalnum() else "-" for c in label.lower()).strip("-")
+        specs[key] = (label, loss, "iv", a.steps, [s for s in sets.split(",") if s], recipe)
+    return specs
+
+
+def train_run(run_dir: Path, spec, data: dict[str, Any], seed: int, a: argparse.Namespace) -> Path:
+    """Train (or resume) one run; returns its folder. ``last.safetensors``: the final weights."""
+    from cyclecorr.train.config import build_config, parse_override
+    from cyclecorr.train.run import train
+
+    label, loss, init, steps, sets, presets = spec
+    if (run_dir / "done.json").exists():
+        return run_dir
+    h, w = a.size
+    overrides = [
+        f"data.size=[{h}, {w}]", f"data.num_workers={a.workers}", f"loss.name={loss}",
+        f"trainer.max_steps={steps}", f"trainer.batches_per_epoch={a.epoch}", "trainer.epochs=1",
+        f"trainer.checkpoint_every={a.every}", "trainer.log_every=10", "trainer.progress_bar=false",
+        f"trainer.seed={seed}", *sets,
+    ]
+    conf = build_config(presets, [parse_override(o) for o in overrides])
+    conf["data"]["root"], conf["data"]["masks"], conf["out"] = str(data["train"]), str(data["masks"]), str(run_dir)
+    if "fixed-camera" not in presets:
+        conf["sampling"]["foreground_fraction"] = 0.0  # plain: masks only serve the validation scores
+    if init is not None:
+        conf["init"] = str(run_dir.parent / init / "last.safetensors")
+    train(conf, resume="auto")
+    if steps == 0:  # the start: validation writes only model.safetensors
+        shutil.copyfile(run_dir / "model.safetensors", run_dir / "last.safetensors")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    (run_dir / "done.json").write_text(json.dumps({"label": label, "steps": steps, "summary": summary}, indent=1))
+    for ckpt in (run_dir / "checkpoints").glob("step=*.ckpt"):
+        ckpt.unlink()  # last.ckpt stays: a longer --steps continues from it
+    return run_dir
+
+
+def evaluate(method, name: str, cache: Path, test) -> dict[str, Any]:
+    """Metrics and per-keypoint pixel errors (for paired intervals) of one model, cached in ``cache``."""
+    from cyclecorr.eval import run_benchmark
+
+    if cache.exists():
+        return json.loads(cache.read_text())
+    (r,) = run_benchmark([method], test, {"resize": None}, names=[name], progress=False, strict=True)
+    diagonals = [float(np.hypot(*test.image(p["target"]).size)) for p in r.pairs]
+    out = {"metrics": {c: r.metrics["keypoints"][c]["mean"] for c in COLUMNS},
+           "pairs": r.metrics["num_pairs"], "keypoints": r.metrics["num_keypoints"],
+           # per keypoint, in the order of the (seeded) pairs: enough to recompute every metric
+           "errors": [round(float(e), 2) for e in np.concatenate(r.errors)],
+           "diagonals": [d for d, e in zip(diagonals, r.errors, strict=True) for _ in range(len(e))]}
+    cache.write_text(json.dumps(out))
+    return out
+
+
+def per_keypoint(result: dict[str, Any]) -> dict[str, np.ndarray]:
+    from cyclecorr.eval.metrics import keypoint_table
+
+    return keypoint_table(np.asarray(result["errors"]), np.asarray(result["diagonals"]))
+
+
+def paired(x: list[float], y: list[float]) -> tuple[float, float]:
+    """Mean and 95% half-width of the per-keypoint difference ``x - y`` (same keypoints)."""
+    d = np.asarray(x) - np.asarray(y)
+    return float(d.mean()), float(1.96 * d.std(ddof=1) / np.sqrt(len(d)))
+
+
+def seed_interval(values: list[float]) -> tuple[float, float]:
+    """Mean and 95% t half-width over seeds (nan for one seed)."""
+    from scipy.stats import t
+
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) < 2:
+        return float(v.mean()), float("nan")
+    return float(v.mean()), float(t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
+
+
+def verdict(mean: float, half: float) -> str:
+    if not np.isfinite(half):
+        return f"{mean:+.3f}"
+    word = ("better" if mean > 0 else "worse") if abs(mean) > half else "not distinguishable"
+    return f"{mean:+.3f} ± {half:.3f} ({word})"
+
+
+def report(results: dict[int, dict[str, dict[str, Any]]], labels: dict[str, str], a: argparse.Namespace) -> str:
+    """The comparison table (mean over the seeds that have each row) and the paired differences."""
+    seeds = sorted(results)
+    names = [n for n in labels if any(n in results[s] for s in seeds)]
+    lines = [f"Test: up to {a.max_pairs} cross-scene pairs of the paper-mode test set per seed; S = {a.steps} "
+             "steps; mean over seeds, ± = 95% interval over seeds.", "",
+             "| row | seeds | " + " | ".join("norm. error" if c == "norm_error" else c.upper() for c in COLUMNS)
+             + " |", "|---|---|" + "---|" * len(COLUMNS)]
+    for n in names:
+        have = [s for s in seeds if n in results[s]]
+        cells = []
+        for c in COLUMNS:
+            m, h = seed_interval([results[s][n]["metrics"][c] for s in have])
+            cells.append(f"{m:.3f}" + (f" ± {h:.3f}" if np.isfinite(h) else ""))
+        lines.append(f"| {labels[n]} | {len(have)} | " + " | ".join(cells) + " |")
+    lines += ["", "Paired differences, row − reference: per seed over the same keypoints (95% interval); "
+              "`all`: the per-seed differences, 95% interval over seeds.", "",
+              "| comparison | seed | AUC | PCK@5 | PCK@50 |", "|---|---|---|---|---|"]
+    pairs = [(x, y) for x, y in COMPARED if x in names and y in names]
+    pairs += [(n, CONTROL) for n in names if n.startswith(("x-", "plain-ccl")) and CONTROL in names]
+    for x, y in pairs:
+        diffs = []
+        for s in seeds:
+            if x not in results[s] or y not in results[s]:
+                continue
+            px, py = per_keypoint(results[s][x]), per_keypoint(results[s][y])
+            if len(px["auc"]) != len(py["auc"]):
+                continue
+            d = [paired(px[c], py[c]) for c in ("auc", "pck@5", "pck@50")]
+            diffs.append([m for m, _ in d])
+            lines.append(f"| {labels[x]} − {labels[y]} | {s} | " + " | ".join(verdict(*v) for v in d) + " |")
+        if len(diffs) > 1:
+            cols = np.asarray(diffs).T
+            lines.append(f"| {labels[x]} − {labels[y]} | all | " + " | ".join(verdict(*seed_interval(list(c)))
+                                                                            for c in cols) + " |")
+    return "\n".join(lines)
+
+
+def update_readme(body: str) -> None:
+    readme = ROOT / "benchmarks" / "README.md"
+    text = readme.read_text()
+    block = f"{BEGIN}\n{body}\n{END}"
+    text = (text.split(BEGIN, 1)[0] + block + text.split(END, 1)[1]) if BEGIN in text else text + "\n" + block + "\n"
+    readme.write_text(text)
+
+
+def _size(text: str) -> tuple[int, int]:
+    h, w = (int(v) for v in text.lower().split("x"))
+    return h, w
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--name", default="paper_regime")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--steps", type=int, default=300, help="S: steps of IV, and of each run started from it")
+    p.add_argument("--size", type=_size, default=(240, 320), help="rendering and training size HxW")
+    p.add_argument("--frames", type=int, default=500)
+    p.add_argument("--test", type=int, default=80)
+    p.add_argument("--max-pairs", type=int, default=400, help="test pairs per seed (seeded sample)")
+    p.add_argument("--every", type=int, default=100, help="checkpoint and validation interval (steps)")
+    p.add_argument("--epoch", type=int, default=100, help="trainer.batches_per_epoch")
+    p.add_argument("--workers", type=int, default=1, help="data.num_workers")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--plain", action="store_true", help="also IV and CCL with the plain cpu preset (first seed)")
+    p.add_argument("--extra", nargs="*", metavar="LABEL=LOSS:KEY=VALUE,...", help="more rows started from IV (S)")
+    p.add_argument("--only", nargs="*", help="train only these runs (names as in the results folder)")
+    p.add_argument("--report-only", action="store_true")
+    p.add_argument("--no-readme", action="store_true")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    for noisy in ("lightning", "lightning.pytorch", "lightning.fabric"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", ".*does not have many workers.*")
+    import torch
+
+    torch.set_num_threads(a.threads)
+    out = RESULTS / a.name
+    summary_path = out / "summary.json"  # committed: the results of every seed and run done so far
+    saved = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    results: dict[int, dict[str, dict[str, Any]]] = {int(k): v for k, v in saved.get("results", {}).items()}
+    labels: dict[str, str] = {"imagenet": "ImageNet features (untrained)", **saved.get("labels", {})}
+
+    def save() -> None:
+        summary_path.write_text(json.dumps({"args": {k: v for k, v in vars(a).items() if k != "report_only"},
+                                            "labels": labels, "results": results}))
+        (out / "table.md").write_text(report(results, labels, a) + "\n")
+
+    for seed in a.seeds:
+        sdir = out / f"seed{seed}"
+        sdir.mkdir(parents=True, exist_ok=True)
+        results.setdefault(seed, {})
+        specs = run_specs(a, seed)
+        labels.update({k: v[0] for k, v in specs.items()})
+        if a.report_only:
+            continue
+        data = make_data(out / "data" / f"seed{seed}-{a.size[0]}x{a.size[1]}", seed, a)
+        (sdir / "data.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in data.items()},
+                                                   indent=1))
+        test = test_set(data["test"], a)
+        results[seed]["imagenet"] = evaluate("imagenet-efficientnet_lite0", "imagenet", sdir / "eval-imagenet.json", test)
+        save()
+        for name, spec in specs.items():
+            if a.only and name not in a.only and spec[3] > 0:
+                continue
+            run_dir = train_run(sdir / "runs" / name, spec, data, seed, a)
+            results[seed][name] = evaluate(run_dir / "last.safetensors", name, sdir / f"eval-{name}.json", test)
+            m = results[seed][name]["metrics"]
+            log.info("seed %d %s: PCK@10 %.3f AUC %.3f", seed, spec[0], m["pck@10"], m["auc"])
+            save()
+    save()
+    body = report(results, labels, a)
+    print(body)
+    if not a.no_readme:
+        update_readme(body)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
