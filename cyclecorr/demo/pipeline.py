@@ -1,0 +1,319 @@
+"""The demo's pipeline: simulate (cached), train identical view then CCL, evaluate.
+
+The data are cached under ``cache`` in folders named by their settings and a hash of them
+(:func:`cache_key`), so a changed setting regenerates and a second run reuses them. A folder
+counts as complete only with its ``complete.json`` marker (written last, after an atomic rename
+from a ``.partial`` folder); one without it is removed and rendered again (:func:`cached`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from cyclecorr.demo.conf import DemoError
+from cyclecorr.utils import check_output_dir
+
+if TYPE_CHECKING:
+    import lightning.pytorch as pl
+    from rich.console import Console
+    from rich.progress import Progress
+
+    from cyclecorr.eval.datasets import EvalDataset
+    from cyclecorr.eval.matching import EvalResult
+    from cyclecorr.sim import ObjectAsset
+
+CACHE_VERSION = 1  # bump when the simulator's output for the same settings changes
+MARKER = "complete.json"  # written last into a finished cache folder
+OUT_MARKER = ".cyclecorr-demo"  # identifies a demo report folder (safe to overwrite)
+
+# The paper's CCL settings; the demo checks that the resolved configuration keeps them.
+PAPER_CCL = {"temperature": 0.03, "quantile": 0.35, "quantile_drop": True, "variance_scaling": True}
+
+
+def default_cache() -> Path:
+    """``$XDG_CACHE_HOME/cyclecorr/demo``, else ``~/.cache/cyclecorr/demo``."""
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "cyclecorr" / "demo"
+
+
+# -- timing -------------------------------------------------------------------------------------
+def _cpu_seconds() -> float:
+    """CPU time (user + sys) of this process and its finished children (e.g. data-loader workers)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+class Timer:
+    """Wall and CPU seconds per named stage."""
+
+    def __init__(self) -> None:
+        self.stages: dict[str, dict[str, float]] = {}
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        wall, cpu = time.perf_counter(), _cpu_seconds()
+        try:
+            yield
+        finally:
+            self.stages[name] = {"wall_s": time.perf_counter() - wall, "cpu_s": _cpu_seconds() - cpu}
+
+    def total(self) -> dict[str, float]:
+        return {k: sum(s[k] for s in self.stages.values()) for k in ("wall_s", "cpu_s")}
+
+
+# -- folders ------------------------------------------------------------------------------------
+def _writable(folder: Path, what: str) -> None:
+    try:
+        check_output_dir(folder, what)
+    except ValueError as err:
+        raise DemoError(str(err)) from None
+
+
+def prepare_out(out: Path) -> None:
+    """Make ``out`` a writable demo folder; refuse a non-empty folder that is not an earlier demo."""
+    if out.exists() and not out.is_dir():
+        raise DemoError(f"the report folder {out} is a file, not a folder: choose another --out")
+    if out.is_dir() and any(out.iterdir()) and not (out / OUT_MARKER).exists():
+        raise DemoError(
+            f"the report folder {out} is not empty and holds no earlier demo report ({OUT_MARKER} missing): "
+            "choose another --out or empty it"
+        )
+    _writable(out, "report folder")
+    (out / OUT_MARKER).write_text("cyclecorr demo report folder: `cyclecorr demo` may overwrite it\n")
+
+
+def cache_key(kind: str, settings: dict[str, Any]) -> str:
+    """Folder name for ``settings``: readable parts and a hash of everything."""
+    blob = json.dumps({"kind": kind, "version": CACHE_VERSION, **settings}, sort_keys=True, default=str)
+    digest = hashlib.sha1(blob.encode()).hexdigest()[:10]
+    h, w = settings["size"]
+    count = settings.get("frames", settings.get("scenes"))
+    return f"{kind}-{count}-{h}x{w}-seed{settings['seed']}-{digest}"
+
+
+def cached(cache: Path, kind: str, settings: dict[str, Any], build: Callable[[Path], dict[str, Any]],
+           console: Console) -> tuple[Path, bool]:
+    """The complete cache folder for ``settings``, built with ``build(folder)`` when needed.
+
+    Returns ``(folder, reused)``. ``build`` writes into a ``.partial`` folder that is renamed only
+    after it returns, and the marker (the settings) is written last, so a killed run never leaves a
+    folder that passes for complete. A folder without its marker, or whose marker disagrees with
+    the settings, is removed and rebuilt (and the reason printed).
+    """
+    folder = cache / cache_key(kind, settings)
+    marker = folder / MARKER
+    if folder.exists():
+        try:
+            recorded = json.loads(marker.read_text())
+            if recorded.get("settings") == json.loads(json.dumps(settings, default=str)):
+                console.print(f"  reusing cached {kind} data: {folder}")
+                return folder, True
+            reason = "its marker records other settings"
+        except FileNotFoundError:
+            reason = f"no {MARKER}: an interrupted or corrupt earlier run"
+        except (OSError, ValueError) as err:
+            reason = f"unreadable {MARKER} ({err})"
+        console.print(f"  [yellow]cache folder {folder} is incomplete ({reason}): rendering it again[/yellow]")
+        shutil.rmtree(folder)
+    partial = folder.with_name(folder.name + ".partial")
+    if partial.exists():
+        shutil.rmtree(partial)
+    partial.mkdir(parents=True)
+    summary = build(partial)
+    (partial / MARKER).write_text(json.dumps({"settings": settings, "summary": summary}, indent=2, default=str))
+    os.replace(partial, folder)
+    return folder, False
+
+
+# -- stages -------------------------------------------------------------------------------------
+def _require_simulator() -> list[ObjectAsset]:
+    try:
+        import pybullet  # noqa: F401
+    except ImportError:
+        raise DemoError(
+            "the demo renders its data with the simulator, which needs pybullet: pip install pybullet "
+            "(or pip install 'cyclecorr[sim]')"
+        ) from None
+    from cyclecorr.sim import builtin_assets
+
+    assets = builtin_assets()
+    if not assets:
+        raise DemoError("the simulator found no object meshes (pybullet_data missing?)")
+    return assets
+
+
+def simulate(conf: dict[str, Any], console: Console) -> dict[str, Any]:
+    """Render (or reuse) the training frames and the benchmark; returns their folders and summaries."""
+    from cyclecorr.sim import generate_benchmark, generate_unordered
+
+    assets = _require_simulator()
+    s, seed = conf["sim"], conf["seed"]
+    cache = Path(conf["cache"]) if conf["cache"] else default_cache()
+    _writable(cache, "cache folder")
+    names = [a.name for a in assets]
+    train_settings = {"frames": s["train_frames"], "size": list(s["train_size"]), "jitter": s["jitter"], "seed": seed,
+                      "objects": names}
+    bench_settings = {"scenes": s["bench_scenes"], "views": s["bench_views"], "size": list(s["bench_size"]),
+                      "keypoints": s["keypoints"], "seed": seed + 1000, "objects": names}
+
+    def build_train(folder: Path) -> dict:
+        h, w = s["train_size"]
+        return generate_unordered(folder / "frames", s["train_frames"], seed=seed, assets=assets,
+                                  scene_conf={"height": h, "width": w}, jitter=s["jitter"], progress=conf["progress"])
+
+    def build_bench(folder: Path) -> dict:
+        h, w = s["bench_size"]
+        return generate_benchmark(folder, s["bench_scenes"], views=s["bench_views"], seed=seed + 1000, assets=assets,
+                                  scene_conf={"height": h, "width": w}, num_keypoints=s["keypoints"], write_masks=False,
+                                  progress=conf["progress"])
+
+    train_dir, train_reused = cached(cache, "train", train_settings, build_train, console)
+    bench_dir, bench_reused = cached(cache, "bench", bench_settings, build_bench, console)
+    frames = train_dir / "frames"
+    num = len(list(frames.glob("*.png")))
+    if num != s["train_frames"]:  # a marker with missing files: do not train on a damaged set silently
+        raise DemoError(f"{frames}: {num} frames but {s['train_frames']} expected; delete {train_dir} to render it again")
+    return {"train": frames, "train_reused": train_reused, "bench": bench_dir, "bench_reused": bench_reused,
+            "objects": names}
+
+
+def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init: Path | None) -> dict[str, Any]:
+    """The ``cyclecorr.train`` configuration of one demo run."""
+    from cyclecorr.train.config import build_config
+    from cyclecorr.utils import nested, parse_override
+
+    t = conf["train"]
+    steps = t["steps_identical"] if loss == "identical" else t["steps_cycle"]
+    if steps < 1:
+        raise DemoError(f"train.steps_{'identical' if loss == 'identical' else 'cycle'} must be at least 1, got {steps}")
+    values = {
+        "data.root": str(frames), "data.size": list(t["size"]), "data.num_workers": t["num_workers"],
+        "loss.name": loss, "sampling.num_points": t["num_points"],
+        "trainer.batch_size": t["batch_size"], "trainer.max_steps": steps, "trainer.batches_per_epoch": steps,
+        "trainer.epochs": 1, "trainer.checkpoint_every": max(1, steps // max(1, t["validations"])),
+        "trainer.log_every": max(1, min(5, steps)), "trainer.progress_bar": False, "trainer.seed": conf["seed"],
+        "out": str(out), "init": str(init) if init else None,
+        "model.head_init": t["head_init"], "model.freeze_batchnorm": t["freeze_batchnorm"],
+        "validation.save_models": True,  # the report evaluates the start and the last model too
+    }
+    overrides = [nested(k, v) for k, v in values.items()] + [parse_override(o) for o in t["overrides"]]
+    resolved = build_config(t["preset"], overrides)
+    if loss == "cycle":
+        changed = {k: resolved["loss"][k] for k, v in PAPER_CCL.items() if resolved["loss"][k] != v}
+        if changed:
+            logging.getLogger("cyclecorr.demo").warning("CCL runs with non-paper loss settings: %s", changed)
+    return resolved
+
+
+def _rich_steps(progress: Progress, description: str, total: int) -> pl.Callback:
+    """A Lightning callback: a rich progress bar over the training steps with the latest loss."""
+    import lightning.pytorch as pl
+
+    class RichSteps(pl.Callback):
+        def on_train_start(self, trainer, module) -> None:
+            self.task = progress.add_task(description, total=total)
+
+        def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
+            loss = trainer.callback_metrics.get("train/loss")
+            text = description if loss is None else f"{description} (loss {float(loss):.2f} px)"
+            progress.update(self.task, completed=trainer.global_step, description=text)
+
+    return RichSteps()
+
+
+@contextmanager
+def _quiet_lightning() -> Iterator[None]:
+    """Lightning's banner lines and hints would drown the demo's own output."""
+    loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric", "lightning")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.WARNING)
+    with warnings.catch_warnings():
+        for text in (".*does not have many workers.*", ".*weights_only.*", ".*TensorBoard.*", ".*LeafSpec.*",
+                     ".*is smaller than the logging interval.*", ".*Checkpoint directory.*"):
+            warnings.filterwarnings("ignore", message=text)
+        try:
+            yield
+        finally:
+            for lg, level in zip(loggers, levels):
+                lg.setLevel(level)
+
+
+def train_model(conf: dict[str, Any], train_conf: dict[str, Any], description: str, console: Console) -> Path:
+    """One training run with a rich progress bar; an earlier demo's run in the same folder is removed first."""
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    from cyclecorr.train.run import train
+
+    out = Path(train_conf["out"])
+    if out.exists():  # inside our own report folder: an earlier demo's run, never resumed
+        shutil.rmtree(out)
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TimeRemainingColumn())
+    with Progress(*columns, console=console, disable=not conf["progress"]) as progress, _quiet_lightning():
+        steps = train_conf["trainer"]["max_steps"]
+        return train(train_conf, resume=None, extra_callbacks=[_rich_steps(progress, description, steps)])
+
+
+def load_benchmark(conf: dict[str, Any], bench: Path) -> EvalDataset:
+    """The benchmark's COCO pairs (cross-scene only by default), capped at ``eval.max_pairs``."""
+    from cyclecorr.eval.datasets import load_dataset
+
+    # the loader names each pair without a common visible keypoint; in a sim benchmark that is normal
+    eval_log = logging.getLogger("cyclecorr.eval")
+    level = eval_log.level
+    eval_log.setLevel(logging.ERROR)
+    try:
+        dataset = load_dataset("coco", bench / "annotations.json")
+    finally:
+        eval_log.setLevel(level)
+    if conf["eval"]["cross_scene"]:
+        dataset.cross_scene()  # the file gives each image's scene_id
+    # one direction per image pair (A -> B, not also B -> A): the two are nearly the same test, and
+    # with sources before targets no descriptor image has to wait in the evaluation's cache
+    dataset.one_direction()
+    dataset.limit_pairs(conf["eval"]["max_pairs"], conf["seed"])
+    if not dataset.pairs:
+        raise DemoError(f"{bench}: the benchmark has no usable cross-scene pair; render more scenes (sim.bench_scenes)")
+    return dataset
+
+
+def run_record(run: Path, steps: int) -> dict[str, Any]:
+    """What a demo training run's validation says (``summary.json``) and its start model."""
+    summary = json.loads((run / "summary.json").read_text())
+    start = run / "validation" / "step=0.safetensors"
+    return {"summary": summary, "steps": steps, "start_model": start if start.is_file() else None}
+
+
+def evaluate_methods(conf: dict[str, Any], dataset: EvalDataset, models: dict[str, Path], console: Console,
+                     baseline: bool = True) -> list[EvalResult]:
+    """The baseline (unless ``baseline=False``) and each model on ``dataset``, at the demo's resolution."""
+    from cyclecorr.eval import run_benchmark
+
+    methods = [(conf["eval"]["baseline"], conf["eval"]["baseline"])] if baseline else []
+    methods += [(label, str(path)) for label, path in models.items()]
+
+    def done(result: EvalResult) -> None:
+        console.print(f"  {result.method}: {result.metrics['num_pairs']} pairs, "
+                      f"{result.metrics['num_keypoints']} keypoints, {result.timing['total']:.1f} s")
+
+    resize = conf["eval"]["resize"] or max(conf["train"]["size"])
+    return run_benchmark([name for _, name in methods], dataset, {"resize": resize}, names=[label for label, _ in methods],
+                         progress=conf["progress"], strict=True, on_result=done).results
