@@ -1,4 +1,5 @@
-"""Geometry: 3x3 pixel maps, paired augmentation with known geometry (and reprojection, see reproject.py)."""
+"""Geometry: 3x3 pixel maps, paired augmentation with known geometry (and reprojection, see reproject.py;
+numpy image warps, see warp.py)."""
 
 from cyclecorr.geometry.augment import AugmentedView, KeypointSample, PairAugmentation, sample_keypoints
 from cyclecorr.geometry.homography import (

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cyclecorr.data.sim_layout import FIRST_DISTRACTOR_ID
 from cyclecorr.sim.assets import (
     ObjectAsset,
     distractor_meshes,
@@ -311,7 +312,7 @@ class TabletopSim:
         for inst in self.instances:
             lut[inst.body + 1] = inst.instance_id
         for k, body in enumerate(self.distractor_bodies):
-            lut[body + 1] = 1000 + k
+            lut[body + 1] = FIRST_DISTRACTOR_ID + k
         out["instance"] = lut[seg + 1]
         return out
 

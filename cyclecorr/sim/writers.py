@@ -2,7 +2,8 @@
 
 Every generator takes a ``seed``; scene ``s`` draws from ``numpy.random.default_rng([seed, s, ...])``
 so the same seed gives byte-identical files, and scene ``s`` does not depend on how many scenes
-were asked for. Folder layouts are described in ``docs/sim.md``.
+were asked for. Folder layouts are described in ``docs/sim.md``; the names of their files are those of
+``cyclecorr.data.sim_layout``, where the readers of these folders find them too.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from cyclecorr.data import sim_layout
 from cyclecorr.data.images import tile_images
 from cyclecorr.sim.assets import ObjectAsset, builtin_assets, load_obj
 from cyclecorr.sim.keypoints import OUTSIDE, boundary_distance, keypoint_names, mesh_keypoints, visibility
@@ -197,7 +199,7 @@ def generate_multiview(
         for s in range(scenes):
             rng = np.random.default_rng([seed, s])
             sim.new_scene(rng)
-            folder = out / f"scene-{s:03d}"
+            folder = out / sim_layout.scene_folder_name(s)
             folder.mkdir(exist_ok=True)
             if trajectory == "orbit":
                 cams = orbit_cameras(sim, rng, views)
@@ -206,13 +208,13 @@ def generate_multiview(
             for i, cam in enumerate(cams):
                 frame = sim.render(cam)
                 write_rgbd_frame(folder, i, frame["rgb"], frame["depth"], cam.T_wc, K=cam.K if i == 0 else None)
-                _save_mask(folder / f"frame-{i:06d}.mask.png", frame["instance"])
+                _save_mask(folder / sim_layout.mask_name(i), frame["instance"])
                 if i == 0 and len(sheet) < 16:
                     sheet.append(frame["rgb"])
                 bar.advance(task)
             meta = {
                 "objects": sim.object_poses(),
-                "distractor_instance_ids": [1000 + k for k in range(len(sim.distractor_bodies))],
+                "distractor_instance_ids": [sim_layout.FIRST_DISTRACTOR_ID + k for k in range(len(sim.distractor_bodies))],
                 "width": sim.conf["width"],
                 "height": sim.conf["height"],
                 "K": sim.K.tolist(),
@@ -222,7 +224,7 @@ def generate_multiview(
                 "seed": seed,
                 "scene": s,
             }
-            (folder / "objects.json").write_text(json.dumps(meta, indent=1))
+            (folder / sim_layout.OBJECTS).write_text(json.dumps(meta, indent=1))
             folders.append(str(folder))
     contact = contact_sheet(sheet, out / "contact_sheet.png")
     return {"mode": "multiview", "scenes": folders, "views": views, "contact_sheet": str(contact)}
@@ -335,9 +337,9 @@ def generate_benchmark(
     if scenes < 1 or views < 1:
         raise ValueError(f"need at least one scene and one view, got scenes={scenes}, views={views}")
     out = Path(out)
-    (out / "images").mkdir(parents=True, exist_ok=True)
+    (out / sim_layout.IMAGES).mkdir(parents=True, exist_ok=True)
     if write_masks:
-        (out / "masks").mkdir(exist_ok=True)
+        (out / sim_layout.MASKS).mkdir(exist_ok=True)
     assets = _assets(assets)
     conf = {**BENCHMARK_CONF, **(scene_conf or {})}
     images, annotations, sheet = [], [], []
@@ -354,20 +356,20 @@ def generate_benchmark(
             for vi in range(views):
                 cam = sim.random_camera(rng)
                 frame = sim.render(cam)
-                name = f"scene-{s:04d}-view-{vi:02d}.png"
-                _save_png(out / "images" / name, frame["rgb"])
+                name = sim_layout.benchmark_image_name(s, vi)
+                _save_png(out / sim_layout.IMAGES / name, frame["rgb"])
                 if write_masks:
-                    _save_mask(out / "masks" / name, frame["instance"])
+                    _save_mask(out / sim_layout.MASKS / name, frame["instance"])
                 image_id = len(images) + 1
                 images.append(
                     {
                         "id": image_id,
-                        "file_name": f"images/{name}",
+                        "file_name": f"{sim_layout.IMAGES}/{name}",
                         "width": cam.width,
                         "height": cam.height,
                         "scene_id": s,
                         "view_id": vi,
-                        **({"mask_file": f"masks/{name}"} if write_masks else {}),
+                        **({sim_layout.MASK_FILE: f"{sim_layout.MASKS}/{name}"} if write_masks else {}),
                         "K": cam.K.tolist(),
                         "T_world_camera": cam.T_wc.tolist(),
                     }
@@ -386,7 +388,7 @@ def generate_benchmark(
                             "bbox": [round(b + CORNER_SHIFT * (i < 2), 3) for i, b in enumerate(ann["bbox"])],
                             "area": ann["area"],
                             "iscrowd": 0,
-                            "mask_value": ann["instance_id"],
+                            sim_layout.MASK_VALUE: ann["instance_id"],
                             "boundary_distance": [None if np.isnan(d) else round(float(d), 2) for d in bd],
                             "keypoints_depth": [round(float(d), 5) for d in ann["depth"]],
                             "T_world_object": ann["T_world_object"].tolist(),
@@ -427,7 +429,7 @@ def generate_benchmark(
         "annotations": annotations,
         "categories": categories,
     }
-    (out / "annotations.json").write_text(json.dumps(coco))
+    (out / sim_layout.ANNOTATIONS).write_text(json.dumps(coco))
     contact = contact_sheet(sheet, out / "contact_sheet.png")
     return {
         "mode": "benchmark",
@@ -436,6 +438,6 @@ def generate_benchmark(
         "keypoints_visible": int(counts[2]),
         "keypoints_occluded": int(counts[1]),
         "keypoints_outside": int(counts[0]),
-        "annotations_file": str(out / "annotations.json"),
+        "annotations_file": str(out / sim_layout.ANNOTATIONS),
         "contact_sheet": str(contact),
     }

@@ -270,3 +270,28 @@ def test_old_and_new_convention_files_evaluate_identically(benchmark, tmp_path):
     assert results[0]["pck_curve"] == pytest.approx(results[1]["pck_curve"], abs=1e-12)
 
 
+
+
+def test_readers_find_what_the_writers_wrote_by_the_shared_layout(benchmark, tmp_path):
+    """``cyclecorr.data.sim_layout`` is the one statement of the file names: the writers write them
+    and its readers recover every object's name from the benchmark and multi-view folders."""
+    from cyclecorr.data import sim_layout
+
+    coco = json.loads((benchmark / sim_layout.ANNOTATIONS).read_text())
+    names = sim_layout.benchmark_object_names(benchmark)
+    categories = {c["name"] for c in coco["categories"]}
+    assert (benchmark / sim_layout.IMAGES / sim_layout.benchmark_image_name(1, 1)).is_file()
+    for image in coco["images"]:
+        stem = Path(image["file_name"]).stem
+        mask = np.asarray(Image.open(benchmark / image[sim_layout.MASK_FILE]))
+        objects = {int(v) for v in np.unique(mask) if 0 < v < sim_layout.FIRST_DISTRACTOR_ID}
+        assert objects and objects <= set(names[stem]) and set(names[stem].values()) <= categories
+    generate_multiview(tmp_path, views=2, scenes=1, seed=4, scene_conf=SMALL, progress=False)
+    scene = tmp_path / sim_layout.scene_folder_name(0)
+    meta = json.loads((scene / sim_layout.OBJECTS).read_text())
+    assert sim_layout.multiview_object_names(scene) == {o["instance_id"]: o["name"] for o in meta["objects"]}
+    mask = np.asarray(Image.open(scene / sim_layout.mask_name(1)))
+    assert sim_layout.MASK_NAME_RE.match(sim_layout.mask_name(1))
+    distractors = {int(v) for v in np.unique(mask) if v >= sim_layout.FIRST_DISTRACTOR_ID}
+    assert distractors <= set(meta["distractor_instance_ids"])
+    assert sim_layout.multiview_object_names(tmp_path) == {} and sim_layout.benchmark_object_names(tmp_path) == {}
