@@ -274,6 +274,7 @@ def train_model(conf: dict[str, Any], train_conf: dict[str, Any], description: s
 
 def load_benchmark(conf: dict[str, Any], bench: Path) -> EvalDataset:
     """The benchmark's COCO pairs (cross-scene only by default), capped at ``eval.max_pairs``."""
+    from cyclecorr.data import sim_layout
     from cyclecorr.eval.datasets import load_dataset
 
     # the loader names each pair without a common visible keypoint; in a sim benchmark that is normal
@@ -281,7 +282,7 @@ def load_benchmark(conf: dict[str, Any], bench: Path) -> EvalDataset:
     level = eval_log.level
     eval_log.setLevel(logging.ERROR)
     try:
-        dataset = load_dataset("coco", bench / "annotations.json")
+        dataset = load_dataset("coco", bench / sim_layout.ANNOTATIONS)
     finally:
         eval_log.setLevel(level)
     if conf["eval"]["cross_scene"]:

@@ -255,7 +255,9 @@ def write_evaluation(conf: dict[str, Any], out: Path, results: list[EvalResult])
 def write_heatmaps(conf: dict[str, Any], out: Path, bench: Path, dataset: EvalDataset,
                    models: dict[str, Path]) -> list[dict[str, Any]]:
     """Pick the query points from the benchmark's annotations and draw the heatmaps of every model."""
-    coco = json.loads((bench / "annotations.json").read_text())  # objects per scene, names
+    from cyclecorr.data import sim_layout
+
+    coco = json.loads((bench / sim_layout.ANNOTATIONS).read_text())  # objects per scene, names
     queries = pick_queries(dataset, coco, conf["heatmaps"]["queries"], conf["seed"])
     return heatmap_figures(conf, bench, queries, models, out)
 
