@@ -28,7 +28,6 @@ Everything is sized by flags (``--steps``, ``--size``, ``--train-frames``, ``--t
 from __future__ import annotations
 
 import argparse
-import contextlib
 import datetime
 import hashlib
 import json
@@ -43,9 +42,12 @@ import warnings
 from collections import defaultdict
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -168,14 +170,17 @@ def static_benchmark(out: Path, num: int, seed: int, size_conf: dict) -> dict[st
     (``[seed, 1, i]``) never use."""
     from PIL import Image
 
-    from cyclecorr.sim import writers
+    from cyclecorr.data import sim_layout
+    from cyclecorr.sim import builtin_assets, writers
     from cyclecorr.sim.render import Camera, look_at
     from cyclecorr.sim.scene import TabletopSim
 
     out.mkdir(parents=True, exist_ok=True)
-    (out / "images").mkdir(exist_ok=True)
+    (out / sim_layout.IMAGES).mkdir(exist_ok=True)
     conf = {**writers.UNORDERED_CONF, **writers.TOP_DOWN_CONF, **writers.SMALL_OBJECTS_CONF, **size_conf}
-    assets = writers._assets(None)
+    assets = builtin_assets()
+    if not assets:
+        raise SystemExit("no object assets: install pybullet (pybullet_data)")
     images, annotations, fg = [], [], []
     with TabletopSim(assets, conf) as sim:
         sim.new_scene(np.random.default_rng([seed, 0]))
@@ -185,10 +190,10 @@ def static_benchmark(out: Path, num: int, seed: int, size_conf: dict) -> dict[st
         for j in range(num):
             sim.rearrange(np.random.default_rng([seed, 2, j]))
             frame = sim.render(Camera(camera.K, camera.T_wc, camera.width, camera.height))
-            name = f"scene-{j:04d}-view-00.png"
-            Image.fromarray(frame["rgb"]).save(out / "images" / name)
+            name = sim_layout.benchmark_image_name(j, 0)
+            Image.fromarray(frame["rgb"]).save(out / sim_layout.IMAGES / name)
             fg.append(float((frame["instance"] > 0).mean()))
-            images.append({"id": j + 1, "file_name": f"images/{name}", "width": camera.width,
+            images.append({"id": j + 1, "file_name": f"{sim_layout.IMAGES}/{name}", "width": camera.width,
                            "height": camera.height, "scene_id": j, "view_id": 0})
             for ann in writers.annotate_view(sim, camera, frame, bank):
                 kps = ann["keypoints"]
@@ -202,16 +207,16 @@ def static_benchmark(out: Path, num: int, seed: int, size_conf: dict) -> dict[st
                   for k, asset in enumerate(assets)]
     coco = {"info": {"pixel_origin": "center", "description": "static top-down test set (compare.py)"},
             "images": images, "annotations": annotations, "categories": categories}
-    (out / "annotations.json").write_text(json.dumps(coco))
+    (out / sim_layout.ANNOTATIONS).write_text(json.dumps(coco))
     return {"images": num, "annotations": len(annotations), "mean_foreground_fraction": float(np.mean(fg)),
-            "annotations_file": str(out / "annotations.json")}
+            "annotations_file": str(out / sim_layout.ANNOTATIONS)}
 
 
 def unchanged_fraction(train_dir: Path, pairs: int = 200, tolerance: int = 8, seed: int = 0) -> float:
     """Mean fraction of pixels that are the same (every channel within ``tolerance`` of 255) in two
     random frames of a training set: how much of B is a copy of A's background (the overlap that
     lets a cycle A -> B -> A^ be closed through the static scene)."""
-    from PIL import Image
+    from cyclecorr.data.images import load_image
 
     files = sorted(train_dir.glob("*.png"))
     if len(files) < 2:
@@ -221,7 +226,7 @@ def unchanged_fraction(train_dir: Path, pairs: int = 200, tolerance: int = 8, se
 
     def image(i: int) -> np.ndarray:
         if i not in cache:
-            cache[i] = np.asarray(Image.open(files[i]).convert("RGB")).astype(np.int16)
+            cache[i] = load_image(files[i]).astype(np.int16)
         return cache[i]
 
     same = []
@@ -262,16 +267,14 @@ def cross_scene_coco(path: Path, max_pairs: int | None, seed: int):
     return data
 
 
-def deep_merge(a: dict[str, Any], b: dict[str, Any] | None) -> dict[str, Any]:
-    """``b`` over ``a``, recursively (plain override dicts; the training config checks the keys)."""
-    out = dict(a)
-    for k, v in (b or {}).items():
-        out[k] = deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
-    return out
-
-
 # -- training -----------------------------------------------------------------------------------
-def base_overrides(a: argparse.Namespace, steps: int) -> dict[str, Any]:
+# A training is configured by a list of override mappings over the ``cpu`` preset, later ones
+# winning: ``build_config`` merges each in turn and rejects unknown keys and bad values.
+Overrides = list[dict[str, Any]]
+
+
+def base_overrides(a: argparse.Namespace, steps: int) -> Overrides:
+    """The settings every training of the invocation shares, then its ``--set`` options."""
     base = {
         "data": {"size": list(a.size), "num_workers": 0},
         "sampling": {"num_points": a.points},
@@ -279,12 +282,19 @@ def base_overrides(a: argparse.Namespace, steps: int) -> dict[str, Any]:
         "trainer": {"batch_size": a.batch, "batches_per_epoch": steps, "epochs": 1, "max_steps": steps,
                     "checkpoint_every": max(steps, 1), "log_every": 1, "progress_bar": False, "seed": a.seed},
     }
-    return deep_merge(base, global_sets(a))
+    return [base, *global_sets(a)]
 
 
-def global_sets(a: argparse.Namespace) -> dict[str, Any]:
-    """``--set key.sub=value`` options: applied to every training of the invocation."""
-    return parse_variant("sets:" + ",".join(getattr(a, "set", None) or []))[2]
+def global_sets(a: argparse.Namespace) -> Overrides:
+    """``--set key.sub=value`` options (the syntax of ``cyclecorr train --set``): every training."""
+    from cyclecorr.utils import parse_override
+
+    return [parse_override(item) for item in a.set]
+
+
+def unordered(train_dir: Path, loss: str, init: str | None = None) -> dict[str, Any]:
+    """The data and loss of an unordered-RGB training (``init``: start from these weights)."""
+    return {"data": {"root": str(train_dir), "kind": "unordered"}, "loss": {"name": loss}, "init": init}
 
 
 PCA_LABEL = "ImageNet features, PCA head to 64-D (untrained)"
@@ -297,41 +307,15 @@ def untrained_rows(runs: Path, train_dir: Path, a: argparse.Namespace) -> dict[s
 
 
 def pca_start(run_dir: Path, train_dir: Path, a: argparse.Namespace) -> dict[str, Any] | None:
-    """With ``--set model.head_init=pca``: the network as training starts it (ImageNet backbone,
-    head = PCA of its features on the first training batches), saved untrained: the row that tells
-    "64 dimensions" apart from "training"."""
-    sets = global_sets(a)
-    if sets.get("model", {}).get("head_init") != "pca":
-        return None
-    done = run_dir / "done.json"
-    if done.exists():
-        return json.loads(done.read_text())
-    import lightning.pytorch as pl
-    import torch
-
-    from cyclecorr.models import save_model
+    """With ``--set model.head_init=pca``: the network as the identical-view run starts it (ImageNet
+    backbone, head = PCA of its features on the first training batches), written by the same
+    training with 0 steps: the row that tells "64 dimensions" apart from "training"."""
     from cyclecorr.train.config import build_config
-    from cyclecorr.train.module import DescriptorTrainer
-    from cyclecorr.train.run import build_dataset, init_head
 
-    conf = build_config("cpu", [deep_merge(base_overrides(a, max(a.steps, 1)), {"data": {"root": str(train_dir), "kind": "unordered"},
-                                                                   "loss": {"name": "identical"}})])
-    pl.seed_everything(a.seed, workers=True)
-    loader = torch.utils.data.DataLoader(build_dataset(conf), batch_size=a.batch, shuffle=True, drop_last=True)
-    module = DescriptorTrainer(conf)
-    info = init_head(module, loader, conf)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    model = run_dir / "model.safetensors"
-    save_model(module.model, model)
-    record = {"model": str(model), "loss": "none (untrained)", "steps": 0, "init": None, "wall_s": 0.0, "cpu_s": 0.0,
-              "diagnostics": {}, "pca": info}
-    done.write_text(json.dumps(record, indent=2))
-    return record
-
-
-def keep_checkpoints(a: argparse.Namespace) -> bool:
-    """``--keep-checkpoints`` (sub-commands without the flag keep none)."""
-    return bool(getattr(a, "keep_checkpoints", False))
+    overrides = [*base_overrides(a, a.steps), unordered(train_dir, "identical"), {"trainer": {"max_steps": 0}}]
+    if build_config("cpu", overrides)["model"]["head_init"] != "pca":
+        return None
+    return train_model(run_dir, overrides)
 
 
 def run_key(conf: dict[str, Any], section: Path) -> str:
@@ -347,16 +331,18 @@ def run_key(conf: dict[str, Any], section: Path) -> str:
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
-def train_model(run_dir: Path, overrides: dict[str, Any], dataset=None, keep_checkpoints: bool = False) -> dict[str, Any]:
+def train_model(run_dir: Path, overrides: Overrides, dataset: torch.utils.data.Dataset | None = None,
+                keep_checkpoints: bool = False) -> dict[str, Any]:
     """Train once (a finished run with the same configuration is reused); returns a record with the
     model path, time and a summary of the logged diagnostics.
 
     ``dataset``: a training set the config cannot describe (7-Scenes frame ranges, several sim
-    RGB-D scenes, collages), handed to ``train()``. ``keep_checkpoints``: keep the training
-    checkpoints (by default only the exported model is kept; weights + AdamW states are large)."""
+    RGB-D scenes), handed to ``train()``. ``keep_checkpoints``: keep the training checkpoints (by
+    default only the exported model is kept; weights + AdamW states are large)."""
     from cyclecorr.train.config import build_config
     from cyclecorr.train.run import train
-    conf = build_config("cpu", [deep_merge(overrides, {"out": str(run_dir)})])
+
+    conf = build_config("cpu", [*overrides, {"out": str(run_dir)}])
     key = run_key(conf, run_dir.parent.parent)
     done = run_dir / "done.json"
     if done.exists():
@@ -399,19 +385,18 @@ def diagnostics(run_dir: Path) -> dict[str, dict[str, float]]:
 
 
 def remedy_overrides(mask_dir: Path, a: argparse.Namespace) -> dict[str, Any]:
+    """The static-background remedies: computed masks, foreground sampling, background randomisation."""
     return {"data": {"masks": str(mask_dir)}, "sampling": {"foreground_fraction": a.fg_fraction},
             "background": {"randomize": a.bg_randomize, "replacement": "textures", "foreground_cycle": a.fg_cycle}}
 
 
-def unordered_suite(runs: Path, train_dir: Path, a: argparse.Namespace, extra: dict | None = None,
+def unordered_suite(runs: Path, train_dir: Path, a: argparse.Namespace, extra: dict[str, Any] | None = None,
                     suffix: str = "", label: str = "") -> dict[str, dict[str, Any]]:
-    """IV, then CCL and CCL + IV started from the IV weights (fresh optimizer)."""
-    def conf(loss: str, steps: int, init: str | None = None) -> dict[str, Any]:
-        c = deep_merge(base_overrides(a, steps), {"data": {"root": str(train_dir), "kind": "unordered"},
-                                                  "loss": {"name": loss}, "init": init})
-        return deep_merge(c, extra) if extra else c
+    """IV, then CCL and CCL + IV started from the IV weights (fresh optimizer); ``extra`` on top of each."""
+    def conf(loss: str, steps: int, init: str | None = None) -> Overrides:
+        return [*base_overrides(a, steps), unordered(train_dir, loss, init), *([extra] if extra else [])]
 
-    keep = keep_checkpoints(a)
+    keep = a.keep_checkpoints
     iv = train_model(runs / f"iv{suffix}", conf("identical", a.steps), keep_checkpoints=keep)
     out = {f"identical view{label}": iv, f"CCL{label}": train_model(runs / f"ccl{suffix}", conf("cycle", a.ccl_steps, iv["model"]), keep_checkpoints=keep)}
     if getattr(a, "combined", True):
@@ -420,12 +405,13 @@ def unordered_suite(runs: Path, train_dir: Path, a: argparse.Namespace, extra: d
     return out
 
 
-def rgbd_dataset(roots: list[Path], a: argparse.Namespace, frames=None, steps: int | None = None):
+def rgbd_dataset(roots: list[Path], a: argparse.Namespace, frames: range | None = None) -> torch.utils.data.Dataset:
+    """GT-supervised training pairs of several RGB-D folders (a frame range), by depth reprojection."""
     import torch
 
     from cyclecorr.data.rgbd import RGBDCorrespondenceDataset
 
-    length = (steps or a.steps) * a.batch
+    length = a.steps * a.batch
     parts = [RGBDCorrespondenceDataset(str(r), {"size": tuple(a.size), "num_points": a.points,
                                                 "gap_range": tuple(a.gt_gaps), "frames": frames,
                                                 "length": max(1, length // len(roots)), "seed": a.seed})
@@ -433,17 +419,11 @@ def rgbd_dataset(roots: list[Path], a: argparse.Namespace, frames=None, steps: i
     return parts[0] if len(parts) == 1 else torch.utils.data.ConcatDataset(parts)
 
 
-def supervised(run_dir: Path, dataset, a: argparse.Namespace, kind: str) -> dict[str, Any]:
-    c = deep_merge(base_overrides(a, a.steps), {"data": {"root": "(dataset given by compare.py)", "kind": kind},
-                                               "loss": {"name": "distributional"}})
-    return train_model(run_dir, c, dataset, keep_checkpoints=keep_checkpoints(a))
-
-
-def collage_dataset(rgbd_root: Path, a: argparse.Namespace):
-    from cyclecorr.data.collage import CollageDataset
-
-    return CollageDataset(str(rgbd_root), size=tuple(a.size), num_points=a.points, length=a.steps * a.batch,
-                          seed=a.seed)
+def supervised(run_dir: Path, a: argparse.Namespace, data: dict[str, Any],
+               dataset: torch.utils.data.Dataset | None = None) -> dict[str, Any]:
+    """Distributional-loss training on ``data`` (a ``data`` section), or on ``dataset`` when given."""
+    c = [*base_overrides(a, a.steps), {"data": data, "loss": {"name": "distributional"}}]
+    return train_model(run_dir, c, dataset, keep_checkpoints=a.keep_checkpoints)
 
 
 # -- evaluation and report ----------------------------------------------------------------------
@@ -458,17 +438,11 @@ def evaluate_all(methods: dict[str, str], dataset, resize: int | None = None) ->
                          strict=True, on_result=done).results
 
 
-def result_table(results: list) -> str:
-    from cyclecorr.eval.report import markdown_table
-
-    return markdown_table(results)
-
-
 def write_outputs(out: Path, name: str, results: list, extra: dict[str, Any]) -> str:
-    from cyclecorr.eval.report import write_report
+    from cyclecorr.eval.report import markdown_table, write_report
 
     write_report(results, out / "eval", title=name)
-    table = result_table(results)
+    table = markdown_table(results)
     summary = {"name": name, **extra,
                "methods": {r.method: {k: r.metrics["keypoints"][k] for k in r.metrics["keypoints"]
                                       if isinstance(r.metrics["keypoints"][k], dict)} for r in results},
@@ -551,7 +525,7 @@ def display_path(path: Path) -> str:
 
 
 def settings_line(a: argparse.Namespace) -> str:
-    sets = getattr(a, "set", None) or []
+    sets = a.set
     return (f"EfficientNet-Lite0 (ImageNet init), {a.size[0]}x{a.size[1]}, batch {a.batch}, N={a.points}, "
             f"AdamW lr {a.lr:g}, IV/supervised {a.steps} steps, CCL phases {a.ccl_steps} steps, seed {a.seed}"
             + (", every training with " + ", ".join(f"`{x}`" for x in sets) if sets else "") + ". "
@@ -569,11 +543,12 @@ def run_sim(a: argparse.Namespace) -> str:
     notes = []
     if sets["rgbd"] is not None:
         scenes = sorted((dd / "rgbd").glob("scene-*"))
-        records["GT-supervised (sim RGB-D reprojection)"] = supervised(runs / "gt", rgbd_dataset(scenes, a), a, "rgbd")
+        records["GT-supervised (sim RGB-D reprojection)"] = supervised(
+            runs / "gt", a, {"root": "(dataset given by compare.py)", "kind": "rgbd"}, rgbd_dataset(scenes, a))
         if a.collage:
             try:
-                ds = collage_dataset(dd / "rgbd", a)
-                records["collage-supervised"] = supervised(runs / "collage", ds, a, "correspondences")
+                records["collage-supervised"] = supervised(
+                    runs / "collage", a, {"root": str(dd / "rgbd"), "kind": "collage", "collage": {"points": a.points}})
             except Exception as exc:  # the baseline is optional: report why it is missing
                 notes.append(f"collage-supervised not run: {type(exc).__name__}: {exc}")
     test = cross_scene_coco(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
@@ -592,8 +567,8 @@ def run_sim(a: argparse.Namespace) -> str:
                  + (f"; GT-supervised: {a.rgbd_scenes} multi-view scenes x {a.rgbd_views} views, gaps "
                     f"{a.gt_gaps[0]}-{a.gt_gaps[1]}" if a.rgbd_views else "; no supervised baselines (--rgbd-views 0)")
                  + (". Collage-supervised: crops of the same RGB-D scenes on random textures "
-                    "(`cyclecorr.data.collage.CollageDataset`; not a `data.kind` of `cyclecorr train` yet, so "
-                    "compare.py hands the dataset to `train()`)." if a.rgbd_views and a.collage else "."))
+                    "(`data.kind = collage`, `cyclecorr.data.collage.CollageDataset`)." if a.rgbd_views and a.collage
+                    else "."))
     text = section_text("Simulator: unordered RGB training, cross-scene keypoints", a, c, table, "\n\n".join(notes), records)
     print(table)
     return text
@@ -670,7 +645,7 @@ def run_static(a: argparse.Namespace) -> str:
              f"IoU with the simulator's true masks mean {masks.get('iou_mean', float('nan')):.2f} / min "
              f"{masks.get('iou_min', float('nan')):.2f}; the true masks are used only for this IoU), "
              f"`sampling.foreground_fraction={a.fg_fraction}`, `background.randomize={a.bg_randomize}` (textures)"
-             + (", `background.foreground_cycle=true`. " if getattr(a, "fg_cycle", False) else ". ")
+             + (", `background.foreground_cycle=true`. " if a.fg_cycle else ". ")
              + "With remedies every phase uses them (IV + remedies is the init of CCL + remedies).\n\n"
              "Where the wrong matches land (fractions of all object keypoints; *old position*: within 10 px of "
              "the keypoint's place in the source image although the object moved, i.e. the static-scene "
@@ -687,17 +662,17 @@ def run_ablation(a: argparse.Namespace) -> str:
     if not iv_done.exists():
         raise SystemExit(f"run `compare.py sim` first (needs {iv_done})")
     iv = json.loads(iv_done.read_text())
+    train_dir = Path(json.loads((sim_out / "summary.json").read_text())["sets"]["train"]["out"])
     out = a.results / a.name
     clock = Clock()
     records: dict[str, dict[str, Any]] = {}
     for q in a.quantiles:
         for scaling in (True, False):
-            c = deep_merge(base_overrides(a, a.ccl_steps), {
-                "data": {"root": str(Path(json.loads((sim_out / "summary.json").read_text())["sets"]["train"]["out"])), "kind": "unordered"},
-                "loss": {"name": "cycle", "quantile": q, "variance_scaling": scaling}, "init": iv["model"]})
+            c = [*base_overrides(a, a.ccl_steps), unordered(train_dir, "cycle", iv["model"]),
+                 {"loss": {"quantile": q, "variance_scaling": scaling}}]
             label = f"CCL q={q:g}, " + ("1/(1+X) scaling" if scaling else "no scaling")
             records[label] = train_model(out / "runs" / f"q{q:g}_{'s' if scaling else 'n'}", c,
-                                         keep_checkpoints=keep_checkpoints(a))
+                                         keep_checkpoints=a.keep_checkpoints)
     test = cross_scene_coco(Path(json.loads((sim_out / "summary.json").read_text())["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
     c = clock()
@@ -709,24 +684,19 @@ def run_ablation(a: argparse.Namespace) -> str:
     return text
 
 
-def parse_variant(text: str) -> tuple[str, int | None, dict[str, Any]]:
-    """``LABEL:key.sub=value,...`` (``steps=N`` sets the training length) -> (label, steps, overrides)."""
-    import yaml
-
-    from cyclecorr.train.config import nested
+def parse_variant(text: str) -> tuple[str, int | None, Overrides]:
+    """``LABEL:key.sub=value,...`` (``steps=N`` sets the training length) -> (label, steps, overrides);
+    each item is read as ``cyclecorr train --set`` reads it."""
+    from cyclecorr.utils import nested, parse_key_value
 
     label, _, items = text.partition(":")
-    steps, over = None, {}
+    steps, over = None, []
     for item in filter(None, items.split(",")):
-        key, _, value = item.partition("=")
+        key, value = parse_key_value(item, "--variant")
         if key == "steps":
             steps = int(value)
         else:
-            parsed = yaml.safe_load(value)
-            if isinstance(parsed, str):  # YAML 1.1 reads 1e-4 (no dot) as a string
-                with contextlib.suppress(ValueError):
-                    parsed = float(parsed)
-            over = deep_merge(over, nested(key, parsed))
+            over.append(nested(key, value))
     return label, steps, over
 
 
@@ -740,12 +710,10 @@ def run_variants(a: argparse.Namespace) -> str:
     records: dict[str, dict[str, Any]] = {}
     for text in a.variant:
         label, steps, over = parse_variant(text)
-        loss = over.get("loss", {}).get("name", "cycle")
-        c = deep_merge(base_overrides(a, steps or a.ccl_steps), {
-            "data": {"root": summary["sets"]["train"]["out"], "kind": "unordered"},
-            "loss": {"name": loss}, "init": iv["model"]})
-        records[label] = train_model(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), deep_merge(c, over),
-                                     keep_checkpoints=keep_checkpoints(a))
+        c = [*base_overrides(a, steps or a.ccl_steps), unordered(summary["sets"]["train"]["out"], "cycle", iv["model"]),
+             *over]
+        records[label] = train_model(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), c,
+                                     keep_checkpoints=a.keep_checkpoints)
     test = cross_scene_coco(Path(summary["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
     c = clock()
@@ -773,7 +741,7 @@ def run_sevenscenes(a: argparse.Namespace) -> str:
     runs = out / "runs"
     records = unordered_suite(runs, listing, a)
     records["GT-supervised (7-Scenes reprojection)"] = supervised(
-        runs / "gt", rgbd_dataset([root], a, frames=range(lo, hi)), a, "rgbd")
+        runs / "gt", a, {"root": "(dataset given by compare.py)", "kind": "rgbd"}, rgbd_dataset([root], a, range(lo, hi)))
     tlo, thi = a.test_range
     test = load_dataset("rgbd", root, gaps=tuple(a.test_gaps), max_pairs=a.max_pairs, frames=range(tlo, thi),
                         seed=a.seed)
@@ -793,6 +761,7 @@ def run_sevenscenes(a: argparse.Namespace) -> str:
 
 def run_generalisation(a: argparse.Namespace) -> str:
     from cyclecorr.eval.datasets import load_dataset
+    from cyclecorr.eval.report import markdown_table
 
     out = a.results / a.name
     clock = Clock()
@@ -816,7 +785,7 @@ def run_generalisation(a: argparse.Namespace) -> str:
         results = evaluate_all(methods, ds, resize=a.resize)
         all_results += results
         tables.append(f"**{fmt}** ({len(ds.pairs)} pairs, {ds.num_points} grid points every {a.grid_step} px, methods "
-                      f"at long side {a.resize}, errors in original pixels):\n\n" + result_table(results))
+                      f"at long side {a.resize}, errors in original pixels):\n\n" + markdown_table(results))
     c = clock()
     write_outputs(out, a.name, all_results, {"clock": c, "args": vars_of(a)})
     (out / "table.md").write_text("\n\n".join(tables))
@@ -929,7 +898,6 @@ def main(argv: list[str] | None = None) -> int:
     a.name = a.name or a.experiment
     if a.experiment == "smoke":  # tiny everything: ImageNet, IV and CCL only
         a.combined, a.collage = False, False
-        a.rgbd_views = 0
         a.train_frames, a.test_scenes, a.rgbd_views, a.rgbd_scenes = min(a.train_frames, 6), min(a.test_scenes, 2), 0, 1
         a.max_pairs = min(a.max_pairs, 4)
         a.points, a.batch = min(a.points, 64), min(a.batch, 2)

@@ -127,3 +127,29 @@ def test_smoke_with_global_sets_adds_the_untrained_pca_row(tmp_path):
     for run in ("identical view", "CCL"):
         config = (Path(summary["runs"][run]["model"]).parent / "config.yaml").read_text()
         assert "head_init: pca" in config and "freeze_batchnorm: true" in config
+
+
+def test_configs_are_override_lists_merged_strictly_by_build_config():
+    """compare.py merges nothing itself: each training is a list of override mappings that
+    ``build_config`` merges in turn, so one mapping may add keys the others lack (all known to the
+    defaults), later ones win, and an unknown key is an error naming it."""
+    from cyclecorr.train.config import build_config
+    from cyclecorr.utils import ConfigKeyError
+
+    compare = load_compare()
+    a = compare.parser().parse_args(["smoke", "--set", "data.size=[64, 96]", "--set", "optim.lr=1e-4"])
+    overrides = [*compare.base_overrides(a, 3), compare.unordered(Path("frames"), "cycle", "iv.safetensors")]
+    assert overrides[1:3] == [{"data": {"size": [64, 96]}}, {"optim": {"lr": 1e-4}}]  # --set, read like train --set
+    conf = build_config("cpu", overrides)
+    assert conf["data"]["size"] == [64, 96] and conf["data"]["root"] == "frames" and conf["data"]["num_workers"] == 0
+    assert conf["optim"]["lr"] == 1e-4 and conf["trainer"]["max_steps"] == 3 and conf["init"] == "iv.safetensors"
+    label, steps, over = compare.parse_variant("tau 0.1:loss.temperature=0.1,steps=5,loss.name=cycle+identical")
+    assert (label, steps) == ("tau 0.1", 5)
+    assert build_config("cpu", overrides + over)["loss"] == {**conf["loss"], "temperature": 0.1, "name": "cycle+identical"}
+    bad = compare.parser().parse_args(["smoke", "--set", "model.head_int=pca"])
+    with pytest.raises(ConfigKeyError, match="unknown configuration key 'model.head_int'.*did you mean 'model.head_init'"):
+        build_config("cpu", compare.base_overrides(bad, 3))
+    with pytest.raises(ConfigKeyError, match="unknown configuration key 'loss.tau'"):
+        build_config("cpu", overrides + compare.parse_variant("x:loss.tau=0.1")[2])
+    with pytest.raises(ValueError, match="--variant 'loss.temperature' must look like key.sub=value"):
+        compare.parse_variant("x:loss.temperature")
