@@ -41,3 +41,18 @@ def test_evaluate_list(capsys):
     assert "methods:" in out and "formats:" in out and "sift" in out and "coco" in out
     assert main(["evaluate", "--format", "coco"]) == 1
     assert "--data, --method, --out required" in capsys.readouterr().err
+
+
+def test_train_list(capsys):
+    """``cyclecorr train --list``: the names ``--backbone``, ``--config`` and ``--loss`` take, from their registries."""
+    from cyclecorr.losses import list_losses
+    from cyclecorr.models import list_backbones
+    from cyclecorr.train.config import PRESETS
+
+    assert main(["train", "--list"]) == 0
+    out = capsys.readouterr().out
+    blocks = {block.split(":\n")[0]: block for block in out.strip().split("\n\n")}
+    assert list(blocks) == ["backbones", "presets", "losses"]
+    for kind, names in (("backbones", list_backbones()), ("presets", PRESETS), ("losses", list_losses())):
+        assert names and all(f"\n  {name} " in blocks[kind] for name in names), kind
+    assert "timm:<name>" in blocks["backbones"]

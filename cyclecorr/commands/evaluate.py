@@ -50,12 +50,22 @@ def split_set(items: list[tuple[str, object]]) -> tuple[list[tuple[str, object]]
     return data, method
 
 
+def format_names() -> list[str]:
+    """The registered dataset formats (``cyclecorr.eval.datasets.register_format`` adds to them)."""
+    from cyclecorr.registry import list_formats
+
+    return list(list_formats())
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from cyclecorr.commands import MODEL_HELP as MODEL_PATH_HELP
+    from cyclecorr.commands import registered
 
     parser.add_argument("--data", type=Path, help="dataset file or folder (required)")
     parser.add_argument(
-        "--format", choices=["coco", "hpatches", "oxford", "pairs", "rgbd"], help="dataset format (required)"
+        "--format", type=registered(format_names, "dataset format"), metavar="FORMAT",
+        # the names are not in the help text: listing them would import the evaluation package
+        help="dataset format (required): a registered one, e.g. coco, hpatches, rgbd (--list names them all)",
     )
     parser.add_argument(
         "--method", action="append", metavar="NAME_OR_MODEL",

@@ -158,3 +158,25 @@ def test_evaluate_bad_set_is_one_error_line(tmp_path, capsys, item, message):
     assert rc == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert message in err[-1] and "Traceback" not in "\n".join(err)
+
+
+def test_a_registered_format_is_accepted_by_format(tmp_path, capsys, monkeypatch):
+    """``--format`` takes its names from the format registry when it parses: a format registered
+    after the command was written evaluates like a built-in one and is listed by ``--list``."""
+    from cyclecorr.eval import datasets as ds
+
+    data = tmp_path / "seqs"
+    write_shift_sequence(data / "v_a", shift=(4, 2), size=(48, 64), blur=2.0)
+    args = ["evaluate", "--data", str(data), "--format", "my-sequences", "--method", "sift", "--out",
+            str(tmp_path / "o"), "--data-opt", "grid_step=9", "--no-progress", "--quiet"]
+    with pytest.raises(SystemExit):  # argparse: not registered (yet)
+        main(args)
+    assert "unknown dataset format 'my-sequences'; registered: coco, hpatches" in capsys.readouterr().err
+    monkeypatch.setattr(ds, "FORMATS", ds.FORMATS.copy())
+    ds.register_format("my-sequences", "cyclecorr.eval.datasets.homography", "HomographySequences", {"layout": "hpatches"})
+    assert main(args) == 0
+    report = json.loads((tmp_path / "o" / "results.json").read_text())
+    (sift,) = report["methods"]
+    assert sift["metrics"]["num_pairs"] == 2 and "my-sequences" in capsys.readouterr().out  # the table's title
+    assert main(["evaluate", "--list"]) == 0
+    assert "my-sequences" in capsys.readouterr().out
