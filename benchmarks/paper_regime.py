@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", type=_size, default=(240, 320), help="rendering and training size HxW")
     p.add_argument("--frames", type=int, default=500)
     p.add_argument("--test", type=int, default=80)
-    p.add_argument("--max-pairs", type=int, default=400, help="test pairs per seed (seeded sample)")
+    p.add_argument("--max-pairs", type=int, default=2000, help="test pairs per seed (seeded sample)")
     p.add_argument("--every", type=int, default=100, help="checkpoint and validation interval (steps)")
     p.add_argument("--epoch", type=int, default=100, help="trainer.batches_per_epoch")
     p.add_argument("--workers", type=int, default=1, help="data.num_workers")
@@ -252,6 +252,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-readme", action="store_true")
     a = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    from cyclecorr.train.callbacks import quiet_lightning
+
+    quiet_lightning()
     for noisy in ("lightning", "lightning.pytorch", "lightning.fabric"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     warnings.filterwarnings("ignore", ".*does not have many workers.*")
@@ -265,8 +268,15 @@ def main(argv: list[str] | None = None) -> int:
     labels: dict[str, str] = {"imagenet": "ImageNet features (untrained)", **saved.get("labels", {})}
 
     def save() -> None:
-        summary_path.write_text(json.dumps({"args": {k: v for k, v in vars(a).items() if k != "report_only"},
-                                            "labels": labels, "results": results}))
+        # Several processes may work on different seeds: merge this one's seeds into the file.
+        now = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+        merged = {int(k): v for k, v in now.get("results", {}).items()}
+        merged.update({s: results[s] for s in a.seeds if s in results})
+        results.update({s: v for s, v in merged.items() if s not in a.seeds})
+        tmp = summary_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"args": {k: v for k, v in vars(a).items() if k != "report_only"},
+                                   "labels": {**now.get("labels", {}), **labels}, "results": merged}))
+        tmp.replace(summary_path)
         (out / "table.md").write_text(report(results, labels, a) + "\n")
 
     for seed in a.seeds:

@@ -11,6 +11,7 @@ counts, so step-by-step losses are not comparable).
 
     python benchmarks/throughput.py                    # 240x320, all variants (~5 min on 2 idle cores)
     python benchmarks/throughput.py --variants fp32 bf16 --steps 6
+    python benchmarks/throughput.py --variants channels_last --loss identical --threads 1
 """
 
 from __future__ import annotations
@@ -89,6 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=20, help="steps per variant (the first --warmup are not timed)")
     p.add_argument("--warmup", type=int, default=3)
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    p.add_argument("--loss", default="cycle", help="training loss of the timed step (cycle, identical, ...)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     a = p.parse_args(argv)
     warnings.filterwarnings("ignore")
     import logging
@@ -97,16 +100,18 @@ def main(argv: list[str] | None = None) -> int:
     from cyclecorr.train.config import build_config
     from cyclecorr.train.module import DescriptorTrainer
 
+    if a.threads:
+        torch.set_num_threads(a.threads)
     h, w = (int(v) for v in a.size.split("x"))
     conf = build_config("cpu", [{"data": {"size": [h, w]}, "sampling": {"num_points": 500},
-                                 "loss": {"name": "cycle"}}])
+                                 "loss": {"name": a.loss}}])
     torch.manual_seed(0)
     module0 = DescriptorTrainer(conf)
     module0.train()
     data = batches((h, w), int(conf["trainer"]["batch_size"]), a.steps)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {os.cpu_count()} CPUs, "
           f"load {os.getloadavg()[0]:.1f}; {a.size}, batch {conf['trainer']['batch_size']}, N 500, "
-          f"{conf['model']['backbone']}, cycle loss")
+          f"{conf['model']['backbone']}, {a.loss} loss")
     print("| variant | median step [s] | speed-up vs fp32 | first loss vs fp32 | mean loss vs fp32 | load |")
     print("|---|---|---|---|---|---|")
     base_time, base_losses = None, None
