@@ -8,6 +8,7 @@ foreground tools all read through it):
 * :func:`read_image_size` reads ``(H, W)`` from the header (EXIF rotation applied).
 * :func:`read_mask` / :func:`load_mask` read a mask file by the one mask rule (see
   :func:`read_mask` and ``docs/data.md``).
+* :func:`read_raw` reads the stored 8- or 16-bit values of a label or depth image unchanged.
 * :func:`resize_long_side` scales an image so its long side has a given length.
 * :func:`find_images` lists the images of a folder (recursively) or of a list file.
 * :func:`resize_to` scales an image to cover ``(H, W)`` and crops it, and can return the ``3 x 3``
@@ -182,6 +183,43 @@ def read_mask(path: str | os.PathLike) -> np.ndarray:
 def load_mask(path: str | os.PathLike) -> np.ndarray:
     """Read a mask file as ``float32 (H, W)`` in ``{0, 1}`` by the rule of :func:`read_mask`."""
     return read_mask(path).astype(np.float32)
+
+
+def read_raw(path: str | os.PathLike, channels: int | None = 1) -> np.ndarray:
+    """Read the stored integer values of a label or depth image (16-bit depth, instance ids, masks).
+
+    Nothing is converted: 8-bit files give ``uint8``, 16-bit files ``uint16``, values as stored,
+    no EXIF rotation. Files with several channels come in file order (RGB, RGBA); palette images
+    come as their colours and grey + alpha as RGBA (the decoder's expansion).
+
+    Args:
+        path: the image file.
+        channels: the channel count the file must have; 1 (default) gives ``(H, W)``, and
+            ``None`` takes what is stored: ``(H, W)`` for one channel, else ``(H, W, C)``.
+
+    Raises:
+        ImageReadError: missing, empty, undecodable (corrupt, truncated, not an image) file, a
+            channel count other than ``channels``, or values that are not 8- or 16-bit unsigned
+            integers; the message names the file and the problem.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ImageReadError(path, "no such file")
+    # np.fromfile + imdecode instead of cv2.imread: imread cannot open non-ASCII paths on Windows
+    data = np.fromfile(str(path), dtype=np.uint8)
+    if data.size == 0:
+        raise ImageReadError(path, "empty file")
+    raw = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise ImageReadError(path, "corrupt, truncated or not an image (the decoder failed)")
+    if raw.dtype not in (np.uint8, np.uint16):
+        raise ImageReadError(path, f"expected 8- or 16-bit unsigned integer values, found {raw.dtype}")
+    found = 1 if raw.ndim == 2 else raw.shape[2]
+    if channels is not None and found != channels:
+        raise ImageReadError(path, f"expected {channels} channel{'s' if channels != 1 else ''}, found {found} (shape {raw.shape})")
+    if raw.ndim == 3 and found in (3, 4):
+        raw = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB if found == 3 else cv2.COLOR_BGRA2RGBA)
+    return raw
 
 
 def read_image_size(path: str | os.PathLike) -> tuple[int, int]:

@@ -14,6 +14,7 @@ from cyclecorr.data.images import (
     load_image,
     load_mask,
     plan_resize,
+    read_raw,
     resize_to,
     to_tensor,
 )
@@ -315,3 +316,45 @@ def test_resize_long_side(rgb):
     assert resize_long_side(rgb, 4 * max(h, w), upscale=False) is rgb
     assert max(resize_long_side(rgb, 2 * max(h, w)).shape[:2]) == 2 * max(h, w)
     assert resize_long_side(rgb, None) is rgb and resize_long_side(rgb, max(h, w)) is rgb
+
+
+def test_read_raw_keeps_stored_values_and_dtype(tmp_path):
+    """8- and 16-bit label / depth images come back as stored: values, dtype, no scaling."""
+    import cv2
+
+    depth = np.arange(40 * 50, dtype=np.uint16).reshape(40, 50) * 29  # up to 57971: all 16 bits used
+    depth[0, :3] = (0, 1, 65535)
+    labels = (np.arange(40 * 50).reshape(40, 50) % 256).astype(np.uint8)
+    cv2.imwrite(str(tmp_path / "depth.png"), depth)
+    Image.fromarray(labels).save(tmp_path / "labels.png")
+    for name, stored in (("depth.png", depth), ("labels.png", labels)):
+        raw = read_raw(tmp_path / name)
+        assert raw.dtype == stored.dtype and raw.shape == stored.shape and np.array_equal(raw, stored), name
+    # colour where any channel count is taken: file order (RGB), 16 bits kept
+    rgb16 = np.random.default_rng(0).integers(0, 65536, (8, 9, 3)).astype(np.uint16)
+    cv2.imwrite(str(tmp_path / "rgb16.png"), rgb16[..., ::-1])  # cv2 writes BGR
+    raw = read_raw(tmp_path / "rgb16.png", channels=None)
+    assert raw.dtype == np.uint16 and np.array_equal(raw, rgb16)
+
+
+def test_read_raw_errors_name_the_file_and_problem(tmp_path, rgb):
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "depth.png"), np.full((30, 40), 1234, np.uint16))
+    data = (tmp_path / "depth.png").read_bytes()
+    (tmp_path / "cut.png").write_bytes(data[: len(data) // 2])
+    (tmp_path / "empty.png").write_bytes(b"")
+    (tmp_path / "junk.png").write_bytes(b"not an image" * 20)
+    Image.fromarray(rgb).save(tmp_path / "rgb.png")
+    cv2.imwrite(str(tmp_path / "float.tiff"), np.ones((4, 5), np.float32))
+    cases = {
+        "cut.png": "corrupt, truncated", "empty.png": "empty file", "junk.png": "not an image",
+        "missing.png": "no such file", "rgb.png": "expected 1 channel, found 3", "float.tiff": "8- or 16-bit",
+    }
+    for name, problem in cases.items():
+        with pytest.raises(ImageReadError, match=problem) as info:
+            read_raw(tmp_path / name)
+        assert info.value.path == tmp_path / name and name in str(info.value)
+    assert np.array_equal(read_raw(tmp_path / "rgb.png", channels=3), rgb)  # file order: RGB
+    with pytest.raises(ImageReadError, match="expected 4 channels, found 3"):
+        read_raw(tmp_path / "rgb.png", channels=4)
