@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from cyclecorr.api import DescriptorModel, as_image_tensor, track
+from cyclecorr.data.images import read_raw
 
 CAMERA_Z = np.array([0.0, 0.0, 1.0])  # the default approach direction: the camera's optical axis
 
@@ -187,13 +188,7 @@ def read_depth(path: str | Path, scale: float = 1000.0) -> np.ndarray:
     path = Path(path)
     if path.suffix == ".npy":
         return np.load(path, allow_pickle=False).astype(np.float64)
-    import cv2
-
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise ValueError(f"{path}: cannot read the depth image")
-    if raw.ndim != 2:
-        raise ValueError(f"{path}: a depth image must have one channel, got shape {raw.shape}")
+    raw = read_raw(path)  # ImageReadError (a ValueError) names the file and the problem
     depth = raw.astype(np.float64) / scale
     depth[(raw == 0) | (raw == 65535)] = 0.0
     return depth

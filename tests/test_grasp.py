@@ -14,6 +14,7 @@ from cyclecorr.grasp import (
     evaluate_grasps,
     gripper_pose,
     predict_grasps,
+    read_depth,
     read_reference,
 )
 from cyclecorr.models import create_model, save_model
@@ -73,6 +74,24 @@ def test_predict_on_the_reference_image_and_a_shifted_copy(model):
     truth = [np.array(o["points"]) + [16, 8] for o in objects]
     report = evaluate_grasps(moved, truth, angle_tolerance=15, center_tolerance_px=5)
     assert report["success_rate"] == 1.0 and report["angle_error_deg"]["median"] < 10
+
+
+def test_read_depth_png_and_npy(tmp_path):
+    import cv2
+
+    from cyclecorr.data.images import ImageReadError
+
+    raw = np.full((6, 8), 1500, np.uint16)
+    raw[0, 0], raw[0, 1] = 0, 65535  # no measurement
+    cv2.imwrite(str(tmp_path / "d.png"), raw)
+    depth = read_depth(tmp_path / "d.png")
+    assert depth.dtype == np.float64 and depth[0, 0] == depth[0, 1] == 0 and (depth.ravel()[2:] == 1.5).all()
+    assert read_depth(tmp_path / "d.png", scale=100.0)[3, 3] == 15.0
+    np.save(tmp_path / "d.npy", depth.astype(np.float32))
+    assert np.array_equal(read_depth(tmp_path / "d.npy"), depth)
+    Image.fromarray(np.zeros((6, 8, 3), np.uint8)).save(tmp_path / "rgb.png")
+    with pytest.raises(ImageReadError, match="rgb.png.*expected 1 channel, found 3"):
+        read_depth(tmp_path / "rgb.png")
 
 
 def test_bad_inputs(model, tmp_path):

@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
+from cyclecorr.data.images import ImageReadError, load_image, read_raw
 from cyclecorr.geometry.reproject import reproject_points
 from cyclecorr.utils import LRUCache, merge_conf
 
@@ -91,22 +92,8 @@ def read_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
 
 
 def _load_rgb(path: Path) -> np.ndarray:
-    """Colour image as ``(H, W, 3)`` float32 RGB in ``[0, 1]``.
-
-    Uses the project's robust loader ``cyclecorr.data.images.load_image`` (uint8 RGB; EXIF, grey,
-    alpha handling), with PIL as the fallback where that module is absent.
-    """
-    try:
-        from cyclecorr.data.images import load_image
-    except ImportError:
-        load_image = None
-    if load_image is not None:
-        return np.asarray(load_image(path), dtype=np.float32) / 255.0
-    try:
-        with Image.open(path) as pil:
-            return np.asarray(pil.convert("RGB"), dtype=np.float32) / 255.0
-    except (OSError, ValueError) as err:
-        raise RGBDFrameError(f"{path}: cannot read image ({err})") from err
+    """Colour image as ``(H, W, 3)`` float32 RGB in ``[0, 1]`` (``load_image``: EXIF, grey, alpha)."""
+    return np.asarray(load_image(path), dtype=np.float32) / 255.0
 
 
 def parse_frames(frames: Iterable[int] | str) -> list[int]:
@@ -244,14 +231,10 @@ class RGBDFolder:
         8-bit) image, or its size differs from the colour image's.
         """
         frame = self.frames[index]
-        raw = cv2.imread(str(frame.depth), cv2.IMREAD_UNCHANGED)
-        if raw is None:
-            raise RGBDFrameError(f"{frame.depth}: cannot read depth image", index)
-        if raw.ndim != 2 or raw.dtype not in (np.uint16, np.uint8):
-            raise RGBDFrameError(
-                f"{frame.depth}: expected a single-channel 16-bit depth image, got shape {raw.shape} dtype {raw.dtype}",
-                index,
-            )
+        try:
+            raw = read_raw(frame.depth)
+        except ImageReadError as err:
+            raise RGBDFrameError(f"{frame.depth}: cannot read depth image ({err.reason})", index) from err
         size = self.image_size(index)
         if raw.shape != size:
             raise RGBDFrameError(

@@ -17,7 +17,7 @@ import numpy as np
 
 from cyclecorr.data import sim_layout
 from cyclecorr.data.collage.conf import default_conf
-from cyclecorr.data.images import find_images, load_image
+from cyclecorr.data.images import find_images, load_image, read_raw
 from cyclecorr.utils import merge_conf
 
 
@@ -108,14 +108,6 @@ def _object_masks(raw: np.ndarray, kind: str, conf: dict[str, Any]) -> list[tupl
     return [(f"c{i}", labels == i) for i in range(1, n)]
 
 
-def _read_raw_mask(path: Path) -> np.ndarray:
-    data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else np.empty(0, np.uint8)
-    raw = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
-    if raw is None:
-        raise ValueError(f"{path}: not a readable mask image")
-    return raw
-
-
 class _Loader:
     """Collects crops and the reasons crops were skipped."""
 
@@ -130,7 +122,7 @@ class _Loader:
         """Add the objects of one image; ``identity(label)`` names an object (default: the crop itself)."""
         self.counts["images"] += 1
         try:
-            raw = _read_raw_mask(mask_path)
+            raw = read_raw(mask_path, channels=None)  # colour-stored masks too
             image = load_image(image_path)
         except (ValueError, OSError) as err:  # ImageReadError is a ValueError
             self.counts["unreadable"] += 1
