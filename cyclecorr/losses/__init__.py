@@ -18,6 +18,12 @@ def list_losses() -> list[str]:
     return LOSSES.list()
 
 
+def needs_correspondences(name: str) -> bool:
+    """Whether the loss registered as ``name`` trains on given correspondences (it reads
+    ``points_b``) rather than on augmented views of unordered images."""
+    return "points_b" in getattr(LOSSES.get(name), "required_data_keys", ())
+
+
 def create_loss(name: str, conf: dict | None = None, stride: int = 8):
     """Build the loss registered as ``name`` (``list_losses()``)."""
     return LOSSES.get(name)(conf, stride)
@@ -32,6 +38,7 @@ __all__ = [
     "LossOutput",
     "create_loss",
     "list_losses",
+    "needs_correspondences",
     "distributional_errors",
     "quantile_keep_mask",
 ]

@@ -28,7 +28,7 @@ from kornia.augmentation import ColorJitter
 
 from cyclecorr.foreground.randomize import randomize_background, shifted_replacements
 from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
-from cyclecorr.losses import create_loss
+from cyclecorr.losses import LOSSES, create_loss, needs_correspondences
 from cyclecorr.losses.base import masked_mean
 from cyclecorr.models import DescriptorNet, create_model
 from cyclecorr.models.head_init import freeze_batchnorm, freeze_early_layers
@@ -46,7 +46,9 @@ def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
         return identical
     if c["name"] == "cycle+identical":
         return {"weight_identical": c["weight_identical"], "cycle": cycle, "identical": identical}
-    raise ValueError(f"unknown loss {c['name']!r}; choose cycle, identical, cycle+identical or distributional")
+    # Another registered loss: the loss settings its default_conf names (an unknown name lists the registered ones).
+    defaults = getattr(LOSSES.get(c["name"]), "default_conf", {})
+    return {k: c[k] for k in defaults if k in c and k != "name"}
 
 
 def foreground_cells(mask: torch.Tensor, size: tuple[int, int], dilation: int = 1) -> torch.Tensor:
@@ -76,7 +78,7 @@ class DescriptorTrainer(pl.LightningModule):
             freeze_early_layers(self.model, float(m["frozen_fraction"]))
         self.loss_name = conf["loss"]["name"]
         self.loss = create_loss(self.loss_name, loss_conf(conf), stride=self.model.stride)
-        self.supervised = self.loss_name == "distributional"
+        self.supervised = needs_correspondences(self.loss_name)
         if not self.supervised:
             self.augment = PairAugmentation(conf["augment"])
             self.jitter_a = ColorJitter(brightness=0.2, contrast=0.2, p=1.0)
