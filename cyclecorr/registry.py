@@ -1,16 +1,17 @@
-"""What can be named where: evaluation methods, dataset formats, backbones, training presets, losses.
+"""What can be named where: evaluation methods, dataset formats, backbones, training presets, losses,
+training data kinds.
 
 ``listings(kinds)`` gathers ``{kind: {name: one-line description}}`` from the registries the
 library already has (``cyclecorr.eval.methods``, ``cyclecorr.eval.datasets.FORMATS``,
-``cyclecorr.models.list_backbones``, ``cyclecorr.train.config.PRESETS``, ``cyclecorr.losses.LOSSES``);
-``cyclecorr list`` prints them.
+``cyclecorr.models.list_backbones``, ``cyclecorr.train.config.PRESETS``, ``cyclecorr.losses.LOSSES``,
+``cyclecorr.train.datasets.DATA_KINDS``); ``cyclecorr list`` prints them.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
-KINDS = ("methods", "formats", "backbones", "presets", "losses")
+KINDS = ("methods", "formats", "backbones", "presets", "losses", "kinds")
 
 
 def _first_line(obj: object) -> str:
@@ -81,12 +82,20 @@ def list_losses() -> dict[str, str]:
     return {name: LOSS_TEXT.get(name) or _first_line(cls) for name, cls in LOSSES.items()}
 
 
+def list_data_kinds() -> dict[str, str]:
+    """``cyclecorr train --kind`` / ``data.kind`` names."""
+    from cyclecorr.train.datasets import DATA_KINDS
+
+    return {name: kind.description or _first_line(kind.build) for name, kind in DATA_KINDS.items()}
+
+
 LISTERS: dict[str, Callable[[], dict[str, str]]] = {
     "methods": list_method_names,
     "formats": list_formats,
     "backbones": list_backbone_names,
     "presets": list_presets,
     "losses": list_losses,
+    "kinds": list_data_kinds,
 }
 
 

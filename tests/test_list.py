@@ -12,6 +12,7 @@ def test_listings_cover_the_registries():
     from cyclecorr.losses import LOSSES
     from cyclecorr.models import list_backbones
     from cyclecorr.train.config import PRESETS
+    from cyclecorr.train.datasets import DATA_KINDS
 
     found = listings()
     assert list(found) == list(KINDS)
@@ -20,6 +21,7 @@ def test_listings_cover_the_registries():
     assert set(list_backbones()) <= set(found["backbones"])
     assert set(found["presets"]) == set(PRESETS)
     assert set(found["losses"]) == set(LOSSES)
+    assert set(found["kinds"]) == set(DATA_KINDS)
     assert all(text for entries in found.values() for text in entries.values())
 
 
@@ -44,15 +46,18 @@ def test_evaluate_list(capsys):
 
 
 def test_train_list(capsys):
-    """``cyclecorr train --list``: the names ``--backbone``, ``--config`` and ``--loss`` take, from their registries."""
+    """``cyclecorr train --list``: the names ``--backbone``, ``--config``, ``--loss`` and ``--kind`` take, from their
+    registries."""
     from cyclecorr.losses import list_losses
     from cyclecorr.models import list_backbones
     from cyclecorr.train.config import PRESETS
+    from cyclecorr.train.datasets import data_kind_names
 
     assert main(["train", "--list"]) == 0
     out = capsys.readouterr().out
     blocks = {block.split(":\n")[0]: block for block in out.strip().split("\n\n")}
-    assert list(blocks) == ["backbones", "presets", "losses"]
-    for kind, names in (("backbones", list_backbones()), ("presets", PRESETS), ("losses", list_losses())):
+    assert list(blocks) == ["backbones", "presets", "losses", "kinds"]
+    for kind, names in (("backbones", list_backbones()), ("presets", PRESETS), ("losses", list_losses()),
+                        ("kinds", data_kind_names())):
         assert names and all(f"\n  {name} " in blocks[kind] for name in names), kind
     assert "timm:<name>" in blocks["backbones"]

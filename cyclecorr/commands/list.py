@@ -1,10 +1,10 @@
-"""``cyclecorr list``: the names the other commands take (methods, formats, backbones, presets, losses)."""
+"""``cyclecorr list``: the names the other commands take (methods, formats, backbones, presets, losses, kinds)."""
 
 from __future__ import annotations
 
 import argparse
 
-HELP = "list evaluation methods, dataset formats, backbones, training presets and losses"
+HELP = "list evaluation methods, dataset formats, backbones, training presets, losses and data kinds"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

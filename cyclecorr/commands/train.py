@@ -45,7 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="auto (default: continue from the newest valid checkpoint in OUT/checkpoints), a .ckpt path, or none")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override any config value, e.g. loss.quantile=0.5")
     p.add_argument("--print-config", action="store_true", help="print the resolved configuration and exit")
-    p.add_argument("--list", action="store_true", help="list the backbones, presets (--config) and losses and exit")
+    p.add_argument("--list", action="store_true",
+                   help="list the backbones, presets (--config), losses and data kinds and exit")
 
 
 # config key -> the option that sets it, so a bad value names what the user typed
@@ -64,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     if args.list:
         from cyclecorr.registry import format_listing
 
-        print(format_listing(["backbones", "presets", "losses"]))
+        print(format_listing(["backbones", "presets", "losses", "kinds"]))
         return 0
     import yaml
 

@@ -29,9 +29,11 @@ import yaml
 from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
+from cyclecorr.losses import LOSSES, needs_correspondences
 from cyclecorr.models.checkpoint import read_training_checkpoint
 from cyclecorr.models.head_init import pca_init_head
 from cyclecorr.train.callbacks import CheckedCheckpoint, CountSkippedImages, ExportModel, StepsProgressBar
+from cyclecorr.train.datasets import DATA_KINDS, build_dataset
 from cyclecorr.train.module import DescriptorTrainer
 from cyclecorr.train.resume import StepSampler, newest_valid_checkpoint, remove_partial_files
 from cyclecorr.train.validation import build_validation
@@ -39,47 +41,21 @@ from cyclecorr.train.validation import build_validation
 log = logging.getLogger("cyclecorr.train")
 
 
-def build_dataset(conf: dict[str, Any]):
-    d, t = conf["data"], conf["trainer"]
-    if d["root"] is None:
-        raise ValueError("no training data: set data.root (cyclecorr train --data DIR)")
-    length = t["batches_per_epoch"] * t["batch_size"]
-    size = tuple(d["size"])
-    if d["kind"] == "unordered":
-        from cyclecorr.data.folder import UnorderedImageDataset
-
-        return UnorderedImageDataset(
-            d["root"], size=size, pairs=d["pairs"], length=length, seed=t["seed"], masks=d["masks"], verify=d["verify"],
-            pattern=d["pattern"],
-        )
-    if d["kind"] == "correspondences":
-        from cyclecorr.data.pairs import CorrespondenceDataset
-
-        return CorrespondenceDataset(d["root"], size=size, num_points=conf["sampling"]["num_points"], length=length)
-    if d["kind"] == "rgbd":
-        from cyclecorr.data.rgbd import RGBDCorrespondenceDataset
-
-        return RGBDCorrespondenceDataset(
-            d["root"], size=size, gap_range=tuple(d["rgbd"]["gaps"]), num_points=d["rgbd"]["points"], length=length,
-            seed=t["seed"],
-        )
-    if d["kind"] == "collage":
-        from cyclecorr.data.collage import CollageDataset
-
-        c = d["collage"]
-        return CollageDataset(
-            d["root"], size=size, num_points=c["points"], length=length, seed=t["seed"],
-            backgrounds=c["backgrounds"], conf=c["conf"],
-        )
-    raise ValueError(f"unknown data.kind {d['kind']!r}; choose unordered, correspondences, rgbd or collage")
+def _names(names: list[str]) -> str:
+    return ", ".join(names[:-1]) + " or " + names[-1] if len(names) > 1 else "".join(names)
 
 
 def check_loss_matches_data(conf: dict[str, Any]) -> None:
-    supervised = conf["loss"]["name"] == "distributional"
-    if supervised != (conf["data"]["kind"] != "unordered"):
+    """The loss and the data kind agree on given correspondences (both from their registries)."""
+    loss, kind = conf["loss"]["name"], conf["data"]["kind"]
+    if needs_correspondences(loss) != DATA_KINDS.get(kind).correspondences:
+        supervised = [n for n in LOSSES if needs_correspondences(n)]
+        given = [n for n, k in DATA_KINDS.items() if k.correspondences]
+        unordered = [n for n, k in DATA_KINDS.items() if not k.correspondences]
         raise ValueError(
-            f"loss {conf['loss']['name']!r} does not fit data.kind {conf['data']['kind']!r}: the distributional "
-            "loss needs correspondences (kind correspondences, rgbd or collage); the other losses need unordered images"
+            f"loss {loss!r} does not fit data.kind {kind!r}: the {_names(supervised)} loss"
+            f"{'es need' if len(supervised) > 1 else ' needs'} correspondences (kind {_names(given)}); "
+            f"the other losses need unordered images (kind {_names(unordered)})"
         )
 
 

@@ -1,0 +1,95 @@
+"""The training data kinds (``data.kind``, ``cyclecorr train --kind``) and the datasets they build.
+
+``DATA_KINDS`` maps each name to a :class:`DataKind`: a builder ``(conf, size, length) -> Dataset``
+and whether its items carry given correspondences (``points_a``, ``points_b``, ``valid``: the
+supervised losses need them, the others need unordered images). ``register_data_kind`` adds one.
+This module imports no dataset code until a builder runs, so the configuration checks and
+``cyclecorr train --help`` can read the names cheaply.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+from cyclecorr.utils import Registry
+
+
+class DataKind(NamedTuple):
+    """``build(conf, size, length)``: the dataset of a full training config at ``size = (H, W)``
+    with ``length`` items per epoch; ``correspondences``: its items carry given correspondences;
+    ``description``: one line for ``cyclecorr list kinds``."""
+
+    build: Callable[[dict[str, Any], tuple[int, int], int], Any]
+    correspondences: bool
+    description: str
+
+
+DATA_KINDS = Registry("data kind")
+
+
+def register_data_kind(name: str, build: Callable[[dict[str, Any], tuple[int, int], int], Any],
+                       correspondences: bool, description: str = "") -> None:
+    """Add a data kind; a name that is already registered is a ``ValueError``."""
+    DATA_KINDS.register(name, DataKind(build, bool(correspondences), description))
+
+
+def data_kind_names() -> list[str]:
+    """The registered data kinds, sorted."""
+    return DATA_KINDS.list()
+
+
+def _unordered(conf: dict[str, Any], size: tuple[int, int], length: int):
+    from cyclecorr.data.folder import UnorderedImageDataset
+
+    d, t = conf["data"], conf["trainer"]
+    return UnorderedImageDataset(
+        d["root"], size=size, pairs=d["pairs"], length=length, seed=t["seed"], masks=d["masks"], verify=d["verify"],
+        pattern=d["pattern"],
+    )
+
+
+def _correspondences(conf: dict[str, Any], size: tuple[int, int], length: int):
+    from cyclecorr.data.pairs import CorrespondenceDataset
+
+    return CorrespondenceDataset(conf["data"]["root"], size=size, num_points=conf["sampling"]["num_points"],
+                                 length=length)
+
+
+def _rgbd(conf: dict[str, Any], size: tuple[int, int], length: int):
+    from cyclecorr.data.rgbd import RGBDCorrespondenceDataset
+
+    d = conf["data"]
+    return RGBDCorrespondenceDataset(
+        d["root"], size=size, gap_range=tuple(d["rgbd"]["gaps"]), num_points=d["rgbd"]["points"], length=length,
+        seed=conf["trainer"]["seed"],
+    )
+
+
+def _collage(conf: dict[str, Any], size: tuple[int, int], length: int):
+    from cyclecorr.data.collage import CollageDataset
+
+    c = conf["data"]["collage"]
+    return CollageDataset(
+        conf["data"]["root"], size=size, num_points=c["points"], length=length, seed=conf["trainer"]["seed"],
+        backgrounds=c["backgrounds"], conf=c["conf"],
+    )
+
+
+register_data_kind("unordered", _unordered, False,
+                   "a folder or list file of images, pairs drawn at random (cycle and identical-view losses)")
+register_data_kind("correspondences", _correspondences, True,
+                   "an index of image pairs with x1 y1 x2 y2 correspondence files")
+register_data_kind("rgbd", _rgbd, True,
+                   "7-Scenes style RGB-D frames, correspondences by depth reprojection")
+register_data_kind("collage", _collage, True,
+                   "object crops with masks pasted into pairs of synthetic scenes (docs/collage.md)")
+
+
+def build_dataset(conf: dict[str, Any]):
+    """The training dataset ``conf["data"]`` describes (``data.kind`` from ``DATA_KINDS``)."""
+    d, t = conf["data"], conf["trainer"]
+    if d["root"] is None:
+        raise ValueError("no training data: set data.root (cyclecorr train --data DIR)")
+    kind = DATA_KINDS.get(d["kind"])  # an unknown name lists the registered ones
+    return kind.build(conf, tuple(d["size"]), t["batches_per_epoch"] * t["batch_size"])
