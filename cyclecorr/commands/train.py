@@ -9,14 +9,35 @@ import logging
 HELP = "train a descriptor network (cycle, identical, cycle+identical or distributional loss)"
 
 
+def loss_names() -> list[str]:
+    """The registered losses (``cyclecorr.losses.LOSSES``)."""
+    from cyclecorr.losses import list_losses
+
+    return list_losses()
+
+
+def kind_names() -> list[str]:
+    """The registered data kinds (``cyclecorr.train.datasets.DATA_KINDS``)."""
+    from cyclecorr.train.datasets import data_kind_names
+
+    return data_kind_names()
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from cyclecorr.commands import registered
+
     p.add_argument("--data", help="folder of images (recursive), an image list file, or an RGB-D / pairs folder")
-    p.add_argument("--loss", choices=["cycle", "identical", "cycle+identical", "distributional"], help="default: cycle")
+    p.add_argument(
+        "--loss", type=registered(loss_names, "loss"), metavar="LOSS",
+        # the names are not read here: the loss registry imports torch, which would slow every --help
+        help="a registered loss, e.g. cycle (default), identical, cycle+identical, distributional (--list names them all)",
+    )
     p.add_argument("--config", action="append", default=None,
                    help="preset (paper, cpu, fixed-camera) or a YAML file; repeat to layer them (later wins), "
                         "e.g. --config cpu --config fixed-camera; default: built-in paper defaults")
     p.add_argument("--out", help="output folder (checkpoints, logs, model.safetensors)")
-    p.add_argument("--kind", choices=["unordered", "correspondences", "rgbd", "collage"], help="data kind (default unordered)")
+    p.add_argument("--kind", type=registered(kind_names, "data kind"), metavar="KIND",
+                   help=f"data kind: {', '.join(kind_names())} (default unordered; --list describes them)")
     p.add_argument("--backbone", help="backbone name (see cyclecorr.models.list_backbones())")
     p.add_argument("--init", help="start from this model (weights only): .safetensors or training .ckpt")
     p.add_argument("--size", type=int, nargs=2, metavar=("H", "W"), help="training resolution")

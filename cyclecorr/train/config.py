@@ -18,10 +18,13 @@ from pathlib import Path
 from typing import Any
 
 from cyclecorr.geometry.augment import PairAugmentation
+from cyclecorr.losses import LOSSES
 from cyclecorr.models.descriptor import DescriptorNet
+from cyclecorr.train.datasets import DATA_KINDS
 from cyclecorr.utils import (  # noqa: F401 - nested and parse_override are re-exported
     ConfigKeyError,
     ConfigValueError,
+    Registry,
     load_yaml,
     merge_conf,
     nested,
@@ -55,7 +58,7 @@ DEFAULT_CONF: dict[str, Any] = {
         "frozen_fraction": 0.0,
     },
     "loss": {
-        "name": "cycle",  # cycle | identical | cycle+identical | distributional
+        "name": "cycle",  # a registered loss: cycle | identical | cycle+identical | distributional | ...
         "temperature": 0.03,
         "quantile": 0.35,
         "quantile_drop": True,
@@ -66,7 +69,7 @@ DEFAULT_CONF: dict[str, Any] = {
     },
     "data": {
         "root": None,  # folder of images or a text file listing them
-        "kind": "unordered",  # unordered | correspondences | rgbd | collage
+        "kind": "unordered",  # a registered data kind: unordered | correspondences | rgbd | collage | ...
         "size": [480, 640],  # training resolution (H, W): keep aspect, scale to cover, crop
         "pairs": None,  # optional pair list file (unordered kind)
         "masks": None,  # optional folder of foreground masks (same file stems)
@@ -182,21 +185,27 @@ def _one_of(*choices: str) -> tuple[Callable[[Any], bool], str]:
     return (lambda v: v in choices), "one of " + ", ".join(choices)
 
 
+def _registered(registry: Registry) -> tuple[Callable[[Any], bool], Callable[[], str]]:
+    """A rule for a name from ``registry``, read when checked: names registered later count."""
+    return (lambda v: v in registry), (lambda: "one of " + ", ".join(registry.list()))
+
+
 _POSITIVE = _interval(1)
 _FRACTION = _interval(0, 1)
-# Dotted key -> (test, description), checked by build_config on numbers (and the listed strings).
-RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str]] = {
+# Dotted key -> (test, description), checked by build_config on numbers (and the listed strings);
+# the description of a registered name is a function, so that it lists the names registered by then.
+RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = {
     "model.dim": _POSITIVE,
     "model.head.hidden_dim": _interval(0),
     "model.head_init": _one_of("random", "pca"),
     "model.head_init_batches": _POSITIVE,
     "model.frozen_fraction": _FRACTION,
-    "loss.name": _one_of("cycle", "identical", "cycle+identical", "distributional"),
+    "loss.name": _registered(LOSSES),
     "loss.temperature": _interval(0, low_open=True),
     "loss.quantile": _interval(0, 1, low_open=True),
     "loss.variance_unit": _one_of("cells", "pixels", "normalized"),
     "loss.weight_identical": _interval(0),
-    "data.kind": _one_of("unordered", "correspondences", "rgbd", "collage"),
+    "data.kind": _registered(DATA_KINDS),
     "data.size": ((lambda v: len(v) == 2 and all(x >= 1 for x in v)), "two positive integers [H, W]"),
     "data.num_workers": _interval(0),
     "data.rgbd.points": _POSITIVE,
@@ -242,6 +251,7 @@ def check_ranges(conf: dict[str, Any]) -> None:
         value = _get(conf, key)
         if value is None or isinstance(value, bool):
             continue
+        text = text() if callable(text) else text
         if isinstance(value, str) and not text.startswith("one of"):
             continue  # a multi-type key's string form (e.g. "auto"): not a number to range-check
         try:

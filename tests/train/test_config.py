@@ -40,7 +40,8 @@ def test_ints_become_floats_and_bools_are_not_ints():
         ("loss.quantile=1.5", r"loss.quantile: 1.5 is out of range"),
         ("optim.lr=-1e-3", r"optim.lr: -0.001 is out of range; must be > 0"),
         ("trainer.max_steps=-2", r"trainer.max_steps: -2 is out of range"),
-        ("loss.name=cycl", r"loss.name: 'cycl' is not allowed; loss.name must be cycle, identical, "),
+        ("loss.name=cycl", r"loss.name: 'cycl' is not allowed; loss.name must be cycle, cycle\+identical, distributional or identical"),
+        ("data.kind=folder", r"data.kind: 'folder' is not allowed; data.kind must be collage, correspondences, rgbd or unordered"),
         ("data.size=[0, 64]", r"data.size: .*two positive integers"),
     ],
 )

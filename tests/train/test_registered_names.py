@@ -1,0 +1,126 @@
+"""``--loss`` / ``loss.name`` and ``--kind`` / ``data.kind`` take what the loss and data-kind
+registries hold: a name registered later is accepted, an unknown one is an error listing them."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+
+import pytest
+
+from cyclecorr.cli import main
+from cyclecorr.commands import train as train_command
+from cyclecorr.losses import LOSSES, IdenticalViewLoss, create_loss, needs_correspondences
+from cyclecorr.train.config import build_config, parse_override
+from cyclecorr.train.datasets import DATA_KINDS, DataKind, build_dataset
+from cyclecorr.train.module import loss_conf
+from cyclecorr.train.run import check_loss_matches_data
+from cyclecorr.utils import ConfigValueError, UnknownNameError
+
+
+class ScaledIdenticalLoss(IdenticalViewLoss):
+    """A loss registered by the test (the identical-view loss under another name)."""
+
+    default_conf = {"temperature": 0.03, "reduction": "mean", "scale": 2.0}
+
+
+@pytest.fixture
+def test_loss(monkeypatch):
+    # into the registry itself: the config rule and the CLI hold that object, not a module attribute
+    monkeypatch.setitem(LOSSES._entries, "test-scaled", ScaledIdenticalLoss)
+    return "test-scaled"
+
+
+@pytest.fixture
+def test_kind(monkeypatch):
+    built = []
+
+    def build(conf, size, length):
+        built.append((conf["data"]["root"], size, length))
+        return ["item"] * length
+
+    monkeypatch.setitem(DATA_KINDS._entries, "test-pairs", DataKind(build, True, "pairs made up by the test"))
+    return "test-pairs", built
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser()
+    train_command.add_arguments(p)
+    return p
+
+
+def test_a_registered_loss_is_accepted_by_config_and_cli(test_loss, capsys):
+    conf = build_config("cpu", [parse_override(f"loss.name={test_loss}")])
+    assert conf["loss"]["name"] == test_loss
+    # its settings: the training loss section's values for the keys its default_conf names
+    assert loss_conf(conf) == {"temperature": conf["loss"]["temperature"], "reduction": conf["loss"]["reduction"]}
+    loss = create_loss(test_loss, loss_conf(conf))
+    assert isinstance(loss, ScaledIdenticalLoss) and loss.conf["scale"] == 2.0
+    assert not needs_correspondences(test_loss) and needs_correspondences("distributional")
+    assert parser().parse_args(["--loss", test_loss]).loss == test_loss
+    assert main(["train", "--config", "cpu", "--loss", test_loss, "--print-config"]) == 0
+    assert f"name: {test_loss}" in capsys.readouterr().out
+
+
+def test_unknown_loss_lists_the_registered_ones(test_loss, capsys):
+    with pytest.raises(ConfigValueError, match=r"loss.name: 'nope' is not allowed; loss.name must be cycle, .*test-scaled"):
+        build_config(None, [parse_override("loss.name=nope")])
+    with pytest.raises(SystemExit):
+        parser().parse_args(["--loss", "nope"])
+    err = capsys.readouterr().err
+    assert "argument --loss: unknown loss 'nope'; registered: cycle, cycle+identical, distributional" in err
+    assert "test-scaled" in err
+    conf = build_config(None)
+    conf["loss"]["name"] = "nope"  # past the config checks: building the loss says the same
+    with pytest.raises(UnknownNameError, match="unknown loss 'nope'; registered: cycle"):
+        loss_conf(conf)
+
+
+def test_a_registered_data_kind_is_accepted_built_and_listed(test_kind, capsys):
+    name, built = test_kind
+    conf = build_config("cpu", [parse_override(f"data.kind={name}"), parse_override("data.root=somewhere"),
+                                parse_override("loss.name=distributional")])
+    assert parser().parse_args(["--kind", name]).kind == name
+    check_loss_matches_data(conf)  # the kind says it gives correspondences
+    t = conf["trainer"]
+    assert len(build_dataset(conf)) == t["batches_per_epoch"] * t["batch_size"]
+    assert built == [("somewhere", tuple(conf["data"]["size"]), t["batches_per_epoch"] * t["batch_size"])]
+    with pytest.raises(ValueError, match=rf"loss 'cycle' does not fit data.kind '{name}': the distributional loss "
+                                         rf"needs correspondences \(kind .*{name}.*\); the other losses need unordered "
+                                         r"images \(kind unordered\)"):
+        check_loss_matches_data(build_config("cpu", [parse_override(f"data.kind={name}")]))
+    assert main(["train", "--list"]) == 0
+    kinds = capsys.readouterr().out.split("kinds:")[1]
+    assert any(line.split() == [name, *"pairs made up by the test".split()] for line in kinds.splitlines())
+
+
+def test_unknown_kind_lists_the_registered_ones(capsys):
+    with pytest.raises(ConfigValueError, match=r"data.kind: 'nope' is not allowed; data.kind must be collage, "
+                                               r"correspondences, rgbd or unordered"):
+        build_config(None, [parse_override("data.kind=nope")])
+    with pytest.raises(SystemExit) as info:
+        main(["train", "--kind", "nope", "--print-config"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --kind: unknown data kind 'nope'; registered: collage, correspondences, rgbd, unordered" in err
+    conf = build_config(None, [parse_override("data.root=x")])
+    conf["data"]["kind"] = "nope"  # past the config checks: the builder says the same
+    with pytest.raises(UnknownNameError, match="unknown data kind 'nope'; registered: collage, correspondences"):
+        build_dataset(conf)
+
+
+def test_help_names_the_kinds_without_importing_torch():
+    """argparse formats the help from the option texts: the kind names are read (cheap), the losses not."""
+    code = (
+        "import sys\n"
+        "from cyclecorr.cli import main\n"
+        "try:\n"
+        "    main(['train', '--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "print('torch imported' if 'torch' in sys.modules else 'no torch')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert "collage, correspondences, rgbd, unordered" in out and "--loss LOSS" in out
+    assert out.strip().endswith("no torch")
