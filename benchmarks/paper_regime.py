@@ -17,9 +17,10 @@ runs below at the training size, all evaluated on the test set's cross-scene pai
     python benchmarks/paper_regime.py --seeds 0 --steps 300 --plain      # + the plain cpu preset
     python benchmarks/paper_regime.py --report-only                      # tables from what is done
 
-Everything resumes: data, finished runs (``done.json``) and evaluations (``eval-*.json``) are
-reused, and a killed run continues from its newest checkpoint, so the study can span sittings (run
-the same command again). Results: ``benchmarks/results/<name>/``; the README section between
+Everything resumes: rows already in the committed ``summary.json`` are kept (their runs are trained
+again only when a missing row starts from them), data, finished runs (``done.json``) and evaluations
+(``eval-*.json``) are reused, and a killed run continues from its newest checkpoint, so the study can
+span sittings (run the same command again). Results: ``benchmarks/results/<name>/``; the README section between
 ``<!-- paper:begin -->`` and ``<!-- paper:end -->``.
 """
 
@@ -28,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import re
 import shutil
 import warnings
 from pathlib import Path
@@ -99,7 +101,7 @@ def run_specs(a: argparse.Namespace, seed: int) -> dict[str, tuple[str, str, str
     for item in a.extra or []:
         label, rest = item.split("=", 1)
         loss, _, sets = rest.partition(":")
-        key = "x-" + "".join(c if c.isalnum() else "-" for c in label.lower()).strip("-")
+        key = "x-" + re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")
         specs[key] = (label, loss, "iv", a.steps, [s for s in sets.split(",") if s], recipe)
     return specs
 
@@ -293,8 +295,15 @@ def main(argv: list[str] | None = None) -> int:
         test = test_set(data["test"], a)
         results[seed]["imagenet"] = evaluate("imagenet-efficientnet_lite0", "imagenet", sdir / "eval-imagenet.json", test)
         save()
+        # Rows already in summary.json (an earlier sitting) are kept; a run is trained only when its
+        # row is missing or a missing row starts from it.
+        needed = {n for n in specs if n not in results[seed]}
+        for n in list(needed):
+            while specs[n][2] is not None:
+                n = specs[n][2]
+                needed.add(n)
         for name, spec in specs.items():
-            if a.only and name not in a.only and spec[3] > 0:
+            if name not in needed or (a.only and name not in a.only and spec[3] > 0):
                 continue
             run_dir = train_run(sdir / "runs" / name, spec, data, seed, a)
             results[seed][name] = evaluate(run_dir / "last.safetensors", name, sdir / f"eval-{name}.json", test)

@@ -1,0 +1,59 @@
+"""benchmarks/paper_regime.py: its rows, its paired intervals and what it would train again."""
+
+import argparse
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+
+spec = importlib.util.spec_from_file_location(
+    "paper_regime", Path(__file__).resolve().parents[2] / "benchmarks" / "paper_regime.py"
+)
+paper = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(paper)
+
+
+def args(**kw) -> argparse.Namespace:
+    base = {"steps": 300, "seeds": [0, 1], "plain": False, "extra": None, "max_pairs": 100}
+    return argparse.Namespace(**{**base, **kw})
+
+
+def result(errors) -> dict:
+    errors = np.asarray(errors, dtype=float)
+    per = {k: float(v.mean()) for k, v in paper.per_keypoint({"errors": errors, "diagonals": [400.0] * len(errors)}).items()}
+    return {"metrics": per, "errors": errors.tolist(), "diagonals": [400.0] * len(errors)}
+
+
+def test_rows_start_from_iv_and_extra_rows_parse():
+    specs = paper.run_specs(args(extra=["CCL + anchor=cycle:anchor.weight=0.5,teacher.ema=0.99"]), seed=0)
+    assert specs["iv"][2] is None and specs["iv"][3] == 300
+    assert [specs[k][2] for k in ("iv2", "ccl", "cclv")] == ["iv", "iv", "iv"]  # the control starts like CCL
+    assert specs["start"][3] == 0
+    extra = specs["x-ccl-anchor"]
+    assert extra[1] == "cycle" and extra[2] == "iv" and extra[4] == ["anchor.weight=0.5", "teacher.ema=0.99"]
+    assert "plain-iv" in paper.run_specs(args(plain=True), seed=0) and "plain-iv" not in paper.run_specs(args(plain=True), seed=1)
+
+
+def test_paired_difference_and_verdicts():
+    rng = np.random.default_rng(0)
+    base = rng.uniform(0, 60, 400)
+    better = base * 0.5  # every keypoint closer
+    mean, half = paper.paired(paper.per_keypoint(result(better))["auc"], paper.per_keypoint(result(base))["auc"])
+    assert mean > half > 0
+    assert paper.verdict(mean, half).endswith("(better)")
+    assert paper.verdict(0.001, 0.01).endswith("(not distinguishable)")
+    assert paper.verdict(-0.05, 0.01).endswith("(worse)")
+    m, h = paper.seed_interval([0.1, 0.2, 0.3])
+    assert abs(m - 0.2) < 1e-12 and h > 0
+    assert np.isnan(paper.seed_interval([0.1])[1])
+
+
+def test_report_lists_rows_with_their_seed_counts_and_compares_ccl_with_the_control():
+    rng = np.random.default_rng(1)
+    e = rng.uniform(0, 60, 200)
+    results = {0: {"iv2": result(e), "ccl": result(e * 0.7), "iv": result(e)}, 1: {"iv2": result(e), "ccl": result(e * 0.8)}}
+    labels = {k: v[0] for k, v in paper.RUNS.items()}
+    text = paper.report(results, labels, args())
+    assert "| CCL from IV (S + S) | 2 |" in text and "| IV (S) | 1 |" in text
+    assert "| CCL from IV (S + S) − IV continued (S + S) | all |" in text  # two seeds: an interval over seeds
+    assert "PCA start" not in text.split("Paired")[0]  # rows without results are left out
