@@ -117,6 +117,22 @@ DEFAULT_CONF: dict[str, Any] = {
         "save_models": False,  # also keep every validated model in validation/step=N.safetensors
     },
     "optim": {"lr": 3.0e-5, "weight_decay": 0.01},
+    # Beyond the paper (docs/training.md, "Beyond the paper"): three options aimed at the decline of
+    # unordered training below its untrained start. All off by default, so default training is the
+    # paper's step, unchanged, until a benchmark decides.
+    # anchor.weight (mu): adds mu * mean over the cells of (1 - cosine) between the network's
+    # descriptors and those of a frozen copy of the start network (after the PCA head or --init
+    # weights), on [A, A^, B]: the descriptors may only drift from the start where the loss pays for it.
+    "anchor": {"weight": 0.0},
+    # pairing.mode: random (the paper: B uniform over the other images) or retrieval: B uniform
+    # over the pairing.k training images most similar to A by the start network's global descriptor
+    # (mean-pooled descriptor map), so that B more often shows what A shows and the cycle has a
+    # real correspondence to find. The lists are written to OUT/neighbours.json and read back on resume.
+    "pairing": {"mode": "random", "k": 10},
+    # teacher.ema: 0 off; else the decay of a mean teacher (an exponential moving average of the
+    # network, updated after every optimizer step) whose descriptors of B the cycle matches
+    # through: a slowly moving target for the cycle's middle step instead of the network itself.
+    "teacher": {"ema": 0.0},
     "trainer": {
         "batch_size": 4,
         "batches_per_epoch": 2000,
@@ -216,6 +232,10 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = 
     "background.randomize": _FRACTION,
     "background.replacement": _one_of("textures", "shifted"),
     "background.foreground_cycle_dilation": _interval(0),
+    "anchor.weight": _interval(0),
+    "pairing.mode": _one_of("random", "retrieval"),
+    "pairing.k": _POSITIVE,
+    "teacher.ema": _FRACTION,
     "optim.lr": _interval(0, low_open=True),
     "optim.weight_decay": _interval(0),
     "trainer.batch_size": _POSITIVE,
@@ -304,6 +324,7 @@ def build_config(
     for override in overrides or []:
         conf = merge_conf(conf, override, check_types=True, types=CONF_TYPES)
     check_ranges(conf)
+    check_option_combinations(conf)
     if conf["model"]["head_init"] == "pca" and conf["model"]["head"]["hidden_dim"]:
         raise ConfigValueError(
             f"config model.head_init: pca sets a single 1x1 convolution head, but model.head.hidden_dim is "
@@ -311,3 +332,23 @@ def build_config(
             "model.head_init",
         )
     return conf
+
+
+def check_option_combinations(conf: dict[str, Any]) -> None:
+    """The options beyond the paper that do not fit the rest of ``conf``: ``ConfigValueError``
+    naming the key (configurations without those sections, saved before they existed, pass)."""
+    teacher = (conf.get("teacher") or {}).get("ema", 0.0)
+    if teacher and conf["loss"]["name"] not in ("cycle", "cycle+identical"):
+        raise ConfigValueError(
+            f"config teacher.ema: {teacher} needs a loss that matches through B (cycle or cycle+identical); "
+            f"the {conf['loss']['name']!r} loss never uses B's descriptors", "teacher.ema"
+        )
+    if (conf.get("pairing") or {}).get("mode", "random") == "retrieval":
+        if conf["data"]["kind"] != "unordered":
+            raise ConfigValueError(
+                f"config pairing.mode: retrieval draws B for unordered images; data.kind {conf['data']['kind']!r} "
+                "brings its own pairs", "pairing.mode"
+            )
+        if conf["data"]["pairs"]:
+            raise ConfigValueError("config pairing.mode: retrieval and a pair list (data.pairs) exclude each other: "
+                                   "the pair list fixes B", "pairing.mode")

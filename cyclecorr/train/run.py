@@ -33,6 +33,7 @@ from cyclecorr.losses import LOSSES, needs_correspondences
 from cyclecorr.models.checkpoint import read_training_checkpoint
 from cyclecorr.models.head_init import pca_init_head
 from cyclecorr.train.callbacks import CheckedCheckpoint, CountSkippedImages, ExportModel, StepsProgressBar
+from cyclecorr.train.config import check_option_combinations
 from cyclecorr.train.datasets import DATA_KINDS, build_dataset
 from cyclecorr.train.module import DescriptorTrainer
 from cyclecorr.train.resume import StepSampler, newest_valid_checkpoint, remove_partial_files
@@ -137,6 +138,7 @@ def train(
     """
     if dataset is None:
         check_loss_matches_data(conf)
+    check_option_combinations(conf)
     t = conf["trainer"]
     out = Path(conf["out"])
     ckpt_dir = out / "checkpoints"

@@ -136,3 +136,33 @@ def test_head_hidden_dim_is_a_training_key_and_builds_that_head():
         build_config("cpu", [parse_override("model.head.hidden_dim=-1")])
     with pytest.raises(ValueError, match="model.head_init: pca sets a single 1x1 convolution head"):
         build_config("cpu", [parse_override("model.head.hidden_dim=8"), parse_override("model.head_init=pca")])
+
+
+def test_the_options_beyond_the_paper_are_off_by_default_and_set_from_the_command_line(capsys):
+    assert DEFAULT_CONF["anchor"] == {"weight": 0.0}
+    assert DEFAULT_CONF["pairing"] == {"mode": "random", "k": 10}
+    assert DEFAULT_CONF["teacher"] == {"ema": 0.0}
+    argv = ["train", "--config", "cpu", "--set", "anchor.weight=0.5", "--set", "teacher.ema=0.999",
+            "--set", "pairing.mode=retrieval", "--set", "pairing.k=5", "--print-config"]
+    assert main(argv) == 0
+    conf = load_yaml(capsys.readouterr().out, "printed")
+    assert conf["anchor"] == {"weight": 0.5} and conf["teacher"] == {"ema": 0.999}
+    assert conf["pairing"] == {"mode": "retrieval", "k": 5}
+
+
+@pytest.mark.parametrize(
+    "sets, message",
+    [
+        (["anchor.weight=-0.1"], "anchor.weight: -0.1 is out of range; must be >= 0"),
+        (["teacher.ema=1.5"], "teacher.ema: 1.5 is out of range; must be in [0, 1]"),
+        (["pairing.mode=knn"], "pairing.mode must be random or retrieval"),
+        (["pairing.k=0"], "pairing.k: 0 is out of range"),
+        (["teacher.ema=0.99", "loss.name=identical"], "teacher.ema: 0.99 needs a loss that matches through B"),
+        (["pairing.mode=retrieval", "data.kind=rgbd", "loss.name=distributional"], "data.kind 'rgbd' brings its own pairs"),
+        (["pairing.mode=retrieval", "data.pairs=pairs.txt"], "exclude each other"),
+    ],
+)
+def test_bad_option_values_and_combinations_are_refused(sets, message):
+    with pytest.raises(ConfigValueError) as err:
+        build_config("cpu", [parse_override(s) for s in sets])
+    assert message in str(err.value)
