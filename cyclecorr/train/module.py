@@ -15,10 +15,22 @@ Given correspondences (``data.kind`` ``correspondences`` or ``rgbd``): the distr
 A's points to their ground-truth locations in B.
 
 A step whose loss is not finite is skipped (no optimizer update) and counted.
+
+Beyond the paper (each off by default; docs/training.md, "Beyond the paper"):
+
+* ``anchor.weight`` mu > 0: ``loss += mu * mean_cells(1 - cos(desc, desc_start))`` over the stack
+  the network describes (``[A, A^, B]``; ``[A, A^]`` for identical view; ``[A, B]`` given
+  correspondences), with ``desc_start`` from a frozen copy of the start network (``anchor_net``).
+* ``teacher.ema`` d > 0: B's descriptors come from a mean teacher (``teacher_net``, no gradient),
+  ``teacher <- d * teacher + (1 - d) * network`` after every optimizer step. The cycle's gradient
+  still reaches the network through A (the query and the distribution over B) and A^.
+
+Both copies are submodules (in every checkpoint, so a resumed run is exact) and never exported.
 """
 
 from __future__ import annotations
 
+import logging
 from typing import Any
 
 import lightning.pytorch as pl
@@ -32,7 +44,13 @@ from cyclecorr.losses import LOSSES, create_loss, needs_correspondences
 from cyclecorr.losses.base import masked_mean
 from cyclecorr.models import DescriptorNet, create_model
 from cyclecorr.models.head_init import freeze_batchnorm, freeze_early_layers
+from cyclecorr.train.frozen import copy_weights, ema_update, frozen_copy, mirrored_forward
 from cyclecorr.train.resume import step_seed
+
+log = logging.getLogger("cyclecorr.train")
+
+# The losses whose cycle matches through B: the only ones a teacher of B can serve.
+TEACHER_LOSSES = ("cycle", "cycle+identical")
 
 
 def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
@@ -49,6 +67,12 @@ def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
     # Another registered loss: the loss settings its default_conf names (an unknown name lists the registered ones).
     defaults = getattr(LOSSES.get(c["name"]), "default_conf", {})
     return {k: c[k] for k in defaults if k in c and k != "name"}
+
+
+def anchor_distance(desc: torch.Tensor, desc_start: torch.Tensor) -> torch.Tensor:
+    """Mean over all cells of ``1 - cos`` between two ``(B, D, h, w)`` unit descriptor maps: 0 where
+    the network still describes as the start did, up to 2. Scalar tensor, with ``desc``'s graph."""
+    return (1.0 - (desc.float() * desc_start.float()).sum(dim=1)).mean()
 
 
 def foreground_cells(mask: torch.Tensor, size: tuple[int, int], dilation: int = 1) -> torch.Tensor:
@@ -82,6 +106,16 @@ class DescriptorTrainer(pl.LightningModule):
         if not self.supervised:
             self.augment = PairAugmentation(conf["augment"])
             self.jitter_a = ColorJitter(brightness=0.2, contrast=0.2, p=1.0)
+        # Beyond the paper: absent from configurations saved before they existed (then off).
+        self.anchor_weight = float((conf.get("anchor") or {}).get("weight", 0.0))
+        self.teacher_decay = float((conf.get("teacher") or {}).get("ema", 0.0))
+        if self.teacher_decay > 0 and self.loss_name not in TEACHER_LOSSES:
+            raise ValueError(f"teacher.ema needs a loss that matches through B ({' or '.join(TEACHER_LOSSES)}); "
+                             f"the {self.loss_name!r} loss does not use a teacher's descriptors of B")
+        # Copies of the network as built here; train() sets them again once the start weights are
+        # final (PCA head, --init weights), and a resumed run loads them from its checkpoint.
+        self.anchor_net = frozen_copy(self.model) if self.anchor_weight > 0 else None
+        self.teacher_net = frozen_copy(self.model) if self.teacher_decay > 0 else None
         self.skipped_steps = 0  # non-finite losses
         self.empty_steps = 0  # supervised batches without a valid correspondence
         self.used_batches = 0  # batches that reached the loss (in this process)
@@ -92,7 +126,50 @@ class DescriptorTrainer(pl.LightningModule):
         super().train(mode)
         if mode:
             self._freeze_batchnorm()
+        for net in self.frozen_copies():
+            net.eval()  # run only through mirrored_forward, which takes the network's layer modes
         return self
+
+    # -- the frozen copies (anchor.weight, teacher.ema) -----------------------------------------
+    def frozen_copies(self) -> list[torch.nn.Module]:
+        """The anchor's start network and the teacher, those that are on."""
+        return [net for net in (self.anchor_net, self.teacher_net) if net is not None]
+
+    def reset_frozen_copies(self) -> None:
+        """Make the anchor and the teacher copies of the network as it is now: called once the
+        start weights are final (after the PCA head or the --init weights), never on a resume."""
+        for net in self.frozen_copies():
+            copy_weights(net, self.model)
+
+    def optimizer_step(self, epoch: int, batch_idx: int, optimizer, optimizer_closure=None) -> None:
+        super().optimizer_step(epoch, batch_idx, optimizer, optimizer_closure)
+        # Here, not in on_train_batch_end: the checkpoint callback saves in its on_train_batch_end,
+        # which Lightning calls before the module's, and a checkpoint must hold the teacher of its
+        # own step for a resumed run to be exact. Every optimizer step moves the teacher (a skipped
+        # step too: the network did not change, and under DDP all ranks stay alike).
+        if self.teacher_net is not None:
+            ema_update(self.teacher_net, self.model, self.teacher_decay)
+
+    def on_load_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        """Fit a checkpoint's copies to this run's options before Lightning loads it (strictly)."""
+        state = checkpoint.get("state_dict", {})
+        for name, on in (("anchor_net", self.anchor_net is not None), ("teacher_net", self.teacher_net is not None)):
+            prefix = f"{name}."
+            held = [k for k in state if k.startswith(prefix)]
+            if held and not on:
+                log.warning("the checkpoint holds a %s that this run does not use: dropped", name)
+                for k in held:
+                    del state[k]
+            elif on and not held:
+                if name == "anchor_net":
+                    raise ValueError(
+                        "anchor.weight is on but the checkpoint holds no start network (the run began without "
+                        "the anchor, and its start is gone): keep anchor.weight=0 to resume, or start anew "
+                        "(--resume none)"
+                    )
+                log.warning("teacher.ema is on but the checkpoint holds no teacher: the teacher starts as the "
+                            "checkpoint's network")
+                state.update({prefix + k[len("model."):]: v for k, v in list(state.items()) if k.startswith("model.")})
 
     def _freeze_batchnorm(self) -> None:
         if self.conf["model"].get("freeze_batchnorm"):
@@ -135,11 +212,18 @@ class DescriptorTrainer(pl.LightningModule):
         # still drawn and augmented above, so the step's random numbers stay the same). With
         # BatchNorm in training mode its batch statistics then come from A and A^ alone.
         uses_b = self.loss_name != "identical"
-        desc = self.model(torch.cat([a, ahat, b] if uses_b else [a, ahat]))
+        stack = torch.cat([a, ahat, b] if uses_b else [a, ahat])
+        desc = self.model(stack)
+        if not uses_b:
+            desc_b = None
+        elif self.teacher_net is not None:  # never with identical view (checked in __init__)
+            desc_b = self.teacher_descriptors(stack, 2 * n)
+        else:
+            desc_b = desc[2 * n :]
         data = {
             "desc_a": desc[:n],
             "desc_ahat": desc[n : 2 * n],
-            "desc_b": desc[2 * n :] if uses_b else None,
+            "desc_b": desc_b,
             "points_a": sample.points_a,
             "points_ahat": sample.points_b,
             "valid": sample.valid,
@@ -150,7 +234,21 @@ class DescriptorTrainer(pl.LightningModule):
             data["foreground_b"] = foreground_cells(
                 view_b.mask, desc.shape[-2:], self.conf["background"]["foreground_cycle_dilation"]
             )
+        if self.anchor_net is not None:
+            data["anchor"] = anchor_distance(desc, mirrored_forward(self.model, self.anchor_net, stack))
         return data
+
+    def teacher_descriptors(self, stack: torch.Tensor, start: int) -> torch.Tensor:
+        """The teacher's ``(B, D, h, w)`` descriptors of ``stack[start:]`` (B's views), no gradient.
+
+        Where a BatchNorm layer trains (batch statistics), the teacher sees the whole ``(3B, 3, H, W)``
+        stack as the network does, so both normalise alike; otherwise every image is described on
+        its own and B's views alone give the same maps at a third of the cost."""
+        batch_dependent = any(isinstance(m, torch.nn.modules.batchnorm._BatchNorm) and m.training
+                              for m in self.model.modules())
+        if batch_dependent:
+            return mirrored_forward(self.model, self.teacher_net, stack)[start:]
+        return mirrored_forward(self.model, self.teacher_net, stack[start:])
 
     def new_background(self, images: torch.Tensor, masks: torch.Tensor, probability: float) -> torch.Tensor:
         kind = self.conf["background"]["replacement"]
@@ -161,14 +259,18 @@ class DescriptorTrainer(pl.LightningModule):
 
     def supervised_inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         n = batch["image_a"].shape[0]
-        desc = self.model(torch.cat([batch["image_a"], batch["image_b"]]))
-        return {
+        stack = torch.cat([batch["image_a"], batch["image_b"]])
+        desc = self.model(stack)
+        data = {
             "desc_a": desc[:n],
             "desc_b": desc[n:],
             "points_a": batch["points_a"],
             "points_b": batch["points_b"],
             "valid": batch["valid"],
         }
+        if self.anchor_net is not None:
+            data["anchor"] = anchor_distance(desc, mirrored_forward(self.model, self.anchor_net, stack))
+        return data
 
     def training_step(self, batch: dict[str, torch.Tensor], batch_idx: int):
         # The step's random draws (augmentation, points, backgrounds) depend on (seed, step, rank)
@@ -179,20 +281,24 @@ class DescriptorTrainer(pl.LightningModule):
         self.used_batches += 1
         data = self.supervised_inputs(batch) if self.supervised else self.unordered_inputs(batch)
         out = self.loss(data)
+        loss = out.loss
         logs = {f"train/{k}": v for k, v in out.diagnostics.items()}
         logs.update(self.foreground_diagnostics(data, out.per_point))
-        if not torch.isfinite(out.loss):
+        if "anchor" in data:
+            loss = loss + self.anchor_weight * data["anchor"]
+            logs["train/anchor"] = float(data["anchor"].detach())  # unweighted: the drift from the start
+        if not torch.isfinite(loss):
             self.skipped_steps += 1
             self.log("train/skipped_steps", float(self.skipped_steps), on_step=True, sync_dist=False)
             if self.trainer.world_size > 1:
                 # Every rank must take part in the all-reduce: a zero loss with zero gradients.
                 return sum((p * 0.0).sum() for p in self.parameters() if p.requires_grad)
             return None  # Lightning skips the optimizer step
-        logs["train/loss"] = float(out.loss.detach())
+        logs["train/loss"] = float(loss.detach())
         logs["train/skipped_steps"] = float(self.skipped_steps)
         self.log_dict(logs, on_step=True, batch_size=batch["image_a"].shape[0])
-        self.log("loss", out.loss.detach(), prog_bar=True, logger=False, batch_size=batch["image_a"].shape[0])
-        return out.loss
+        self.log("loss", loss.detach(), prog_bar=True, logger=False, batch_size=batch["image_a"].shape[0])
+        return loss
 
     # Training that never sees a correspondence must not end as "model written" with loss 0.
     EMPTY_STEPS_LIMIT = 20

@@ -182,6 +182,10 @@ def train(
         head_loader = torch.utils.data.DataLoader(dataset, batch_size=t["batch_size"], shuffle=False,
                                                   sampler=StepSampler(len(dataset), t["seed"] + 1))
         init_head(module, head_loader, conf)
+    if ckpt_path is None:
+        # The anchor's start network and the teacher begin as the start weights, final only now
+        # (PCA head, --init); a resumed run loads both from its checkpoint.
+        module.reset_frozen_copies()
 
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "config.yaml", yaml.safe_dump(conf, sort_keys=False))
@@ -227,6 +231,8 @@ def train(
     with warnings.catch_warnings():
         # Lightning cannot see that StepSampler picks up the epoch where the run stopped.
         warnings.filterwarnings("ignore", message=".*ended before the epoch ended.*")
+        if module.frozen_copies():  # the anchor's and the teacher's copies stay in eval mode on purpose
+            warnings.filterwarnings("ignore", message=".*module\\(s\\) in eval mode.*")
         trainer.fit(module, loader, ckpt_path=ckpt_path, weights_only=True)
     if validation is not None and validation.summary is None:  # 0 steps: the start is the model
         validation.finish(trainer, module)
