@@ -146,6 +146,9 @@ class UnorderedImageDataset(Dataset):
     Unreadable files met while loading are skipped: logged as a warning naming the file, added to
     ``dataset.skipped`` (per process; each DataLoader worker keeps its own), and another image
     takes their place.
+
+    :meth:`set_candidates` restricts B to given candidates per A (retrieval pairing,
+    ``cyclecorr.train.pairing``).
     """
 
     def __init__(
@@ -171,6 +174,7 @@ class UnorderedImageDataset(Dataset):
         self.paths: list[Path] = find_images(self.source, pattern=pattern)
         _refuse_depth_images(self.source, self.paths, pattern)
         self.pairs: list[tuple[int, int]] | None = None
+        self.candidates: list[list[int]] | None = None  # per image, the images B may be (set_candidates)
         if pairs is not None:
             self.pairs = self._resolve_pairs(pairs)
         self.mask_paths: list[Path] | None = None
@@ -278,7 +282,30 @@ class UnorderedImageDataset(Dataset):
             self.mask_paths = [self.mask_paths[i] for i in keep]
         if self.pairs is not None:
             self.pairs = [(remap[i], remap[j]) for i, j in self.pairs if i in remap and j in remap]
+        if self.candidates is not None:
+            self.candidates = [[remap[j] for j in self.candidates[i] if j in remap] for i in keep]
         self._check_enough_images()
+
+    def set_candidates(self, candidates: Sequence[Sequence[int]] | None) -> None:
+        """Draw B uniformly among ``candidates[i]`` (indices into ``paths``) for A = image ``i``;
+        ``None``: among all other images (the default). An image whose list is empty, or whose
+        candidates are all unreadable, falls back to the default draw. Lists with A itself or an
+        index out of range are errors (B is never A); not with a pair list (``pairs``)."""
+        if candidates is None:
+            self.candidates = None
+            return
+        if self.pairs is not None:
+            raise ValueError("candidate lists and a pair list (data.pairs) exclude each other: the pair list fixes B")
+        n = len(self.paths)
+        if len(candidates) != n:
+            raise ValueError(f"{len(candidates)} candidate lists for {n} images")
+        lists = [[int(j) for j in row] for row in candidates]
+        for i, row in enumerate(lists):
+            if any(not 0 <= j < n for j in row):
+                raise ValueError(f"candidates of image {i} ({self.paths[i]}): an index out of range for {n} images")
+            if i in row:
+                raise ValueError(f"candidates of image {i} ({self.paths[i]}) list the image itself; B must differ from A")
+        self.candidates = lists
 
     # ----------------------------------------------------------------------------- items
     def set_epoch(self, epoch: int) -> None:
@@ -324,6 +351,11 @@ class UnorderedImageDataset(Dataset):
         i = item % n
         if not self._usable(i):
             i = int(rng.integers(n))
+        if self.candidates is not None:
+            usable = [j for j in self.candidates[i] if self._usable(j)]
+            if usable:
+                return i, usable[int(rng.integers(len(usable)))]
+            # no readable candidate left: any other image, as without candidates
         j = (i + int(rng.integers(1, n))) % n  # uniform over the other n - 1 images
         return i, j
 

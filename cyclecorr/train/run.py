@@ -9,6 +9,7 @@ Output folder layout (``conf["out"]``)::
                               best-scoring model by validation, the start included
     last.safetensors(.json)   the network at the last step
     split.json                the held-out validation images (never trained on)
+    neighbours.json           B's candidates per training image (pairing.mode retrieval only)
     summary.json              start, best and last validation scores and which model was written
     tb/                       TensorBoard logs
     csv/version_N/metrics.csv the same scalars as CSV, one folder per (re)start
@@ -36,6 +37,7 @@ from cyclecorr.train.callbacks import CheckedCheckpoint, CountSkippedImages, Exp
 from cyclecorr.train.config import check_option_combinations
 from cyclecorr.train.datasets import DATA_KINDS, build_dataset
 from cyclecorr.train.module import DescriptorTrainer
+from cyclecorr.train.pairing import retrieval_candidates
 from cyclecorr.train.resume import StepSampler, newest_valid_checkpoint, remove_partial_files
 from cyclecorr.train.validation import build_validation
 
@@ -186,6 +188,13 @@ def train(
         # The anchor's start network and the teacher begin as the start weights, final only now
         # (PCA head, --init); a resumed run loads both from its checkpoint.
         module.reset_frozen_copies()
+    pairing = conf.get("pairing") or {"mode": "random"}
+    if pairing["mode"] == "retrieval":
+        if not hasattr(dataset, "set_candidates"):
+            raise ValueError(f"pairing.mode retrieval needs an unordered image dataset, not a {type(dataset).__name__}")
+        # After the validation split (held-out images are never candidates) and the start weights.
+        dataset.set_candidates(retrieval_candidates(module.model, dataset.paths, int(pairing["k"]),
+                                                    tuple(conf["data"]["size"]), out, resuming=ckpt_path is not None))
 
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "config.yaml", yaml.safe_dump(conf, sort_keys=False))
