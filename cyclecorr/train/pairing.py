@@ -127,6 +127,8 @@ def read_neighbours(path: Path, paths: Sequence[str | os.PathLike]) -> tuple[lis
         names, lists = record["paths"], record["neighbours"]
         if len(names) != len(lists):
             raise ValueError(f"{len(names)} paths but {len(lists)} neighbour lists")
+        if any(not isinstance(j, int) or not 0 <= j < len(names) for row in lists for j in row):
+            raise ValueError("a neighbour index out of range")
     except (OSError, ValueError, KeyError, TypeError) as err:
         raise ValueError(f"{path}: not a readable neighbour file ({err}); start anew (--resume none) to "
                          "write it again") from None

@@ -196,3 +196,15 @@ def test_checkpoints_from_other_options_resume_or_fail_clearly():
     extra = {"state_dict": {**state, **{f"anchor_net.{k}": v for k, v in plain.model.state_dict().items()}}}
     plain.on_load_checkpoint(extra)
     plain.load_state_dict(extra["state_dict"])  # strict: the unused copy was dropped
+
+
+def test_the_anchor_serves_the_supervised_loss_too():
+    module = make_module(loss__name="distributional", anchor__weight=1.0)
+    images = photos()
+    batch = {"image_a": images[:2], "image_b": images[2:], "points_a": torch.full((2, 8, 2), 20.0),
+             "points_b": torch.full((2, 8, 2), 30.0), "valid": torch.ones(2, 8, dtype=torch.bool)}
+    data = module.supervised_inputs(batch)
+    assert float(data["anchor"].detach()) == pytest.approx(0.0, abs=1e-6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        assert torch.isfinite(module.training_step(batch, 0))
