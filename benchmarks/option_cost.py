@@ -9,6 +9,7 @@ plain step's, and the one-time cost of retrieval pairing's neighbour lists per t
 
     python benchmarks/option_cost.py                   # 240x320, 8 timed steps per variant
     python benchmarks/option_cost.py --steps 4 --size 120x160
+    python benchmarks/option_cost.py --threads 1       # on a machine shared with other jobs
 """
 
 from __future__ import annotations
@@ -45,7 +46,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", default="240x320")
     p.add_argument("--steps", type=int, default=8, help="timed steps per variant (after --warmup)")
     p.add_argument("--warmup", type=int, default=2)
+    p.add_argument("--threads", type=int, default=0,
+                   help="torch threads (0: torch's default); 1 is steadier where other jobs share the cores")
     a = p.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
     warnings.filterwarnings("ignore")
     import logging
 
