@@ -97,6 +97,14 @@ def test_the_anchor_term_is_zero_before_any_update():
     assert float(module.unordered_inputs(batch_of(images, 0))["anchor"]) > 1e-4  # moved: the term sees it
 
 
+def test_the_anchor_covers_what_identical_view_describes():
+    module = make_module(loss__name="identical", anchor__weight=1.0)
+    torch.manual_seed(0)
+    data = module.unordered_inputs(batch_of(photos(), 0))
+    assert data["desc_b"] is None  # identical view describes [A, A^] only, and so does the anchor
+    assert float(data["anchor"].detach()) == pytest.approx(0.0, abs=1e-6)
+
+
 def test_the_anchor_keeps_the_descriptors_nearer_the_start():
     images = photos()
     drifts = {}
