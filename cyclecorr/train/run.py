@@ -9,6 +9,7 @@ Output folder layout (``conf["out"]``)::
                               best-scoring model by validation, the start included
     last.safetensors(.json)   the network at the last step
     split.json                the held-out validation images (never trained on)
+    neighbours.json           B's candidates per training image (pairing.mode retrieval only)
     summary.json              start, best and last validation scores and which model was written
     tb/                       TensorBoard logs
     csv/version_N/metrics.csv the same scalars as CSV, one folder per (re)start
@@ -33,8 +34,10 @@ from cyclecorr.losses import LOSSES, needs_correspondences
 from cyclecorr.models.checkpoint import read_training_checkpoint
 from cyclecorr.models.head_init import pca_init_head
 from cyclecorr.train.callbacks import CheckedCheckpoint, CountSkippedImages, ExportModel, StepsProgressBar
+from cyclecorr.train.config import check_option_combinations
 from cyclecorr.train.datasets import DATA_KINDS, build_dataset
 from cyclecorr.train.module import DescriptorTrainer
+from cyclecorr.train.pairing import retrieval_candidates
 from cyclecorr.train.resume import StepSampler, newest_valid_checkpoint, remove_partial_files
 from cyclecorr.train.validation import build_validation
 
@@ -137,6 +140,7 @@ def train(
     """
     if dataset is None:
         check_loss_matches_data(conf)
+    check_option_combinations(conf)
     t = conf["trainer"]
     out = Path(conf["out"])
     ckpt_dir = out / "checkpoints"
@@ -180,6 +184,17 @@ def train(
         head_loader = torch.utils.data.DataLoader(dataset, batch_size=t["batch_size"], shuffle=False,
                                                   sampler=StepSampler(len(dataset), t["seed"] + 1))
         init_head(module, head_loader, conf)
+    if ckpt_path is None:
+        # The anchor's start network and the teacher begin as the start weights, final only now
+        # (PCA head, --init); a resumed run loads both from its checkpoint.
+        module.reset_frozen_copies()
+    pairing = conf.get("pairing") or {"mode": "random"}
+    if pairing["mode"] == "retrieval":
+        if not hasattr(dataset, "set_candidates"):
+            raise ValueError(f"pairing.mode retrieval needs an unordered image dataset, not a {type(dataset).__name__}")
+        # After the validation split (held-out images are never candidates) and the start weights.
+        dataset.set_candidates(retrieval_candidates(module.model, dataset.paths, int(pairing["k"]),
+                                                    tuple(conf["data"]["size"]), out, resuming=ckpt_path is not None))
 
     out.mkdir(parents=True, exist_ok=True)
     write_atomic(out / "config.yaml", yaml.safe_dump(conf, sort_keys=False))
@@ -225,6 +240,8 @@ def train(
     with warnings.catch_warnings():
         # Lightning cannot see that StepSampler picks up the epoch where the run stopped.
         warnings.filterwarnings("ignore", message=".*ended before the epoch ended.*")
+        if module.frozen_copies():  # the anchor's and the teacher's copies stay in eval mode on purpose
+            warnings.filterwarnings("ignore", message=".*module\\(s\\) in eval mode.*")
         trainer.fit(module, loader, ckpt_path=ckpt_path, weights_only=True)
     if validation is not None and validation.summary is None:  # 0 steps: the start is the model
         validation.finish(trainer, module)
