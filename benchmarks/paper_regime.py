@@ -203,6 +203,7 @@ def report(results: dict[int, dict[str, dict[str, Any]]], labels: dict[str, str]
               "| comparison | seed | AUC | PCK@5 | PCK@50 |", "|---|---|---|---|---|"]
     pairs = [(x, y) for x, y in COMPARED if x in names and y in names]
     pairs += [(n, CONTROL) for n in names if n.startswith(("x-", "plain-ccl")) and CONTROL in names]
+    pairs += [(n, "ccl") for n in names if n.startswith("x-") and "ccl" in names]  # an option against plain CCL
     for x, y in pairs:
         diffs = []
         for s in seeds:
