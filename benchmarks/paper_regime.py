@@ -11,10 +11,15 @@ runs below at the training size, all evaluated on the test set's cross-scene pai
   long as the CCL rows and started the same way (weights of ``IV (S)``, a fresh optimizer, as the
   paper starts CCL);
 * ``CCL from IV (S + S)`` and ``CCL + IV (S + S)``: the paper's two CCL variants from the same weights;
-* further rows from ``--extra`` (``label=loss:KEY=VALUE,...``), e.g. the beyond-the-paper options.
+* further rows from ``--extra`` (``label=loss:KEY=VALUE,...``), e.g. the beyond-the-paper options;
+* with ``--supervised`` (first seed): ``GT-supervised`` (the distributional loss on true
+  correspondences between training frames, from the object poses: ``write_paper_pairs``) and
+  ``Collage-supervised`` (the distributional loss on collages of the estimated-mask crops), both
+  from IV's weights for S steps like the CCL rows: what labels would buy in this regime.
 
     python benchmarks/paper_regime.py --seeds 0 1 2 --steps 300          # the comparison
     python benchmarks/paper_regime.py --seeds 0 --steps 300 --plain      # + the plain cpu preset
+    python benchmarks/paper_regime.py --seeds 0 --steps 300 --supervised # + GT and collage rows
     python benchmarks/paper_regime.py --report-only                      # tables from what is done
 
 Everything resumes: rows already in the committed ``summary.json`` are kept (their runs are trained
@@ -50,15 +55,22 @@ RUNS: dict[str, tuple[str, str, str | None, int, list[str]]] = {
     "ccl": ("CCL from IV (S + S)", "cycle", "iv", 1, []),
     "cclv": ("CCL + IV (S + S)", "cycle+identical", "iv", 1, []),
 }
+# Rows with labels (--supervised, first seed): from IV's weights for S steps, like the CCL rows.
+SUPERVISED: dict[str, tuple[str, str]] = {
+    "gt": ("GT-supervised from IV (S + S)", "correspondences"),
+    "collage": ("Collage-supervised from IV (S + S)", "collage"),
+}
+GT_PAIRS, GT_POINTS = 1500, 500  # training-frame pairs with true correspondences, points per pair
 CONTROL = "iv2"
 COMPARED = [("ccl", "iv2"), ("cclv", "iv2"), ("iv2", "iv"), ("iv", "start"), ("ccl", "start")]
 COLUMNS = ["pck@3", "pck@5", "pck@10", "pck@25", "pck@50", "auc", "norm_error"]
 
 
-def make_data(folder: Path, seed: int, a: argparse.Namespace) -> dict[str, Any]:
-    """The paper-mode set of this seed and its estimated masks (reused when present)."""
+def make_data(folder: Path, seed: int, a: argparse.Namespace, pairs: bool = False) -> dict[str, Any]:
+    """The paper-mode set of this seed and its estimated masks (reused when present); with ``pairs``
+    also its ground-truth training pairs."""
     from cyclecorr.foreground import compute_masks, read_mask
-    from cyclecorr.sim import generate_paper
+    from cyclecorr.sim import generate_paper, write_paper_pairs
 
     if not (folder / "paper.json").exists():
         if folder.exists():
@@ -76,7 +88,11 @@ def make_data(folder: Path, seed: int, a: argparse.Namespace) -> dict[str, Any]:
             ious.append(float((est & true).sum() / max((est | true).sum(), 1)))
         keep = {k: summary[k] for k in ("fixed_camera", "mean_foreground_fraction") if k in summary}
         info.write_text(json.dumps({**keep, "iou_mean": float(np.mean(ious)), "iou_min": float(np.min(ious))}, indent=1))
+    index = folder / "train-pairs" / "pairs.txt"
+    if pairs and not (folder / "train-pairs" / "pairs.json").exists():
+        write_paper_pairs(folder, GT_PAIRS, GT_POINTS, seed=seed, progress=False)
     return {"train": folder / "train", "masks": masks, "test": folder / "test" / "annotations.json",
+            "pairs": index if index.exists() else None,
             "masks_info": json.loads(info.read_text()), "paper": json.loads((folder / "paper.json").read_text())}
 
 
@@ -98,6 +114,9 @@ def run_specs(a: argparse.Namespace, seed: int) -> dict[str, tuple[str, str, str
         pca = ["model.head_init=pca", "model.freeze_batchnorm=true"]
         specs["plain-iv"] = ("IV (S), plain cpu preset", "identical", None, a.steps, pca, plain)
         specs["plain-ccl"] = ("CCL from IV (S + S), plain cpu preset", "cycle", "plain-iv", a.steps, pca, plain)
+    if getattr(a, "supervised", False) and seed == a.seeds[0]:
+        for key, (label, kind) in SUPERVISED.items():
+            specs[key] = (label, "distributional", "iv", a.steps, [f"data.kind={kind}"], recipe)
     for item in a.extra or []:
         label, rest = item.split("=", 1)
         loss, _, sets = rest.partition(":")
@@ -122,7 +141,17 @@ def train_run(run_dir: Path, spec, data: dict[str, Any], seed: int, a: argparse.
         f"trainer.seed={seed}", *sets,
     ]
     conf = build_config(presets, [parse_override(o) for o in overrides])
-    conf["data"]["root"], conf["data"]["masks"], conf["out"] = str(data["train"]), str(data["masks"]), str(run_dir)
+    conf["out"] = str(run_dir)
+    kind = conf["data"]["kind"]
+    if kind == "unordered":
+        conf["data"]["root"], conf["data"]["masks"] = str(data["train"]), str(data["masks"])
+    elif kind == "correspondences":  # true correspondences between training frames
+        conf["data"]["root"] = str(data["pairs"])
+    elif kind == "collage":  # crops of the training frames, cut out by the estimated masks
+        conf["data"]["root"] = str(data["train"])
+        conf["data"]["collage"]["conf"] = {"mask_dir": str(data["masks"])}
+    else:
+        raise ValueError(f"{label}: data.kind {kind!r} has no data in this benchmark")
     if "fixed-camera" not in presets:
         conf["sampling"]["foreground_fraction"] = 0.0  # plain: masks only serve the validation scores
     if init is not None:
@@ -202,8 +231,9 @@ def report(results: dict[int, dict[str, dict[str, Any]]], labels: dict[str, str]
               "`all`: the per-seed differences, 95% interval over seeds.", "",
               "| comparison | seed | AUC | PCK@5 | PCK@50 |", "|---|---|---|---|---|"]
     pairs = [(x, y) for x, y in COMPARED if x in names and y in names]
-    pairs += [(n, CONTROL) for n in names if n.startswith(("x-", "plain-ccl")) and CONTROL in names]
-    pairs += [(n, "ccl") for n in names if n.startswith("x-") and "ccl" in names]  # an option against plain CCL
+    pairs += [(n, CONTROL) for n in names if (n.startswith(("x-", "plain-ccl")) or n in SUPERVISED) and CONTROL in names]
+    # an option, or labels, against plain CCL
+    pairs += [(n, "ccl") for n in names if (n.startswith("x-") or n in SUPERVISED) and "ccl" in names]
     for x, y in pairs:
         diffs = []
         for s in seeds:
@@ -220,6 +250,17 @@ def report(results: dict[int, dict[str, dict[str, Any]]], labels: dict[str, str]
             lines.append(f"| {labels[x]} − {labels[y]} | all | " + " | ".join(verdict(*seed_interval(list(c)))
                                                                             for c in cols) + " |")
     return "\n".join(lines)
+
+
+def merge_rows(saved: dict[int, dict[str, Any]], mine: dict[int, dict[str, Any]],
+               seeds: list[int]) -> dict[int, dict[str, Any]]:
+    """The rows of ``saved`` (the file, as another process may have left it) with this process's
+    rows of ``seeds`` added row by row: a row of ``mine`` replaces the saved one, the others stay."""
+    merged = {s: dict(v) for s, v in saved.items()}
+    for s in seeds:
+        if s in mine:
+            merged[s] = {**merged.get(s, {}), **mine[s]}
+    return merged
 
 
 def update_readme(body: str) -> None:
@@ -249,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=1, help="data.num_workers")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--plain", action="store_true", help="also IV and CCL with the plain cpu preset (first seed)")
+    p.add_argument("--supervised", action="store_true",
+                   help="also GT-supervised and collage-supervised rows from IV (S) (first seed)")
     p.add_argument("--extra", nargs="*", metavar="LABEL=LOSS:KEY=VALUE,...", help="more rows started from IV (S)")
     p.add_argument("--only", nargs="*", help="train only these runs (names as in the results folder)")
     p.add_argument("--report-only", action="store_true")
@@ -271,11 +314,11 @@ def main(argv: list[str] | None = None) -> int:
     labels: dict[str, str] = {"imagenet": "ImageNet features (untrained)", **saved.get("labels", {})}
 
     def save() -> None:
-        # Several processes may work on different seeds: merge this one's seeds into the file.
+        # Several processes may work on the same file (other seeds, other rows): merge this one's
+        # rows into it, row by row.
         now = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-        merged = {int(k): v for k, v in now.get("results", {}).items()}
-        merged.update({s: results[s] for s in a.seeds if s in results})
-        results.update({s: v for s, v in merged.items() if s not in a.seeds})
+        merged = merge_rows({int(k): v for k, v in now.get("results", {}).items()}, results, a.seeds)
+        results.update(merged)
         tmp = summary_path.with_suffix(".tmp")
         tmp.write_text(json.dumps({"args": {k: v for k, v in vars(a).items() if k != "report_only"},
                                    "labels": {**now.get("labels", {}), **labels}, "results": merged}))
@@ -290,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
         labels.update({k: v[0] for k, v in specs.items()})
         if a.report_only:
             continue
-        data = make_data(out / "data" / f"seed{seed}-{a.size[0]}x{a.size[1]}", seed, a)
+        data = make_data(out / "data" / f"seed{seed}-{a.size[0]}x{a.size[1]}", seed, a,
+                         pairs="gt" in specs and "gt" not in results[seed])
         (sdir / "data.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in data.items()},
                                                    indent=1))
         test = test_set(data["test"], a)

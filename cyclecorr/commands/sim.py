@@ -54,6 +54,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, default=2, help="multiview: number of scene folders (2)")
     parser.add_argument("--views", type=int, default=3, help="benchmark: views per scene (3)")
     parser.add_argument("--test", type=int, default=80, help="paper: test images, one scene each (80)")
+    parser.add_argument(
+        "--pairs", type=int, default=0,
+        help="paper: also write this many training-frame pairs with ground-truth correspondences from the object "
+        "poses (train-pairs/pairs.txt, for --kind correspondences; 0)",
+    )
+    parser.add_argument("--pair-points", type=int, default=500, help="paper: correspondences per pair at most (500)")
     parser.add_argument("--seed", type=int, default=0, help="random seed: same seed, same files")
     parser.add_argument("--size", type=_size, default=(240, 320), metavar="HxW", help="image size (240x320)")
     parser.add_argument("--hfov", type=float, default=60.0, help="horizontal field of view in degrees (60)")
@@ -127,6 +133,10 @@ def run(args: argparse.Namespace) -> int:
         ]
         if wrong:
             raise ValueError(f"{', '.join(wrong)} only apply to the unordered mode")
+    if args.mode != "paper" and args.pairs:
+        raise ValueError("--pairs only applies to the paper mode")
+    if args.pairs < 0 or args.pair_points < 1:
+        raise ValueError(f"--pairs must be at least 0 and --pair-points at least 1, got {args.pairs}, {args.pair_points}")
     if args.mode == "paper":
         wrong = [
             flag
@@ -178,7 +188,8 @@ def run(args: argparse.Namespace) -> int:
         summary = writers.generate_multiview(args.out, num, scenes=args.scenes, trajectory=args.trajectory, **common)
         frames = num * args.scenes
     elif args.mode == "paper":
-        summary = writers.generate_paper(args.out, num, test=args.test, num_keypoints=args.keypoints, **common)
+        summary = writers.generate_paper(args.out, num, test=args.test, num_keypoints=args.keypoints, pairs=args.pairs,
+                                          pair_points=args.pair_points, **common)
         frames = num + args.test
     else:
         summary = writers.generate_benchmark(

@@ -444,7 +444,8 @@ def to_tensor(image: np.ndarray) -> torch.Tensor:
         array = array[..., None]
     if array.ndim != 3:
         raise ValueError(f"expected an (H, W, C) or (H, W) array, got shape {array.shape}")
-    tensor = torch.from_numpy(np.ascontiguousarray(array)).permute(2, 0, 1)
+    # a read-only array (an image at its own size, straight from PIL) is copied: torch may write to it
+    tensor = torch.from_numpy(np.require(array, requirements=["C", "W"])).permute(2, 0, 1)
     if array.dtype == np.uint8:
         return tensor.float().div_(255.0)
     if array.dtype == np.bool_:

@@ -14,6 +14,8 @@ from cyclecorr.sim.writers import (
     generate_multiview,
     generate_paper,
     generate_unordered,
+    object_correspondences,
+    write_paper_pairs,
 )
 
 __all__ = [
@@ -36,5 +38,7 @@ __all__ = [
     "generate_multiview",
     "generate_benchmark",
     "generate_paper",
+    "write_paper_pairs",
+    "object_correspondences",
     "contact_sheet",
 ]

@@ -9,7 +9,7 @@ were asked for. Folder layouts are described in ``docs/sim.md``; the names of th
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -18,8 +18,8 @@ from PIL import Image
 from cyclecorr.data import sim_layout
 from cyclecorr.data.images import tile_images
 from cyclecorr.sim.assets import ObjectAsset, builtin_assets, load_obj
-from cyclecorr.sim.keypoints import OUTSIDE, boundary_distance, keypoint_names, mesh_keypoints, visibility
-from cyclecorr.sim.render import Camera, look_at, project
+from cyclecorr.sim.keypoints import OUTSIDE, VISIBLE, boundary_distance, keypoint_names, mesh_keypoints, visibility
+from cyclecorr.sim.render import Camera, backproject, look_at, project
 from cyclecorr.sim.scene import TabletopSim, quat_to_matrix
 
 # Scene options per mode, on top of cyclecorr.sim.scene.default_conf.
@@ -103,6 +103,36 @@ def _jitter(T_wc: np.ndarray, rng: np.random.Generator, amount: float) -> np.nda
 
 
 # -- unordered RGB ------------------------------------------------------------------------------
+def unordered_frames(
+    num: int,
+    seed: int,
+    assets: list[ObjectAsset],
+    conf: dict,
+    jitter: float = 0.0,
+    top_down: bool = False,
+    top_down_height: float = TOP_DOWN_HEIGHT,
+) -> Iterator[tuple[int, Camera, dict, dict[int, np.ndarray]]]:
+    """The frames of :func:`generate_unordered`, rendered: ``(i, camera, frame, poses)`` for
+    ``i < num``; ``frame`` as :meth:`TabletopSim.render` returns it, ``poses`` the placed objects'
+    ``instance_id -> T_world_object`` (4, 4). The one place that draws these frames, so a set can be
+    rendered again exactly (its ground truth, :func:`write_paper_pairs`)."""
+    with TabletopSim(assets, conf) as sim:
+        rng = np.random.default_rng([seed, 0])
+        sim.new_scene(rng)
+        if top_down:
+            camera = sim.camera(
+                look_at(np.array([0.0, 0.0, top_down_height]), np.zeros(3), up=np.array([0.0, 1.0, 0.0]))
+            )
+        else:
+            camera = sim.random_camera(rng)
+        for i in range(num):
+            frng = np.random.default_rng([seed, 1, i])
+            sim.rearrange(frng)
+            cam = Camera(camera.K, _jitter(camera.T_wc, frng, jitter), camera.width, camera.height)
+            poses = {inst.instance_id: inst.T_wo for inst in sim.instances if inst.visible}
+            yield i, cam, sim.render(cam), poses
+
+
 def generate_unordered(
     out: str | Path,
     num: int,
@@ -136,21 +166,9 @@ def generate_unordered(
         masks_dir = Path(masks_dir)
         masks_dir.mkdir(parents=True, exist_ok=True)
     sheet, fg_fraction = [], []
-    with TabletopSim(_assets(assets), conf) as sim, _progress(progress) as bar:
-        rng = np.random.default_rng([seed, 0])
-        sim.new_scene(rng)
-        if top_down:
-            camera = sim.camera(
-                look_at(np.array([0.0, 0.0, top_down_height]), np.zeros(3), up=np.array([0.0, 1.0, 0.0]))
-            )
-        else:
-            camera = sim.random_camera(rng)
+    with _progress(progress) as bar:
         task = bar.add_task("sim unordered" + (" (top-down)" if top_down else ""), total=num)
-        for i in range(num):
-            frng = np.random.default_rng([seed, 1, i])
-            sim.rearrange(frng)
-            cam = Camera(camera.K, _jitter(camera.T_wc, frng, jitter), camera.width, camera.height)
-            frame = sim.render(cam)
+        for i, _, frame, _ in unordered_frames(num, seed, _assets(assets), conf, jitter, top_down, top_down_height):
             _save_png(out / f"frame-{i:06d}.png", frame["rgb"])
             fg = frame["instance"] > 0
             fg_fraction.append(float(fg.mean()))
@@ -490,6 +508,8 @@ def generate_paper(
     scene_conf: dict | None = None,
     num_keypoints: int = 10,
     progress: bool = True,
+    pairs: int = 0,
+    pair_points: int = 500,
 ) -> dict:
     """The paper's data regime: an unordered training set from one fixed top-down camera and a
     keypoint test set of other scenes.
@@ -499,7 +519,8 @@ def generate_paper(
     ``out/train-masks/`` the true foreground masks (for tests and benchmarks), ``out/train-contact.png``.
     ``out/test/``: ``test`` images in the benchmark layout (one view per scene, so every pair is a
     cross-scene pair), each a new scene (``PAPER_TEST_CONF``) with COCO keypoints, half near the
-    object boundaries and half inside. ``out/paper.json`` records the counts.
+    object boundaries and half inside. ``out/paper.json`` records the counts. ``pairs > 0`` also
+    writes ground-truth correspondences between training frames (:func:`write_paper_pairs`).
     """
     if num < 2 or test < 2:
         raise ValueError(f"need at least 2 training frames and 2 test images, got num={num}, test={test}")
@@ -528,6 +549,107 @@ def generate_paper(
         "test_keypoints_visible": bench["keypoints_visible"],
         "test_contact_sheet": bench["contact_sheet"],
         "seed": seed,
+        "train_scene": {k: v for k, v in {**PAPER_TRAIN_CONF, **(scene_conf or {})}.items()
+                        if k in ("width", "height", "hfov")},
     }
     (out / "paper.json").write_text(json.dumps(summary, indent=1))
+    if pairs > 0:
+        summary["train_pairs"] = write_paper_pairs(out, pairs, pair_points, seed=seed, assets=assets,
+                                                   progress=progress)["index"]
+    return summary
+
+
+# -- ground truth between the paper-mode training frames ------------------------------------------
+FrameGeometry = tuple[Camera, dict, dict[int, np.ndarray]]  # camera, frame (depth, instance), poses
+
+
+def object_correspondences(a: FrameGeometry, b: FrameGeometry, num: int, rng: np.random.Generator) -> np.ndarray:
+    """Pixels on the objects of frame A and where the same surface points are seen in frame B.
+
+    ``a``, ``b``: ``(camera, frame, poses)`` of two renders of the same objects, ``frame`` with
+    ``depth`` and ``instance`` (H, W) as :meth:`TabletopSim.render` gives them and ``poses``
+    ``instance_id -> T_world_object``. A pixel's surface point moves with its object:
+    ``x_B = T_B T_A^-1 x_A``; it is kept where B shows the same object at that depth (not hidden,
+    inside the image). Returns ``(N, 4)`` ``x1 y1 x2 y2`` (pixel-centre convention), ``N <= num``,
+    in random order.
+    """
+    cam_a, fa, pa = a
+    cam_b, fb, pb = b
+    rows, cols = np.nonzero((fa["instance"] > 0) & (fa["depth"] > 0))
+    pick = rng.permutation(len(rows))[: 4 * num]  # more than needed: some points are hidden in B
+    rows, cols = rows[pick], cols[pick]
+    ids = fa["instance"][rows, cols]
+    world = backproject(fa["depth"], cam_a)[rows, cols]
+    uv_b = np.zeros((len(ids), 2))
+    keep = np.zeros(len(ids), dtype=bool)
+    for k in np.unique(ids):
+        if int(k) not in pa or int(k) not in pb:
+            continue
+        sel = ids == k
+        move = pb[int(k)] @ np.linalg.inv(pa[int(k)])
+        uv, z = project(world[sel] @ move[:3, :3].T + move[:3, 3], cam_b)
+        uv_b[sel] = uv
+        keep[sel] = visibility(uv, z, fb["depth"], fb["instance"], int(k)) == VISIBLE
+    xy_a = np.stack([cols, rows], 1).astype(np.float64)
+    return np.concatenate([xy_a, uv_b], 1)[keep][:num]
+
+
+def write_paper_pairs(
+    out: str | Path,
+    pairs: int = 1000,
+    points: int = 500,
+    seed: int = 0,
+    assets: list[ObjectAsset] | None = None,
+    progress: bool = True,
+) -> dict:
+    """Ground-truth correspondences between the training frames of a paper-mode set ``out``.
+
+    The supervised reference of the paper's comparison: ``pairs`` random pairs of different frames,
+    each with up to ``points`` pixels on the objects of the first frame and their true positions in
+    the second (:func:`object_correspondences`). The frames are rendered again from ``seed`` (the
+    one :func:`generate_paper` was given, with the same objects); each must equal its saved PNG, or
+    this stops naming the file. Writes ``out/train-pairs/pairs.txt`` (a pair index of
+    ``cyclecorr.data.pairs``: ``data.kind correspondences``), one ``NNNNNN.txt`` per pair and
+    ``pairs.json`` (counts).
+    """
+    out = Path(out)
+    train = out / "train"
+    frames = sorted(train.glob("frame-*.png"))
+    if len(frames) < 2:
+        raise ValueError(f"{train}: a paper-mode training folder with at least 2 frames is needed, found {len(frames)}")
+    if [f.name for f in frames] != [f"frame-{i:06d}.png" for i in range(len(frames))]:
+        raise ValueError(f"{train}: the frames must be frame-000000.png ... without gaps, as cyclecorr sim paper writes them")
+    if pairs < 1 or points < 1:
+        raise ValueError(f"pairs and points must be at least 1, got pairs={pairs}, points={points}")
+    with Image.open(frames[0]) as im:
+        width, height = im.size
+    info = out / "paper.json"  # the training scene's size and field of view (older sets: the frame size)
+    scene = json.loads(info.read_text()).get("train_scene", {}) if info.is_file() else {}
+    conf = {**PAPER_TRAIN_CONF, "height": height, "width": width, **scene}
+    geometry: list[FrameGeometry] = []
+    with _progress(progress) as bar:
+        task = bar.add_task("sim paper pairs (rendering)", total=len(frames))
+        for i, cam, frame, poses in unordered_frames(len(frames), seed, paper_assets(assets), conf, top_down=True,
+                                                     top_down_height=PAPER_HEIGHT):
+            saved = np.asarray(Image.open(frames[i]).convert("RGB"))
+            if saved.shape != frame["rgb"].shape or not np.array_equal(saved, frame["rgb"]):
+                raise ValueError(f"{frames[i]}: differs from the frame that seed {seed} renders; the ground truth needs "
+                                 "the seed and the objects the set was made with")
+            geometry.append((cam, {"depth": frame["depth"], "instance": frame["instance"].astype(np.uint8)}, poses))
+            bar.advance(task)
+    folder = out / "train-pairs"
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng([seed, 3])
+    index, counts = [], []
+    for p in range(pairs):
+        i, j = rng.choice(len(frames), 2, replace=False)
+        corr = object_correspondences(geometry[i], geometry[j], points, rng)
+        name = f"{p:06d}.txt"
+        np.savetxt(folder / name, corr, fmt="%.2f", header="x1 y1 x2 y2 (pixel centres): ground truth from the object poses")
+        index.append(f"../train/{frames[i].name} ../train/{frames[j].name} {name}")
+        counts.append(len(corr))
+    (folder / "pairs.txt").write_text("\n".join(index) + "\n")
+    summary = {"pairs": pairs, "points": points, "seed": seed, "index": str(folder / "pairs.txt"),
+               "mean_correspondences": float(np.mean(counts)), "min_correspondences": int(np.min(counts))}
+    (folder / "pairs.json").write_text(json.dumps(summary, indent=1))
     return summary

@@ -57,3 +57,29 @@ def test_report_lists_rows_with_their_seed_counts_and_compares_ccl_with_the_cont
     assert "| CCL from IV (S + S) | 2 |" in text and "| IV (S) | 1 |" in text
     assert "| CCL from IV (S + S) − IV continued (S + S) | all |" in text  # two seeds: an interval over seeds
     assert "PCA start" not in text.split("Paired")[0]  # rows without results are left out
+
+
+def test_supervised_rows_start_from_iv_on_the_first_seed_only():
+    specs = paper.run_specs(args(supervised=True), seed=0)
+    assert specs["gt"][1:4] == ("distributional", "iv", 300) and specs["gt"][4] == ["data.kind=correspondences"]
+    assert specs["collage"][4] == ["data.kind=collage"]
+    assert "gt" not in paper.run_specs(args(supervised=True), seed=1)
+    assert "gt" not in paper.run_specs(args(), seed=0)
+
+
+def test_report_compares_labels_with_the_control_and_with_ccl():
+    rng = np.random.default_rng(2)
+    e = rng.uniform(0, 60, 200)
+    results = {0: {"iv2": result(e), "ccl": result(e * 0.8), "gt": result(e * 0.5)}}
+    labels = {**{k: v[0] for k, v in paper.RUNS.items()}, **{k: v[0] for k, v in paper.SUPERVISED.items()}}
+    text = paper.report(results, labels, args())
+    assert "| GT-supervised from IV (S + S) − IV continued (S + S) | 0 |" in text
+    assert "| GT-supervised from IV (S + S) − CCL from IV (S + S) | 0 |" in text
+
+
+def test_processes_merge_their_rows_into_the_file_row_by_row():
+    saved = {0: {"iv": "file", "gt": "other process"}, 1: {"iv": "file"}}
+    mine = {0: {"iv": "mine", "x-opt": "mine"}, 1: {"iv": "stale copy"}}
+    merged = paper.merge_rows(saved, mine, seeds=[0])
+    assert merged[0] == {"iv": "mine", "gt": "other process", "x-opt": "mine"}  # nothing of the other process is lost
+    assert merged[1] == {"iv": "file"}  # seeds this process does not work on stay as the file has them

@@ -29,7 +29,8 @@ def _twelve():
 @pytest.fixture(scope="module")
 def paper(tmp_path_factory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("paper")
-    summary = generate_paper(out, num=4, test=4, seed=3, assets=_twelve(), scene_conf=SMALL, progress=False)
+    summary = generate_paper(out, num=4, test=4, seed=3, assets=_twelve(), scene_conf=SMALL, progress=False, pairs=3,
+                             pair_points=200)
     return out, summary
 
 
@@ -98,3 +99,78 @@ def test_cli_paper_mode_refuses_scene_flags(tmp_path):
 
     assert main(["sim", "paper", "--out", str(tmp_path / "p"), "--num-objects", "3"]) == 1
     assert main(["sim", "paper", "--out", str(tmp_path / "p"), "--top-down"]) == 1
+    assert main(["sim", "unordered", "--out", str(tmp_path / "u"), "--pairs", "3"]) == 1  # paper mode only
+    assert main(["sim", "paper", "--out", str(tmp_path / "p"), "--pairs", "-1"]) == 1
+    assert not (tmp_path / "u").exists() and not (tmp_path / "p").exists()
+
+
+def _geometry(num: int = 2):
+    from cyclecorr.sim.writers import PAPER_HEIGHT, unordered_frames
+
+    frames = unordered_frames(num, 5, _twelve(), {**PAPER_TRAIN_CONF, **SMALL}, top_down=True, top_down_height=PAPER_HEIGHT)
+    return [(cam, frame, poses) for _, cam, frame, poses in frames]
+
+
+def test_object_correspondences_of_a_frame_with_itself_are_the_identity():
+    from cyclecorr.sim.writers import object_correspondences
+
+    (g,) = _geometry(1)
+    corr = object_correspondences(g, g, 300, np.random.default_rng(0))
+    assert len(corr) == 300
+    np.testing.assert_allclose(corr[:, 2:], corr[:, :2], atol=1e-6)
+    assert (g[1]["instance"][corr[:, 1].astype(int), corr[:, 0].astype(int)] > 0).all()  # on the objects
+
+
+def test_object_correspondences_follow_each_object():
+    """B's rendered surface at each predicted pixel, moved back with the object, is A's point."""
+    from cyclecorr.sim.render import backproject
+    from cyclecorr.sim.writers import object_correspondences
+
+    a, b = _geometry(2)
+    corr = object_correspondences(a, b, 400, np.random.default_rng(1))
+    assert len(corr) > 100  # every object is in both frames; some of its points turn away or are hidden
+    ra, ca = corr[:, 1].astype(int), corr[:, 0].astype(int)
+    rb, cb = np.rint(corr[:, 3]).astype(int), np.rint(corr[:, 2]).astype(int)
+    ids = a[1]["instance"][ra, ca]
+    assert (b[1]["instance"][rb, cb] == ids).all()  # the same object at the predicted pixel
+    wa, wb = backproject(a[1]["depth"], a[0])[ra, ca], backproject(b[1]["depth"], b[0])[rb, cb]
+    back = np.stack([(np.linalg.inv(a[2][k]) @ np.append(w, 1.0))[:3] for k, w in zip(ids, wa, strict=True)])
+    there = np.stack([(np.linalg.inv(b[2][k]) @ np.append(w, 1.0))[:3] for k, w in zip(ids, wb, strict=True)])
+    err = np.linalg.norm(back - there, axis=1)  # object-frame distance, metres (one pixel is about 4 mm)
+    assert np.median(err) < 0.004 and np.quantile(err, 0.9) < 0.012, (np.median(err), np.quantile(err, 0.9))
+    # the poses matter: with the object left where it was in A, the points land elsewhere
+    still = object_correspondences(a, (b[0], b[1], a[2]), 400, np.random.default_rng(1))
+    assert len(still) < len(corr) // 2
+
+
+def test_paper_pairs_are_a_correspondence_training_set(paper):
+    from cyclecorr.data.pairs import CorrespondenceDataset, read_correspondences, read_pair_index
+
+    out, summary = paper
+    index = out / "train-pairs" / "pairs.txt"
+    assert summary["train_pairs"] == str(index)
+    entries = read_pair_index(index)
+    assert len(entries) == 3
+    for first, second, corr_file in entries:
+        assert first != second and first.parent.name == "train"
+        corr = read_correspondences(corr_file)
+        assert 0 < len(corr) <= 200
+    item = CorrespondenceDataset(index, size=(H, W), num_points=50, length=3)[0]
+    assert item["image_a"].shape == (3, H, W) and item["points_a"].shape == (50, 2)
+    info = json.loads((out / "train-pairs" / "pairs.json").read_text())
+    assert info["pairs"] == 3 and info["min_correspondences"] > 0
+
+
+def test_paper_pairs_refuse_frames_of_another_seed(paper, tmp_path):
+    import shutil
+
+    from cyclecorr.sim.writers import write_paper_pairs
+
+    out, _ = paper
+    shutil.copytree(out / "train", tmp_path / "train")
+    shutil.copy(out / "paper.json", tmp_path / "paper.json")
+    with pytest.raises(ValueError, match="frame-000000.png: differs"):
+        write_paper_pairs(tmp_path, pairs=2, seed=4, assets=_twelve(), progress=False)
+    (tmp_path / "train" / "frame-000002.png").unlink()
+    with pytest.raises(ValueError, match="without gaps"):
+        write_paper_pairs(tmp_path, pairs=2, seed=3, assets=_twelve(), progress=False)
