@@ -114,7 +114,7 @@ def run_specs(a: argparse.Namespace, seed: int) -> dict[str, tuple[str, str, str
         pca = ["model.head_init=pca", "model.freeze_batchnorm=true"]
         specs["plain-iv"] = ("IV (S), plain cpu preset", "identical", None, a.steps, pca, plain)
         specs["plain-ccl"] = ("CCL from IV (S + S), plain cpu preset", "cycle", "plain-iv", a.steps, pca, plain)
-    if getattr(a, "supervised", False) and seed == a.seeds[0]:
+    if a.supervised and seed == a.seeds[0]:
         for key, (label, kind) in SUPERVISED.items():
             specs[key] = (label, "distributional", "iv", a.steps, [f"data.kind={kind}"], recipe)
     for item in a.extra or []:

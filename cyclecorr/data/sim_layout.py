@@ -11,6 +11,10 @@ Keypoint benchmark (``generate_benchmark``)::
     annotations.json                COCO keypoints; each annotation's ``mask_value`` is its
                                     instance id in the mask, each image's ``mask_file`` its mask
 
+Unordered frames (``generate_unordered``, the training set of ``generate_paper``)::
+
+    frame-NNNNNN.png                 RGB; true masks of the same name in the mask folder
+
 Multi-view RGB-D (``generate_multiview``): the 7-Scenes frames of ``cyclecorr.data.rgbd`` in one
 folder per scene, plus::
 
@@ -45,6 +49,11 @@ def benchmark_image_name(scene: int, view: int) -> str:
 def scene_folder_name(scene: int) -> str:
     """``scene-SSS``: the folder of one multi-view scene."""
     return f"scene-{scene:03d}"
+
+
+def unordered_frame_name(frame: int) -> str:
+    """``frame-NNNNNN.png``: a frame of an unordered set (and its true mask, in the mask folder)."""
+    return f"frame-{frame:06d}.png"
 
 
 def mask_name(frame: int) -> str:

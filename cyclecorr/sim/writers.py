@@ -16,7 +16,7 @@ import numpy as np
 from PIL import Image
 
 from cyclecorr.data import sim_layout
-from cyclecorr.data.images import tile_images
+from cyclecorr.data.images import load_image, read_image_size, tile_images
 from cyclecorr.sim.assets import ObjectAsset, builtin_assets, load_obj
 from cyclecorr.sim.keypoints import OUTSIDE, VISIBLE, boundary_distance, keypoint_names, mesh_keypoints, visibility
 from cyclecorr.sim.render import Camera, backproject, look_at, project
@@ -169,11 +169,11 @@ def generate_unordered(
     with _progress(progress) as bar:
         task = bar.add_task("sim unordered" + (" (top-down)" if top_down else ""), total=num)
         for i, _, frame, _ in unordered_frames(num, seed, _assets(assets), conf, jitter, top_down, top_down_height):
-            _save_png(out / f"frame-{i:06d}.png", frame["rgb"])
+            _save_png(out / sim_layout.unordered_frame_name(i), frame["rgb"])
             fg = frame["instance"] > 0
             fg_fraction.append(float(fg.mean()))
             if masks_dir is not None:
-                _save_png(masks_dir / f"frame-{i:06d}.png", (fg * 255).astype(np.uint8))
+                _save_png(masks_dir / sim_layout.unordered_frame_name(i), (fg * 255).astype(np.uint8))
             if len(sheet) < 16:
                 sheet.append(frame["rgb"])
             bar.advance(task)
@@ -617,12 +617,11 @@ def write_paper_pairs(
     frames = sorted(train.glob("frame-*.png"))
     if len(frames) < 2:
         raise ValueError(f"{train}: a paper-mode training folder with at least 2 frames is needed, found {len(frames)}")
-    if [f.name for f in frames] != [f"frame-{i:06d}.png" for i in range(len(frames))]:
+    if [f.name for f in frames] != [sim_layout.unordered_frame_name(i) for i in range(len(frames))]:
         raise ValueError(f"{train}: the frames must be frame-000000.png ... without gaps, as cyclecorr sim paper writes them")
     if pairs < 1 or points < 1:
         raise ValueError(f"pairs and points must be at least 1, got pairs={pairs}, points={points}")
-    with Image.open(frames[0]) as im:
-        width, height = im.size
+    height, width = read_image_size(frames[0])
     info = out / "paper.json"  # the training scene's size and field of view (older sets: the frame size)
     scene = json.loads(info.read_text()).get("train_scene", {}) if info.is_file() else {}
     conf = {**PAPER_TRAIN_CONF, "height": height, "width": width, **scene}
@@ -631,7 +630,7 @@ def write_paper_pairs(
         task = bar.add_task("sim paper pairs (rendering)", total=len(frames))
         for i, cam, frame, poses in unordered_frames(len(frames), seed, paper_assets(assets), conf, top_down=True,
                                                      top_down_height=PAPER_HEIGHT):
-            saved = np.asarray(Image.open(frames[i]).convert("RGB"))
+            saved = load_image(frames[i])
             if saved.shape != frame["rgb"].shape or not np.array_equal(saved, frame["rgb"]):
                 raise ValueError(f"{frames[i]}: differs from the frame that seed {seed} renders; the ground truth needs "
                                  "the seed and the objects the set was made with")

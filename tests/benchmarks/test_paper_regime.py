@@ -14,7 +14,7 @@ spec.loader.exec_module(paper)
 
 
 def args(**kw) -> argparse.Namespace:
-    base = {"steps": 300, "seeds": [0, 1], "plain": False, "extra": None, "max_pairs": 100}
+    base = {"steps": 300, "seeds": [0, 1], "plain": False, "supervised": False, "extra": None, "max_pairs": 100}
     return argparse.Namespace(**{**base, **kw})
 
 

@@ -171,6 +171,9 @@ def test_paper_pairs_refuse_frames_of_another_seed(paper, tmp_path):
     shutil.copy(out / "paper.json", tmp_path / "paper.json")
     with pytest.raises(ValueError, match="frame-000000.png: differs"):
         write_paper_pairs(tmp_path, pairs=2, seed=4, assets=_twelve(), progress=False)
+    (tmp_path / "train" / "frame-000001.png").write_bytes(b"not a png")
+    with pytest.raises(ValueError, match="frame-000001.png"):  # a corrupt frame is named
+        write_paper_pairs(tmp_path, pairs=2, seed=3, assets=_twelve(), progress=False)
     (tmp_path / "train" / "frame-000002.png").unlink()
     with pytest.raises(ValueError, match="without gaps"):
         write_paper_pairs(tmp_path, pairs=2, seed=3, assets=_twelve(), progress=False)
