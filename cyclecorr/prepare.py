@@ -358,6 +358,8 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
     where = f" to {out / 'masks'}" if decision["written"] else ""
     say(f"masks: {'written' + where if decision['written'] else 'not written'} ({decision['reason']}); "
         f"{decision['override']}")
+    for line in recording_advice(summary):
+        say(f"warning: {line}")
     if summary.get("empty_masks"):
         empty = summary["empty_masks"]
         shown = ", ".join(empty[:10]) + (f" and {len(empty) - 10} more" if len(empty) > 10 else "")
@@ -365,12 +367,27 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
     return summary
 
 
+def recording_advice(summary: dict[str, Any]) -> list[str]:
+    """Warnings, each with its remedy, when the recording is not what training gains from: one
+    fixed camera watching objects that change place between frames (docs/recording.md)."""
+    cam, objects = summary.get("camera"), summary.get("objects")
+    out = []
+    if cam is not None and not cam["fixed_camera"]:
+        out.append("the camera moved between frames; cyclecorr's training gains where one fixed camera watches "
+                   "objects re-arranged between frames, and a moving camera over one static arrangement gave no "
+                   "gain in our measurements: record with the camera on a stand and move the objects "
+                   "(docs/recording.md)")
+    if objects is not None and not objects["moved"]:
+        out.append(f"the objects seem not to move between frames ({objects['reason']}); training learns from "
+                   "objects that change place: move, turn and re-arrange them between frames (docs/recording.md)")
+    return out
+
+
 def _camera_numbers(cam: dict[str, Any]) -> str:
-    """``stability 0.341 < 0.6, shift 0.11058 > 0.0005 of the long side``: the numbers and the limits."""
-    stable = cam["stability"] >= cam["threshold"]
-    still = cam["shift"] <= cam["max_shift"]
-    return (f"stability {cam['stability']:.3f} {'>=' if stable else '<'} {cam['threshold']}, "
-            f"shift {cam['shift']:.5f} {'<=' if still else '>'} {cam['max_shift']} of the long side")
+    """The camera test's numbers, limits and margins (:func:`cyclecorr.foreground.background.describe_camera`)."""
+    from cyclecorr.foreground.background import camera_verdict, describe_camera
+
+    return describe_camera(camera_verdict(cam))
 
 
 def _masks_decision(mode: str, camera: dict[str, Any] | None, kept: int) -> dict[str, Any]:
@@ -384,19 +401,16 @@ def _masks_decision(mode: str, camera: dict[str, Any] | None, kept: int) -> dict
                 "override": "keep more frames (lower --blur-threshold or --duplicate-threshold)"}
     if mode == "always":
         verdict = "fixed" if camera["fixed_camera"] else "moving"
-        return {"written": True, "reason": f"--masks always (the camera test says {verdict}: {_camera_numbers(camera)})",
+        return {"written": True, "reason": f"--masks always (the camera test says {verdict}: {_camera_numbers(camera)}); "
+                                           "cyclecorr train on this folder uses them with the fixed-camera recipe",
                 "override": "--masks auto writes them only when the camera looks fixed, --masks none never"}
-    stable = camera["stability"] >= camera["threshold"]
-    still = camera["shift"] <= camera["max_shift"]
-    if stable and still:
+    if camera["fixed_camera"]:
         return {"written": True, "reason": f"fixed camera ({_camera_numbers(camera)})",
                 "override": "--masks none skips them"}
-    why = [f"stability {camera['stability']:.3f} < {camera['threshold']}"] if not stable else []
-    if not still:
-        why.append(f"shift {camera['shift']:.5f} > {camera['max_shift']} of the long side")
-    return {"written": False, "reason": f"moving camera ({', '.join(why)})",
-            "override": "--masks always writes them anyway (for a fixed camera the test missed, e.g. objects "
-                        "covering most of the frame), --masks none never"}
+    return {"written": False, "reason": f"moving camera ({_camera_numbers(camera)})",
+            "override": "--masks always writes them anyway and makes cyclecorr train use them with the fixed-camera "
+                        "recipe (for a fixed camera the test missed, e.g. objects covering most of the frame), "
+                        "--masks none never"}
 
 
 def _select_and_write(source, kind, frames, indices, sources, values, thresholds, blurry, errors, conf,
@@ -472,9 +486,10 @@ def _select_and_write(source, kind, frames, indices, sources, values, thresholds
     counts = {key: int(counts.get(key, 0)) for key in ("kept", "blurry", "duplicate", "unreadable", "after_max_frames")}
     counts["candidates"] = len(indices)
 
-    camera, empty_masks = None, []
+    camera, empty_masks, objects = None, [], None
     if len(written) >= 3:
-        from cyclecorr.foreground import camera_report, compute_masks
+        from cyclecorr.foreground import camera_report, compute_masks, read_mask
+        from cyclecorr.foreground.masks import object_motion
 
         # grouped by the original frame size: after --resize, crops and full frames can have
         # the same file size
@@ -486,13 +501,14 @@ def _select_and_write(source, kind, frames, indices, sources, values, thresholds
         say(f"computing foreground masks for {len(written)} frames")
         mask_summary = compute_masks(written, tmp / "masks", groups=written_labels)
         empty_masks = mask_summary["empty_masks"]
+        objects = object_motion([read_mask(tmp / "masks" / f"{p.stem}.png") for p in written])
         if mask_summary["resized_background"]:
             rare = mask_summary["resized_background"]
             say(f"masks: {len(rare)} frames have a size with fewer than 3 frames and were compared with the "
                 f"{mask_summary['image_size']} background resized (unreliable if they are crops): "
                 + ", ".join(rare[:10]) + (f" and {len(rare) - 10} more" if len(rare) > 10 else ""))
-    return {"counts": counts, "camera": camera, "masks": decision["written"], "masks_decision": decision,
-            "empty_masks": empty_masks,
+    return {"counts": counts, "camera": camera, "masks": decision["written"], "masks_mode": conf["masks"],
+            "masks_decision": decision, "empty_masks": empty_masks, "objects": objects,
             "blur_threshold": {"mode": "fixed" if conf["blur_threshold"] is not None else "auto",
                                "median": round(float(np.nanmedian(thresholds)), 2)},
             "images": "images", "num_images": len(written)}

@@ -113,6 +113,7 @@ def test_folder_with_fixed_camera_writes_masks(tmp_path):
         m = cv2.imread(str(out / "masks" / f"img{i:02d}.png"), cv2.IMREAD_GRAYSCALE) > 0
         assert (m & m_true).sum() / (m | m_true).sum() > 0.85
     assert (out / "masks" / "background.png").is_file()
+    assert summary["objects"]["moved"] and summary["masks_mode"] == "auto"
     # no masks when asked not to
     summary = prepare(src, tmp_path / "out2", {"masks": "none"}, log=None)
     assert not summary["masks"] and not (tmp_path / "out2" / "masks").exists()
@@ -178,6 +179,25 @@ def test_sevenscenes_frames(tmp_path):
     c = summary["counts"]
     assert c["candidates"] == 200 and c["kept"] > 150  # a few motion-blurred / static frames go
     assert not summary["camera"]["fixed_camera"] and not summary["masks"]
+
+
+def test_objects_that_never_move_are_warned_about(tmp_path, capsys):
+    """A fixed camera over one arrangement that never changes (only the light does): the objects are
+    part of the median background, their masks empty, and prepare says so with the remedy."""
+    bg = cv2.resize(skdata.coffee(), (W, H), interpolation=cv2.INTER_AREA)
+    cat = cv2.resize(skdata.chelsea()[40:260, 90:360], (50, 40))
+    frames, _, _ = pasted_object_sequence(bg, [cat], num_frames=1, seed=0)
+    rng = np.random.default_rng(0)
+    src = tmp_path / "photos"
+    src.mkdir()
+    for i in range(10):
+        lit = np.clip(frames[0].astype(np.float32) * rng.uniform(0.7, 1.3) + rng.normal(0, 2, frames[0].shape), 0, 255)
+        cv2.imwrite(str(src / f"img{i:02d}.png"), cv2.cvtColor(lit.astype(np.uint8), cv2.COLOR_RGB2BGR))
+    assert main(["prepare", str(src), str(tmp_path / "out"), "--duplicate-threshold", "0"]) == 0
+    printed = capsys.readouterr().out
+    summary = json.loads((tmp_path / "out" / "prepare.json").read_text())
+    assert summary["camera"]["fixed_camera"] and not summary["objects"]["moved"], summary["objects"]
+    assert "warning: the objects seem not to move between frames" in printed and "re-arrange" in printed
 
 
 def _write_folder(folder, images):
@@ -253,11 +273,13 @@ def test_moving_camera_says_why_no_masks_and_how_to_override(tmp_path, photo, ca
     summary = json.loads((tmp_path / "out" / "prepare.json").read_text())
     decision = summary["masks_decision"]
     assert decision["written"] is False and decision["reason"].startswith("moving camera (")
-    assert f"stability {summary['camera']['stability']:.3f} < 0.6" in decision["reason"] or "shift" in decision["reason"]
+    assert "shift" in decision["reason"] and "cells" in decision["reason"] and "margins" in decision["reason"]
     assert "--masks always" in decision["override"]
     line = next(s for s in printed.splitlines() if s.startswith("masks:"))
     assert "not written (moving camera (" in line and "--masks always writes them anyway" in line
-    assert "< 0.6" in printed or "> 0.0005" in printed  # the numbers and the limit
+    assert "< 0.4" in printed or "> 1 cells" in printed  # the numbers and the limit
+    # the recording advice, with its remedy
+    assert "warning: the camera moved between frames" in printed and "docs/recording.md" in printed
     # the keys training reads are unchanged
     assert summary["masks"] is False and summary["camera"]["fixed_camera"] is False
     assert isinstance(summary["camera"]["stability"], float)

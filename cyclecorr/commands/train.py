@@ -147,7 +147,8 @@ def run(args: argparse.Namespace) -> int:
     if args.recipe == "auto" and conf["data"]["kind"] == "unordered" and conf["data"]["root"]:
         from cyclecorr.train.recipe import detect_recipe
 
-        recipe = detect_recipe(conf["data"]["root"], conf["out"], conf["data"]["masks"])
+        recipe = detect_recipe(conf["data"]["root"], conf["out"], conf["data"]["masks"],
+                               long_side=max(conf["data"]["size"]))
         if recipe is not None:
             # the data's preset goes under the user's own settings: flags and --set still win
             presets += [p for p in recipe.presets if p not in presets]

@@ -268,6 +268,50 @@ def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path
     return summary
 
 
+# Below these the masks say the objects did not move (docs/recording.md): objects that stay put
+# are part of the median background, so their masks are empty or slivers; objects that move little
+# leave masks that overlap from frame to frame.
+MIN_MOVING_FRACTION = 0.002
+MAX_MASK_OVERLAP = 0.5
+
+
+def object_motion(masks: Sequence[np.ndarray], max_pairs: int = 200, seed: int = 0) -> dict[str, Any]:
+    """Whether the objects changed place between frames, read from their foreground masks.
+
+    Args:
+        masks: ``H, W`` bool masks (one per frame, any sizes).
+
+    Returns:
+        ``{"moved": bool, "reason": str, "empty_share": float, "mean_fraction": float,
+        "mean_overlap": float}``: the share of empty masks, the mean foreground fraction and the
+        mean IoU of random pairs of non-empty masks (at 64 x 64); ``moved`` is false when most
+        masks are empty, the foreground is below ``MIN_MOVING_FRACTION`` of the frame, or the
+        masks overlap by more than ``MAX_MASK_OVERLAP`` on average (the objects stayed in place).
+    """
+    small = [cv2.resize(np.asarray(m, np.uint8), (64, 64), interpolation=cv2.INTER_AREA) > 0 for m in masks]
+    if not small:
+        raise ValueError("object_motion: no masks given")
+    fractions = np.array([float(np.asarray(m).mean()) for m in masks])
+    full = [m for m in small if m.any()]
+    rng = np.random.default_rng(seed)
+    overlaps = []
+    if len(full) >= 2:
+        for _ in range(min(max_pairs, len(full) * (len(full) - 1) // 2)):
+            i, j = rng.choice(len(full), 2, replace=False)
+            overlaps.append((full[i] & full[j]).sum() / max((full[i] | full[j]).sum(), 1))
+    out = {"empty_share": round(1.0 - len(full) / len(small), 4), "mean_fraction": round(float(fractions.mean()), 5),
+           "mean_overlap": round(float(np.mean(overlaps)), 4) if overlaps else None}
+    if out["empty_share"] > 0.5:
+        reason = f"{out['empty_share']:.0%} of the masks are empty"
+    elif out["mean_fraction"] < MIN_MOVING_FRACTION:
+        reason = f"the foreground covers {out['mean_fraction']:.2%} of a frame on average"
+    elif out["mean_overlap"] is not None and out["mean_overlap"] > MAX_MASK_OVERLAP:
+        reason = f"the masks of two frames overlap by {out['mean_overlap']:.0%} on average"
+    else:
+        reason = ""
+    return {"moved": not reason, "reason": reason, **out}
+
+
 def _image_size(path: Path) -> tuple[int, int]:
     """``(height, width)`` from the file header (no decoding)."""
     return image_size(path)

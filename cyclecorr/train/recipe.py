@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cyclecorr.foreground.background import camera_verdict, describe_camera
+
 log = logging.getLogger("cyclecorr.train")
 
 RECIPES = ("auto", "none")
@@ -48,35 +50,60 @@ def _prepared(root: Path) -> tuple[Path, dict[str, Any]] | None:
     return None
 
 
-def detect_recipe(root: str | Path, out: str | Path, masks: str | None = None) -> Recipe | None:
+def _fixed_camera_line(camera: dict[str, Any], mask_dir: str, why: str) -> str:
+    numbers = f" ({describe_camera(camera)})" if "shift_cells" in camera else ""
+    return (f"{why}{numbers}: training with the masks in {mask_dir} and --config fixed-camera "
+            "(--recipe none turns this off)")
+
+
+def detect_recipe(root: str | Path, out: str | Path, masks: str | None = None,
+                  long_side: int | None = None) -> Recipe | None:
     """The recipe for the unordered images at ``root`` (None: the configured settings are right).
 
     ``masks``: the user's mask folder, if any (kept; the fixed-camera test still decides the preset).
     Masks computed for a plain fixed-camera folder go to ``out/masks`` (reused when present).
+    ``long_side``: the training resolution's long side; the camera's motion limit is in descriptor
+    cells of it (default: the camera test's own default).
+
+    A folder written by ``cyclecorr prepare --masks always`` gets the fixed-camera recipe with the
+    masks it wrote whatever the camera test said: the user overrode the test there.
     """
     root = Path(root)
     prepared = _prepared(root) if root.is_dir() else None
     if prepared is not None:
         folder, summary = prepared
-        camera = summary.get("camera") or {}
         images = folder / "images"
-        if not camera.get("fixed_camera"):
-            return Recipe(str(images), masks, [], "") if images != root else None
-        mask_dir = masks or (str(folder / "masks") if summary.get("masks") and (folder / "masks").is_dir() else None)
+        plain = Recipe(str(images), masks, [], "") if images != root else None
+        if not summary.get("camera"):
+            return plain
+        camera = summary["camera"]
+        # re-judged at the training resolution (older summaries without the numbers keep their verdict)
+        camera = camera_verdict(camera, long_side) if {"shift", "stability", "threshold"} <= set(camera) else camera
+        written = folder / "masks"
+        have_masks = bool(summary.get("masks")) and written.is_dir()
+        asked = summary.get("masks_mode") == "always"
+        if not camera["fixed_camera"] and not (asked and have_masks):
+            if have_masks and masks is None:
+                log.warning("%s: the masks there are not used: the camera test says the camera moved (%s); "
+                            "--masks %s --config fixed-camera uses them anyway", folder,
+                            describe_camera(camera) if "shift_cells" in camera else "prepare.json", written)
+            return plain
+        mask_dir = masks or (str(written) if have_masks else None)
         if mask_dir is None:
             log.warning("%s: cyclecorr prepare found a fixed camera but wrote no masks; the fixed-camera recipe "
                         "needs them: run prepare with --masks always, or give --masks DIR", folder)
-            return Recipe(str(images), None, [], "") if images != root else None
-        return Recipe(str(images), mask_dir, ["fixed-camera"],
-                      f"fixed camera (cyclecorr prepare: stability {camera.get('stability', float('nan')):.2f}): "
-                      f"training with the masks in {mask_dir} and --config fixed-camera (--recipe none turns this off)")
+            return plain
+        why = ("fixed camera (cyclecorr prepare)" if camera["fixed_camera"] else
+               "cyclecorr prepare --masks always wrote masks, so the camera is taken as fixed although its test "
+               "said moving")
+        return Recipe(str(images), mask_dir, ["fixed-camera"], _fixed_camera_line(camera, mask_dir, why))
     from cyclecorr.data.images import find_images
     from cyclecorr.foreground import camera_report
 
     paths = find_images(root)
     if len(paths) < 3:
         return None
-    report = camera_report(paths)
+    report = camera_report(paths, **({"long_side": long_side} if long_side else {}))
     if not report["fixed_camera"]:
         return None
     mask_dir = masks
@@ -88,6 +115,4 @@ def detect_recipe(root: str | Path, out: str | Path, masks: str | None = None) -
             log.info("fixed camera: computing foreground masks for %d images into %s", len(paths), target)
             compute_masks(paths, target)
         mask_dir = str(target)
-    return Recipe(str(root), mask_dir, ["fixed-camera"],
-                  f"fixed camera (stability {report['stability']:.2f}): training with the masks in {mask_dir} and "
-                  "--config fixed-camera (--recipe none turns this off)")
+    return Recipe(str(root), mask_dir, ["fixed-camera"], _fixed_camera_line(report, mask_dir, "fixed camera"))

@@ -68,13 +68,11 @@ def report_camera(dataset, conf: dict[str, Any]) -> dict[str, Any] | None:
     if conf["data"]["kind"] != "unordered" or not paths:
         return None
     from cyclecorr.foreground import camera_report
+    from cyclecorr.foreground.background import describe_camera
 
-    report = camera_report(paths)
+    report = camera_report(paths, long_side=max(conf["data"]["size"]))
     verdict = "fixed camera" if report["fixed_camera"] else "moving camera"
-    log.info(
-        "%d images; %s (stability %.2f, shift %.4f of the image size)", len(paths), verdict,
-        report["stability"], report["shift"],
-    )
+    log.info("%d images; %s (%s)", len(paths), verdict, describe_camera(report))
     if report["fixed_camera"] and not conf["data"]["masks"]:
         log.warning(
             "a fixed camera and no foreground masks: most sampled points will lie on the static background, "

@@ -41,17 +41,69 @@ def test_fixed_camera_detected(fixed_sequence):
 
 
 def test_moving_camera_detected(moving_sequence):
-    fixed, score = is_fixed_camera(list(moving_sequence))
-    assert not fixed and score < 0.6
+    report = camera_report(list(moving_sequence))
+    assert not report["fixed_camera"] and report["shift_cells"] > 2 * report["max_shift_cells"]
 
 
-def test_small_camera_drift_detected_as_moving(static_photo):
-    # shifts of at most 0.5% of the size (about 1 pixel here): stability alone would say fixed
-    frames, _ = moving_camera_sequence(static_photo, 20, max_shift=0.005, max_angle=0.0,
-                                       zoom_range=(1.0, 1.0), seed=2)
-    report = camera_report(list(frames))
-    assert report["stability"] > 0.6
-    assert not report["fixed_camera"] and report["shift"] > report["max_shift"]
+def ring_jitter(frames, px: float, seed: int = 0) -> list[np.ndarray]:
+    """Each frame translated by exactly ``px`` pixels in its own random direction."""
+    out = []
+    for i, f in enumerate(frames):
+        a = np.random.default_rng([seed, i]).uniform(0, 2 * np.pi)
+        m = np.float32([[1, 0, px * np.cos(a)], [0, 1, px * np.sin(a)]])
+        out.append(cv2.warpAffine(f, m, (f.shape[1], f.shape[0]), borderMode=cv2.BORDER_REFLECT101))
+    return out
+
+
+@pytest.mark.parametrize("cells", [0.25, 0.5, 2.0])
+def test_camera_motion_is_measured_in_cells(fixed_sequence, cells):
+    """Frames moved by a known amount from the central view (with objects in them): the shift in
+    cells of the training resolution is that amount (a median of moved frames as the reference
+    read a 2-pixel jitter as 0.15 pixels)."""
+    frames, _, _ = fixed_sequence  # 320 x 240
+    report = camera_report(ring_jitter(frames, cells * 8), long_side=320)
+    assert report["shift_cells"] == pytest.approx(cells, rel=0.15)
+    assert report["fixed_camera"] == (cells <= report["max_shift_cells"])
+    # at twice the training long side a cell is half as many pixels of these frames: twice the cells
+    assert camera_report(ring_jitter(frames, cells * 8), long_side=640)["shift_cells"] == pytest.approx(2 * cells, rel=0.15)
+
+
+def test_the_motion_limit_is_one_cell_and_verdicts_near_it_are_flagged():
+    from cyclecorr.foreground.background import DEFAULT_MAX_SHIFT_CELLS, camera_verdict
+
+    assert DEFAULT_MAX_SHIFT_CELLS == 1.0
+    base = {"stability": 0.9, "threshold": 0.4, "max_shift_cells": 1.0}
+    cell = 8 / 320  # one cell at a long side of 320, as a fraction of the long side
+    far = camera_verdict({**base, "shift": 0.2 * cell}, 320)
+    assert far["fixed_camera"] and not far["close_to_limit"] and far["shift_margin_cells"] == pytest.approx(0.8)
+    near = camera_verdict({**base, "shift": 0.9 * cell}, 320)
+    assert near["fixed_camera"] and near["close_to_limit"]
+    over = camera_verdict({**base, "shift": 1.1 * cell}, 320)
+    assert not over["fixed_camera"] and over["close_to_limit"] and over["shift_margin_cells"] == pytest.approx(-0.1)
+    clear = camera_verdict({**base, "shift": 3 * cell}, 320)
+    assert not clear["fixed_camera"] and not clear["close_to_limit"]
+    # the same shift is twice the cells at twice the training resolution
+    assert camera_verdict({**base, "shift": 0.6 * cell}, 640)["shift_cells"] == pytest.approx(1.2)
+    assert not camera_verdict({**base, "shift": 0.6 * cell}, 640)["fixed_camera"]
+    # one crossed limit decides "moving"; the margin is the farther crossing
+    unstable = camera_verdict({**base, "stability": 0.2, "shift": 0.95 * cell}, 320)
+    assert not unstable["fixed_camera"] and not unstable["close_to_limit"]
+
+
+def test_rotation_and_zoom_count_as_motion(static_photo):
+    frames, _ = moving_camera_sequence(static_photo, 20, max_shift=0.0, max_angle=20.0, zoom_range=(1.0, 1.0), seed=2)
+    assert camera_report(list(frames), long_side=320)["shift_cells"] > 1.0
+    frames, _ = moving_camera_sequence(static_photo, 20, max_shift=0.0, max_angle=0.0, zoom_range=(0.75, 1.33), seed=2)
+    assert not camera_report(list(frames), long_side=320)["fixed_camera"]
+
+
+def test_exposure_changes_are_not_motion(fixed_sequence):
+    frames, _, _ = fixed_sequence
+    rng = np.random.default_rng(6)
+    lit = [np.clip(f.astype(np.float32) * rng.uniform(0.6, 1.4) + rng.uniform(-20, 20), 0, 255).astype(np.uint8)
+           for f in frames]
+    report = camera_report(lit)
+    assert report["fixed_camera"] and report["stability"] > 0.8 and report["shift_cells"] < 0.1, report
 
 
 def test_too_few_frames(static_photo):
@@ -69,13 +121,13 @@ def test_sevenscenes_is_a_moving_camera():
     paths = sorted(folder.glob("frame-*.color.jpg"))[::10]
     report = camera_report(paths)
     assert not report["fixed_camera"], report
-    # even 20 consecutive frames (under a second of slow hand-held motion) are moving
-    assert not camera_report(sorted(folder.glob("frame-*.color.jpg"))[:20])["fixed_camera"]
+    # 100 consecutive frames (3 s hand-held, 2.6 cells at 320 px by the poses) are moving
+    assert not camera_report(sorted(folder.glob("frame-*.color.jpg"))[200:300], long_side=320)["fixed_camera"]
 
 
 def test_large_moving_objects_do_not_look_like_camera_motion(static_photo):
-    """One object covering ~30% of each frame: the tile-median shift stays ~0 (a single global
-    phase correlation was pulled by the object)."""
+    """One object covering ~30% of each frame: the shift stays ~0 (flow through the object is
+    outvoted or explained by neither hypothesis)."""
     import cv2
     import skimage.data as skdata
 
@@ -84,15 +136,7 @@ def test_large_moving_objects_do_not_look_like_camera_motion(static_photo):
     assert masks.mean() > 0.2
     report = camera_report(list(frames))
     assert report["fixed_camera"], report
-    assert report["shift"] < 0.5 * report["max_shift"]
-
-
-def test_sub_pixel_camera_drift_detected_as_moving(static_photo):
-    frames, _ = moving_camera_sequence(static_photo, 20, max_shift=0.0025, max_angle=0.0,
-                                       zoom_range=(1.0, 1.0), seed=2)
-    report = camera_report(list(frames))
-    assert report["stability"] > 0.9  # stability alone would say fixed
-    assert not report["fixed_camera"] and report["shift"] > 2 * report["max_shift"]
+    assert report["shift_cells"] < 0.25 * report["max_shift_cells"]
 
 
 def test_training_start_advice_for_a_fixed_camera(fixed_sequence, tmp_path, caplog):

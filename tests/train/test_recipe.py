@@ -66,6 +66,51 @@ def test_prepare_folder_carries_the_decision(fixed_folder, tmp_path):
     assert moving.presets == [] and moving.root == str(prepared / "images")  # never the masks/ folder
 
 
+@pytest.mark.parametrize("camera", ["fixed", "moving"])
+@pytest.mark.parametrize("mode", ["auto", "always", "none"])
+def test_prepare_masks_choice_carries_through_to_train(fixed_folder, moving_folder, tmp_path, caplog, camera, mode):
+    """``prepare --masks MODE`` then the recipe on its folder: masks written because the user asked
+    for them are used with the fixed-camera recipe whatever the camera test said; masks that are
+    not used are named with the way to use them."""
+    import logging
+
+    folder = fixed_folder if camera == "fixed" else moving_folder
+    out = tmp_path / "prep"
+    assert main(["prepare", str(folder), str(out), "--masks", mode]) == 0
+    summary = json.loads((out / "prepare.json").read_text())
+    assert summary["masks_mode"] == mode and summary["camera"]["fixed_camera"] == (camera == "fixed")
+    written = (out / "masks").is_dir()
+    assert written == (mode == "always" or (mode == "auto" and camera == "fixed"))
+    with caplog.at_level(logging.INFO, logger="cyclecorr.train"):
+        recipe = detect_recipe(out, tmp_path / "run", long_side=320)
+    if written:
+        assert recipe.presets == ["fixed-camera"] and recipe.masks == str(out / "masks")
+        assert "--recipe none" in recipe.message and "cells" in recipe.message
+        if camera == "moving":  # the user's override, said with the test's numbers
+            assert "--masks always" in recipe.message and "said moving" in recipe.message
+    else:
+        assert recipe.presets == [] and recipe.masks is None
+        if camera == "fixed":  # a fixed camera without masks: say how to get the recipe
+            assert any("--masks always" in r.getMessage() for r in caplog.records)
+
+
+def test_unused_masks_are_named(moving_folder, tmp_path, caplog):
+    """Masks in a prepare folder that the recipe leaves out (the camera test said moving and the
+    user did not ask for them) are named, with the flags that use them."""
+    import logging
+
+    out = tmp_path / "prep"
+    assert main(["prepare", str(moving_folder), str(out), "--masks", "always"]) == 0
+    summary = json.loads((out / "prepare.json").read_text())
+    del summary["masks_mode"]  # as an older prepare wrote it
+    (out / "prepare.json").write_text(json.dumps(summary))
+    with caplog.at_level(logging.INFO, logger="cyclecorr.train"):
+        recipe = detect_recipe(out, tmp_path / "run", long_side=320)
+    assert recipe.presets == []
+    line = next(r.getMessage() for r in caplog.records if "not used" in r.getMessage())
+    assert str(out / "masks") in line and "--config fixed-camera" in line
+
+
 def train_cli(data, out, *extra):
     return main(["train", "--config", "cpu", "--data", str(data), "--out", str(out), "--loss", "identical",
                  "--size", "64", "80", "--steps", "2", "--batch-size", "2", "--set", "data.num_workers=0",
