@@ -383,11 +383,11 @@ def recording_advice(summary: dict[str, Any]) -> list[str]:
     return out
 
 
-def _camera_numbers(cam: dict[str, Any]) -> str:
+def _camera_numbers(cam: dict[str, Any], short: bool = False) -> str:
     """The camera test's numbers, limits and margins (:func:`cyclecorr.foreground.background.describe_camera`)."""
     from cyclecorr.foreground.background import camera_verdict, describe_camera
 
-    return describe_camera(camera_verdict(cam))
+    return describe_camera(camera_verdict(cam), short)
 
 
 def _masks_decision(mode: str, camera: dict[str, Any] | None, kept: int) -> dict[str, Any]:
@@ -401,13 +401,14 @@ def _masks_decision(mode: str, camera: dict[str, Any] | None, kept: int) -> dict
                 "override": "keep more frames (lower --blur-threshold or --duplicate-threshold)"}
     if mode == "always":
         verdict = "fixed" if camera["fixed_camera"] else "moving"
-        return {"written": True, "reason": f"--masks always (the camera test says {verdict}: {_camera_numbers(camera)}); "
+        return {"written": True, "reason": f"--masks always (the camera test says {verdict}: "
+                                           f"{_camera_numbers(camera, short=True)}); "
                                            "cyclecorr train on this folder uses them with the fixed-camera recipe",
                 "override": "--masks auto writes them only when the camera looks fixed, --masks none never"}
     if camera["fixed_camera"]:
-        return {"written": True, "reason": f"fixed camera ({_camera_numbers(camera)})",
+        return {"written": True, "reason": f"fixed camera ({_camera_numbers(camera, short=True)})",
                 "override": "--masks none skips them"}
-    return {"written": False, "reason": f"moving camera ({_camera_numbers(camera)})",
+    return {"written": False, "reason": f"moving camera ({_camera_numbers(camera, short=True)})",
             "override": "--masks always writes them anyway and makes cyclecorr train use them with the fixed-camera "
                         "recipe (for a fixed camera the test missed, e.g. objects covering most of the frame), "
                         "--masks none never"}

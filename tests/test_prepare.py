@@ -273,7 +273,7 @@ def test_moving_camera_says_why_no_masks_and_how_to_override(tmp_path, photo, ca
     summary = json.loads((tmp_path / "out" / "prepare.json").read_text())
     decision = summary["masks_decision"]
     assert decision["written"] is False and decision["reason"].startswith("moving camera (")
-    assert "shift" in decision["reason"] and "cells" in decision["reason"] and "margins" in decision["reason"]
+    assert "shift" in decision["reason"] and "cells" in decision["reason"]
     assert "--masks always" in decision["override"]
     line = next(s for s in printed.splitlines() if s.startswith("masks:"))
     assert "not written (moving camera (" in line and "--masks always writes them anyway" in line

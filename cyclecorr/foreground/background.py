@@ -288,14 +288,21 @@ def camera_verdict(report: dict, long_side: int | None = None) -> dict:
     return out
 
 
-def describe_camera(report: dict) -> str:
-    """``stability 0.95 >= 0.6, shift 0.03 <= 1 cell (margin 0.97) at 320 px``: numbers, limits, margins."""
+def describe_camera(report: dict, short: bool = False) -> str:
+    """``stability 0.950 >= 0.4, shift 0.030 <= 1 cells of 8 px at a training long side of 320 px
+    (margins +0.550 and +0.970 cells)``: the numbers, limits and margins of a
+    :func:`camera_verdict`. ``short``: only the comparisons that decide (``shift 8.942 > 1 cells``)."""
     stable = report["stability"] >= report["threshold"]
     still = report["shift_cells"] <= report["max_shift_cells"]
-    text = (f"stability {report['stability']:.3f} {'>=' if stable else '<'} {report['threshold']}, "
-            f"shift {report['shift_cells']:.3f} {'<=' if still else '>'} {report['max_shift_cells']:g} cells of "
-            f"{STRIDE} px at a training long side of {report['long_side']} px "
-            f"(margins {report['stability_margin']:+.3f} and {report['shift_margin_cells']:+.3f} cells)")
+    parts = {"stability": f"stability {report['stability']:.3f} {'>=' if stable else '<'} {report['threshold']}",
+             "shift": f"shift {report['shift_cells']:.3f} {'<=' if still else '>'} {report['max_shift_cells']:g} cells"}
+    if short:
+        failed = [parts[k] for k, ok in (("stability", stable), ("shift", still)) if not ok]
+        text = ", ".join(failed or parts.values())
+    else:
+        text = (f"{parts['stability']}, {parts['shift']} of {STRIDE} px at a training long side of "
+                f"{report['long_side']} px (margins {report['stability_margin']:+.3f} and "
+                f"{report['shift_margin_cells']:+.3f} cells)")
     if report.get("close_to_limit"):
         text += "; close to a limit, so the verdict is uncertain"
     return text

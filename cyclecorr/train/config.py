@@ -97,9 +97,13 @@ DEFAULT_CONF: dict[str, Any] = {
         "foreground_cycle": False,
         "foreground_cycle_dilation": 1,
     },
-    # Validation at step 0 and at every checkpoint (trainer.checkpoint_every); model.safetensors is
-    # the best-scoring model, the start included (cyclecorr/train/validation.py, docs/validation.md).
+    # Validation at step 0 and every validation.every steps; model.safetensors is the best model,
+    # the start included, replaced only by a gain beyond its noise (cyclecorr/train/selection.py,
+    # docs/validation.md).
     "validation": {
+        "every": 0,  # steps between validations (0: at every checkpoint, trainer.checkpoint_every)
+        # two-sided confidence of the paired gain a candidate needs over the kept model (0: any gain)
+        "confidence": 0.95,
         "fraction": 0.1,  # share of an unordered set held out (never trained on); 0: no validation split
         "min_images": 4,  # hold out at least this many (and at least 2 must stay for training)
         "max_images": 32,  # held-out images scored per validation (cost)
@@ -246,6 +250,8 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = 
     "trainer.checkpoint_every": _POSITIVE,
     "trainer.log_every": _POSITIVE,
     "validation.fraction": _interval(0, 1, high_open=True),
+    "validation.every": _interval(0),
+    "validation.confidence": _interval(0, 1, high_open=True),
     "validation.min_images": _interval(2),
     "validation.max_images": _interval(2),
     "validation.max_pairs": _POSITIVE,

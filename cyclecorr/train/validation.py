@@ -39,6 +39,7 @@ from lightning.pytorch.callbacks import Callback
 from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
 from cyclecorr.models import save_model
 from cyclecorr.ops.correspondence import argmax_match, pixel_to_cell, sample_descriptors
+from cyclecorr.train.selection import PointScores, decide
 
 log = logging.getLogger("cyclecorr.train")
 
@@ -126,10 +127,11 @@ def describe_batches(model: torch.nn.Module, images: torch.Tensor, batch: int = 
 
 
 @torch.no_grad()
-def label_free_scores(model: torch.nn.Module, triplets: Triplets, radius: float) -> dict[str, float]:
-    """The label-free scores of ``model`` (a ``DescriptorNet``; evaluated in eval mode, its training
-    mode restored) on ``triplets``. Keys: ``LABEL_FREE_SCORES`` that apply (the ``fg`` ones need
-    masks)."""
+def label_free_points(model: torch.nn.Module, triplets: Triplets, radius: float) -> dict[str, PointScores]:
+    """Per-point values (1 hit, 0 miss, NaN not scored) of the label-free scores of ``model`` (a
+    ``DescriptorNet``; evaluated in eval mode, its training mode restored) on ``triplets``, each
+    point's cluster its held-out image. Keys: ``LABEL_FREE_SCORES`` that apply (the ``fg`` ones
+    need masks)."""
     was_training = model.training
     model.eval()
     try:
@@ -152,20 +154,31 @@ def label_free_scores(model: torch.nn.Module, triplets: Triplets, radius: float)
     identical_pred, _ = argmax_match(query, desc_ahat, stride)
 
     valid = triplets.valid.bool()
+    clusters = torch.arange(valid.shape[0]).unsqueeze(1).expand_as(valid).reshape(-1).numpy()
+
+    def points(hit: torch.Tensor, where: torch.Tensor) -> PointScores:
+        values = torch.where(where, hit.double(), torch.full_like(hit, float("nan"), dtype=torch.float64))
+        return PointScores(values.reshape(-1).numpy(), clusters)
+
     hits = {
         "cycle": (cycle_pred - triplets.points_augmented).norm(dim=-1) <= radius,
         "mutual": (mutual_pred - triplets.points).norm(dim=-1) <= radius,
         "identical": (identical_pred - triplets.points_augmented).norm(dim=-1) <= radius,
     }
-    scores = {name: _share(hit, valid) for name, hit in hits.items()}
+    out = {name: points(hit, valid) for name, hit in hits.items()}
     if triplets.foreground is not None and triplets.masks is not None:
         fg = triplets.foreground.bool() & valid
         for name, hit in hits.items():
-            scores[f"{name}_fg"] = _share(hit, fg)
+            out[f"{name}_fg"] = points(hit, fg)
         cell_fg = torch.nn.functional.adaptive_max_pool2d(triplets.masks.float(), (h, w))[:, 0] > 0.5
         b_fg = cell_fg[triplets.partner].flatten(1)  # V, h*w
-        scores["fg_to_fg"] = _share(torch.gather(b_fg, 1, index), fg)
-    return scores
+        out["fg_to_fg"] = points(torch.gather(b_fg, 1, index), fg)
+    return out
+
+
+def label_free_scores(model: torch.nn.Module, triplets: Triplets, radius: float) -> dict[str, float]:
+    """The label-free scores of ``model`` on ``triplets``: the means of :func:`label_free_points`."""
+    return {name: p.mean for name, p in label_free_points(model, triplets, radius).items()}
 
 
 # -- labelled scores ---------------------------------------------------------------------------
@@ -185,9 +198,11 @@ class LiveDescriber:
         return self.model.describe(image.to(self.device, torch.float32), upsample=True).float().cpu()
 
 
-def labelled_scores(model: torch.nn.Module, dataset, resize: int | None) -> dict[str, float]:
-    """PCK@10 and AUC of ``model`` on a keypoint dataset (``cyclecorr.eval``), eval mode."""
+def labelled_points(model: torch.nn.Module, dataset, resize: int | None) -> dict[str, PointScores]:
+    """Per-keypoint PCK@10 and AUC of ``model`` on a keypoint dataset (``cyclecorr.eval``, eval
+    mode), each keypoint's cluster its labelled pair."""
     from cyclecorr.eval import evaluate
+    from cyclecorr.eval.metrics import keypoint_table
 
     was_training = model.training
     model.eval()
@@ -195,8 +210,18 @@ def labelled_scores(model: torch.nn.Module, dataset, resize: int | None) -> dict
         result = evaluate(LiveDescriber(model), dataset, resize=resize, progress=False)
     finally:
         model.train(was_training)
-    k = result.metrics["keypoints"]
-    return {"pck@10": float(k["pck@10"]["mean"]), "auc": float(k["auc"]["mean"])}
+    tables = [keypoint_table(np.asarray(e, dtype=np.float64), 1.0) for e in result.errors]
+    clusters = np.concatenate([np.full(len(e), i) for i, e in enumerate(result.errors)] or [np.zeros(0)]).astype(np.int64)
+    out = {}
+    for name in LABELLED_SCORES:
+        values = np.concatenate([t[name] for t in tables]) if tables else np.zeros(0)
+        out[name] = PointScores(values.astype(np.float64), clusters)
+    return out
+
+
+def labelled_scores(model: torch.nn.Module, dataset, resize: int | None) -> dict[str, float]:
+    """PCK@10 and AUC of ``model`` on a keypoint dataset: the means of :func:`labelled_points`."""
+    return {name: p.mean for name, p in labelled_points(model, dataset, resize).items()}
 
 
 def heatmap_figure(model: torch.nn.Module, dataset, resize: int | None):
@@ -245,7 +270,8 @@ def heatmap_figure(model: torch.nn.Module, dataset, resize: int | None):
     return fig
 
 
-def summary_sentence(score: str, start: float | None, best: float, best_step: int, last: float, last_step: int) -> str:
+def summary_sentence(score: str, start: float | None, best: float, best_step: int, last: float, last_step: int,
+                     confidence: float = 0.0) -> str:
     """One sentence a user understands about what the run wrote as ``model.safetensors``."""
     fmt = lambda v: "n/a" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.3f}"  # noqa: E731
     if last_step == 0:
@@ -256,79 +282,124 @@ def summary_sentence(score: str, start: float | None, best: float, best_step: in
                 "last.safetensors (--val-keypoints selects by labelled keypoints)")
     if best_step == 0:
         tail = "" if last_step == 0 else f" (last: {fmt(last)} at step {last_step}, in last.safetensors)"
-        return f"training did not improve on the start by the {score} score ({fmt(start)}){tail}; wrote the start"
+        noise = f" beyond its {confidence:.0%} interval" if confidence > 0 else ""
+        return f"training did not improve on the start by the {score} score ({fmt(start)}){noise}{tail}; wrote the start"
     tail = "" if best_step == last_step else f" (last: {fmt(last)} at step {last_step}, in last.safetensors)"
     return f"training improved the {score} score from {fmt(start)} to {fmt(best)} at step {best_step}{tail}; wrote that model"
 
 
 # -- the callback ------------------------------------------------------------------------------
 class Validation(Callback):
-    """Scores the network at step 0 (the start) and at every checkpoint step, logs the scores
-    (``val/<name>`` in TensorBoard and CSV), writes the best-scoring model so far, the start
-    included, to ``out/model.safetensors``, and at the end ``out/summary.json``.
+    """Scores the network at step 0 (the start) and every ``every`` steps, logs the scores
+    (``val/<name>`` in TensorBoard and CSV), keeps the best model so far, the start included, in
+    ``out/model.safetensors``, and at the end writes ``out/summary.json``.
 
-    The best-so-far state is part of the training checkpoint (``state_dict``), and validation runs
-    before the checkpoint of its step is written, so a resumed run keeps it.
+    A candidate replaces the kept model only when its paired gain over the kept model's scores on
+    the same held-out points clears the two-sided ``confidence`` interval
+    (:mod:`cyclecorr.train.selection`); each decision is printed and kept in the history.
+
+    The selection state (the history, the kept model's step and per-point values) is part of the
+    training checkpoint (``state_dict``), so a resumed run keeps it. A run resumed with another
+    ``validation.score`` re-scores the kept model (``model.safetensors``) by the new score.
     """
 
     def __init__(self, out: Path, score: str, every: int, triplets: Triplets | None = None, radius: float = 8.0,
                  keypoints=None, resize: int | None = None, patience: int = 0, save_models: bool = False,
-                 held_out: int = 0) -> None:
+                 held_out: int = 0, confidence: float = 0.95) -> None:
         self.out, self.score, self.every = Path(out), score, max(1, int(every))
         self.triplets, self.radius = triplets, float(radius)
         self.keypoints, self.resize = keypoints, resize
         self.patience, self.save_models, self.held_out = int(patience), bool(save_models), int(held_out)
-        self.history: list[dict[str, float]] = []
-        self.best: dict[str, float] | None = None
+        self.confidence = float(confidence)
+        self.history: list[dict[str, Any]] = []
+        self.best: dict[str, Any] | None = None  # {"step", "value", "points": PointScores state or None}
         self.since_best = 0
         self.summary: dict[str, Any] | None = None
         self.seconds = 0.0  # time spent scoring in this process (the cost of validation)
+        self.validations = 0  # validations run in this process
+        self.rescore = False  # the checkpoint selected by another score: re-score the kept model
 
     # Lightning keeps this in every checkpoint (plain types only: loads with weights_only=True).
     def state_dict(self) -> dict[str, Any]:
         return {"history": self.history, "best": self.best, "since_best": self.since_best, "score": self.score}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("score", self.score) != self.score:
-            log.warning("the checkpoint's validation score was %s, now %s: the best model so far is chosen anew",
-                        state.get("score"), self.score)
-            return
         self.history = list(state.get("history", []))
-        self.best = state.get("best")
         self.since_best = int(state.get("since_best", 0))
+        self.best = state.get("best")
+        if state.get("score", self.score) != self.score:
+            log.warning("the checkpoint selected by validation score %s, now %s: the kept model is re-scored by %s",
+                        state.get("score"), self.score, self.score)
+            self.rescore = True
+
+    def point_scores(self, model: torch.nn.Module) -> dict[str, PointScores]:
+        out: dict[str, PointScores] = {}
+        if self.triplets is not None:
+            out.update(label_free_points(model, self.triplets, self.radius))
+        if self.keypoints is not None:
+            out.update(labelled_points(model, self.keypoints, self.resize))
+        return out
 
     def scores(self, model: torch.nn.Module) -> dict[str, float]:
-        out: dict[str, float] = {}
-        if self.triplets is not None:
-            out.update(label_free_scores(model, self.triplets, self.radius))
-        if self.keypoints is not None:
-            out.update(labelled_scores(model, self.keypoints, self.resize))
-        return out
+        return {name: p.mean for name, p in self.point_scores(model).items()}
 
     def selection_value(self, step: int, scores: dict[str, float]) -> float:
         if self.score == "start":  # the rule, not a measurement: the start is the model
             return 1.0 if step == 0 else 0.0
-        value = scores[self.score]
-        return -math.inf if math.isnan(value) else value
+        return scores[self.score]
+
+    def _kept_points(self) -> PointScores | None:
+        points = (self.best or {}).get("points")
+        return PointScores.from_state(points) if points is not None else None
+
+    def rescore_kept(self, module) -> None:
+        """Score ``model.safetensors`` (the kept model) by the current score: the new reference."""
+        import copy
+
+        from cyclecorr.models.checkpoint import load_state_dict_file, read_checkpoint_info
+
+        self.rescore = False
+        path = self.out / "model.safetensors"
+        if not path.is_file() or self.score in SELECTION_RULES:
+            log.warning("no kept model to re-score (%s); the next validation is kept", path)
+            self.best = None
+            return
+        model = copy.deepcopy(module.model)
+        model.load_state_dict(load_state_dict_file(path))
+        points = self.point_scores(model)[self.score]
+        extra = read_checkpoint_info(path).get("extra") or {}
+        step = int(extra.get("step", (self.best or {}).get("step", 0)))
+        self.best = {"step": step, "value": points.mean, "points": points.to_state()}
+        log.info("re-scored the kept model (step %d) by %s: %.4f", step, self.score, points.mean)
 
     def validate(self, trainer, module) -> None:
         step = int(trainer.global_step)
         if self.history and self.history[-1]["step"] >= step:
             return  # this step was scored already (skipped steps, the end of a run at a checkpoint step)
+        if self.rescore:
+            self.rescore_kept(module)
         started = time.perf_counter()
-        scores = self.scores(module.model)
+        points = self.point_scores(module.model)
         self.seconds += time.perf_counter() - started
+        self.validations += 1
+        scores = {name: p.mean for name, p in points.items()}
         if self.score not in scores and self.score not in SELECTION_RULES:
             raise ValueError(f"validation.score {self.score!r} is not available here; computed: {sorted(scores)}")
-        self.history.append({"step": step, **scores})
         for logger in trainer.loggers:
             logger.log_metrics({f"val/{k}": v for k, v in scores.items()}, step=step)
         if self.keypoints is not None:
             self._log_figure(trainer, module, step)
         value = self.selection_value(step, scores)
-        improved = self.best is None or value > self.best["value"] + 1e-9
-        if improved:
-            self.best = {"step": step, "value": value}
+        if self.score in SELECTION_RULES:
+            replace = self.best is None
+            record = {"replace": replace, "reason": "first model" if replace else "the rule keeps the start"}
+        else:
+            decision = decide(points[self.score], self._kept_points() if self.best else None, self.confidence)
+            replace, record = decision.replace, decision.to_dict()
+        self.history.append({"step": step, **scores, "decision": record})
+        if replace:
+            kept = points.get(self.score)
+            self.best = {"step": step, "value": value, "points": kept.to_state() if kept is not None else None}
             self.since_best = 0
             if trainer.is_global_zero:
                 save_model(module.model, self.out / "model.safetensors", extra={"step": step, "score": self.score,
@@ -338,8 +409,8 @@ class Validation(Callback):
         if self.save_models and trainer.is_global_zero:
             save_model(module.model, self.out / "validation" / f"step={step}.safetensors", extra={"step": step})
         shown = ", ".join(f"{k} {v:.3f}" for k, v in scores.items())
-        log.info("validation at step %d: %s (selecting by %s: best at step %d)", step, shown, self.score,
-                 self.best["step"])
+        verdict = "kept this model" if replace else f"kept step {self.best['step']}"
+        log.info("validation at step %d: %s; by %s: %s (%s)", step, shown, self.score, verdict, record["reason"])
         if self.patience and self.since_best >= self.patience:
             log.info("early stop: %d validations without improvement of %s", self.since_best, self.score)
             trainer.should_stop = True
@@ -357,6 +428,8 @@ class Validation(Callback):
     def on_train_start(self, trainer, module) -> None:
         if trainer.global_step == 0:
             self.validate(trainer, module)
+        elif self.rescore:
+            self.rescore_kept(module)
 
     def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
         if trainer.global_step > 0 and trainer.global_step % self.every == 0:
@@ -382,9 +455,10 @@ class Validation(Callback):
             h.setdefault(self.score, self.selection_value(h["step"], h))
         start = first[self.score] if first["step"] == 0 else None
         best_step = int(self.best["step"])
-        best = next(h for h in self.history if h["step"] == best_step)
+        best = next((h for h in self.history if h["step"] == best_step), {self.score: self.best["value"]})
         return {
             "score": self.score,
+            "confidence": self.confidence if self.score not in SELECTION_RULES else None,
             "held_out_images": self.held_out,
             "start": start,
             "best": {"step": best_step, "value": best[self.score]},
@@ -393,8 +467,11 @@ class Validation(Callback):
             "model": str(self.out / "model.safetensors"),
             "last_model": str(self.out / "last.safetensors"),
             "sentence": summary_sentence(self.score, start, best[self.score], best_step, last[self.score],
-                                         int(last["step"])),
+                                         int(last["step"]), self.confidence),
+            "validations": len(self.history),
+            "validation_every": self.every,
             "validation_seconds": round(self.seconds, 2),
+            "seconds_per_validation": round(self.seconds / self.validations, 3) if self.validations else None,
             "history": self.history,
         }
 
@@ -434,7 +511,7 @@ def build_validation(conf: dict[str, Any], dataset, out: Path) -> Validation | N
     (an ``UnorderedImageDataset``: its ``keep_images``) and writes ``out/split.json``; a resumed
     run reads the split back from that file, so it holds out the same images."""
     v = conf["validation"]
-    every = int(conf["trainer"]["checkpoint_every"])
+    every = int(v["every"]) or int(conf["trainer"]["checkpoint_every"])
     size = tuple(conf["data"]["size"])
     keypoints = None
     if v["keypoints"]:
@@ -469,7 +546,7 @@ def build_validation(conf: dict[str, Any], dataset, out: Path) -> Validation | N
              ", ".join(filter(None, [f"{len(held_paths)} held-out images" if held_paths else "",
                                      f"{len(keypoints.pairs)} labelled pairs" if keypoints else ""])), score)
     return Validation(out, score, every, triplets, float(v["radius"]), keypoints, resize, int(v["patience"]),
-                      bool(v["save_models"]), held_out=len(held_paths))
+                      bool(v["save_models"]), held_out=len(held_paths), confidence=float(v["confidence"]))
 
 
 def _split(dataset, conf: dict[str, Any], out: Path) -> tuple[list[Path], list[Path] | None]:

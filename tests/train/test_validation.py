@@ -263,3 +263,92 @@ def test_summary_sentences():
         "last.safetensors); wrote the start")
     assert summary_sentence("cycle", 0.5, 0.6, 50, 0.6, 50) == (
         "training improved the cycle score from 0.500 to 0.600 at step 50; wrote that model")
+
+
+# -- the selection rule inside the callback ----------------------------------------------------
+class ScriptedValidation:
+    """A Validation whose scores come from a script (per step), on a real tiny model file."""
+
+    @staticmethod
+    def make(tmp_path, script: dict, confidence: float = 0.95):
+        from types import SimpleNamespace
+
+        from cyclecorr.models import create_model
+        from cyclecorr.train.selection import PointScores
+        from cyclecorr.train.validation import Validation
+
+        class Scripted(Validation):
+            def point_scores(self, model):
+                values = script[self._step]
+                return {"cycle": PointScores(np.asarray(values, float), np.repeat(np.arange(10), len(values) // 10))}
+
+            def validate(self, trainer, module):
+                self._step = int(trainer.global_step)
+                super().validate(trainer, module)
+
+        torch.manual_seed(0)
+        module = SimpleNamespace(model=create_model("efficientnet_lite0", dim=16, pretrained=False))
+        trainer = SimpleNamespace(global_step=0, loggers=[], is_global_zero=True, should_stop=False)
+        return Scripted(tmp_path, "cycle", every=1, confidence=confidence), trainer, module
+
+
+def test_the_kept_model_changes_only_on_a_gain_beyond_its_noise(tmp_path):
+    rng = np.random.default_rng(1)
+    base = rng.integers(0, 2, 200).astype(float)
+    slightly = base.copy()
+    slightly[np.flatnonzero(base == 0)[:2]] = 1  # +0.01: two points of 200
+    much = np.maximum(base, rng.integers(0, 2, 200))  # about +0.25
+    v, trainer, module = ScriptedValidation.make(tmp_path, {0: base, 1: slightly, 2: much, 3: base})
+    for step in range(4):
+        trainer.global_step = step
+        v.validate(trainer, module)
+    decisions = [h["decision"] for h in v.history]
+    assert [d["replace"] for d in decisions] == [True, False, True, False]
+    assert "within the noise" in decisions[1]["reason"] and decisions[1]["gain"] == pytest.approx(0.01)
+    assert decisions[2]["interval"][0] > 0 and v.best["step"] == 2
+    summary = v.make_summary()
+    assert summary["written"] == "step 2" and summary["confidence"] == 0.95
+    assert summary["validations"] == 4 and summary["seconds_per_validation"] is not None
+    # with confidence 0 the first, tiny gain would have won
+    v0, trainer, module = ScriptedValidation.make(tmp_path / "zero", {0: base, 1: slightly}, confidence=0.0)
+    for step in range(2):
+        trainer.global_step = step
+        v0.validate(trainer, module)
+    assert v0.best["step"] == 1
+
+
+def test_a_nan_start_is_replaced_and_a_nan_candidate_never_wins(tmp_path):
+    nan = np.full(100, np.nan)
+    ok = np.r_[np.ones(50), np.zeros(50)]
+    v, trainer, module = ScriptedValidation.make(tmp_path, {0: nan, 1: ok, 2: nan})
+    for step in range(3):
+        trainer.global_step = step
+        v.validate(trainer, module)
+    assert [h["decision"]["replace"] for h in v.history] == [True, True, False]
+    assert v.best["step"] == 1
+
+
+def test_a_changed_score_on_resume_rescores_the_kept_model(photo_set, tmp_path, caplog):
+    import logging
+
+    start = start_model(tmp_path / "start.safetensors")
+    conf = conf_for(photo_set, tmp_path / "run", "trainer.max_steps=6", "optim.lr=0.5", f"init={start}",
+                    "validation.score=identical")
+    with pytest.raises(RuntimeError, match="simulated crash"):
+        train(conf, resume=None, extra_callbacks=[Crash(3)])
+    conf["validation"]["score"] = "cycle"
+    with caplog.at_level(logging.INFO, logger="cyclecorr.train"):
+        train(conf, resume="auto")
+    messages = [r.getMessage() for r in caplog.records]
+    line = next(m for m in messages if m.startswith("re-scored the kept model"))
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["score"] == "cycle" and "by cycle" in line
+    # every decision after the resume was made against the re-scored kept model, by cycle
+    later = [h for h in summary["history"] if h["step"] > 2]
+    assert later and all("decision" in h and "cycle" in h for h in later)
+    # the kept model re-scored is the same model on the same triplets: its cycle score then
+    import re
+
+    step, value = re.search(r"\(step (\d+)\) by cycle: ([0-9.]+)", line).groups()
+    before = next(h for h in summary["history"] if h["step"] == int(step))
+    assert float(value) == pytest.approx(before["cycle"], abs=1e-4)

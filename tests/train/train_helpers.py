@@ -17,6 +17,7 @@ def conf_for(data: Path, out: Path, *sets: str) -> dict:
         "data.size=[64, 80]", "data.num_workers=0", "trainer.batch_size=2", "trainer.batches_per_epoch=6",
         "trainer.epochs=1", "trainer.log_every=1", "trainer.progress_bar=false", "trainer.checkpoint_every=2",
         "sampling.num_points=64", "validation.points=64", "optim.lr=1.0e-3", "loss.name=identical",
+        "validation.every=0",
     ] + list(sets)
     conf = build_config("cpu", [parse_override(o) for o in overrides])
     conf["data"]["root"], conf["out"] = str(data), str(out)
