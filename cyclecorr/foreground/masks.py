@@ -176,6 +176,25 @@ def write_mask(path: str | Path, mask: np.ndarray) -> None:
         raise OSError(f"{path}: could not write mask")
 
 
+# A frame of a rarer size is taken as a crop of the main view when its best placement there
+# correlates at least this well (normalised cross-correlation of the grey images).
+CROP_MATCH = 0.7
+
+
+def crop_of(background: np.ndarray, image: np.ndarray) -> np.ndarray | None:
+    """The part of ``background`` that ``image`` is a crop of (same scale), or None when it fits
+    nowhere (``CROP_MATCH``) or is not smaller: a crop of the view compared with the whole background
+    resized to it would call everything foreground."""
+    bh, bw = background.shape[:2]
+    h, w = image.shape[:2]
+    if h > bh or w > bw or (h, w) == (bh, bw):
+        return None
+    gray = lambda a: cv2.cvtColor(a, cv2.COLOR_RGB2GRAY)  # noqa: E731
+    scores = cv2.matchTemplate(gray(background), gray(image), cv2.TM_CCOEFF_NORMED)
+    _, best, _, (x, y) = cv2.minMaxLoc(scores)
+    return background[y:y + h, x:x + w] if best >= CROP_MATCH else None
+
+
 def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path,
                   conf: dict[str, Any] | None = None, max_frames: int = 50, seed: int = 0,
                   progress: bool = False, groups: Sequence[str] | None = None) -> dict[str, Any]:
@@ -196,7 +215,9 @@ def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path
         ``foreground_fraction`` per image stem, their mean, the background's file name,
         ``empty_masks`` (file names of the images whose mask has no foreground pixel),
         ``backgrounds`` (size ``WxH`` -> file: one background per image size with at least 3
-        images) and ``resized_background`` (images of rarer sizes, compared with the main
+        images), ``cropped_background`` (images of rarer sizes found as crops of the main view,
+        compared with that part of its background) and ``resized_background`` (the other images of
+        rarer sizes, compared with the main
         background resized to them: their masks are unreliable when they are crops).
         Masks are written whether or not the camera looks fixed; check ``fixed_camera``.
     """
@@ -235,6 +256,7 @@ def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path
     fractions: dict[str, float] = {}
     empty: list[str] = []
     resized_background: list[str] = []
+    cropped: list[str] = []
     iterator: Any = list(zip(paths, labels))
     if progress:
         from rich.progress import track
@@ -243,7 +265,13 @@ def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path
     for p, label in iterator:
         img = read_rgb(p)
         h, w = img.shape[:2]
-        background = backgrounds.get(label)
+        # a frame of another size that is a crop of the main view is compared with that part of the
+        # main background (crops at different places have no median background of their own)
+        background = crop_of(backgrounds[main], img) if label != main else None
+        if background is not None:
+            cropped.append(p.name)
+        else:
+            background = backgrounds.get(label)
         if background is None:
             background = backgrounds[main]
             resized_background.append(p.name)
@@ -262,6 +290,7 @@ def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path
         "mean_foreground_fraction": round(float(np.mean(list(fractions.values()))), 5),
         "empty_masks": empty,
         "resized_background": resized_background,
+        "cropped_background": cropped,
         "foreground_fraction": fractions,
     }
     (out_dir / "masks.json").write_text(json.dumps(summary, indent=2))

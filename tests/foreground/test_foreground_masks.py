@@ -152,3 +152,29 @@ def test_compute_masks_names_empty_masks_and_handles_other_sizes(tmp_path, fixed
             ious.append(iou(m, t))
     assert len(ious) >= 4 and np.mean(ious) > 0.8
     assert json.loads((tmp_path / "masks" / "masks.json").read_text())["empty_masks"] == [paths[12].name]
+
+
+def test_a_few_crops_are_compared_with_their_part_of_the_background(tmp_path, fixed_sequence):
+    """Crops of the view at random places, too few for a background of their own: each is found in
+    the main background and compared with that part, not with the whole background resized."""
+    frames, masks, _ = fixed_sequence
+    rng = np.random.default_rng(2)
+    paths = _write_frames(tmp_path / "images", frames[:16])
+    boxes = []
+    for k in range(16, 20):
+        y, x = int(rng.integers(0, 80)), int(rng.integers(0, 100))
+        boxes.append((k, y, x))
+        paths.append(tmp_path / "images" / f"crop{k}.png")
+        cv2.imwrite(str(paths[-1]), cv2.cvtColor(np.ascontiguousarray(frames[k][y:y + 150, x:x + 200]), cv2.COLOR_RGB2BGR))
+    summary = compute_masks(paths, tmp_path / "masks")
+    assert sorted(summary["cropped_background"]) == sorted(p.name for p in paths[16:])
+    assert summary["resized_background"] == []
+    ious = []
+    for k, y, x in boxes:
+        m = cv2.imread(str(tmp_path / "masks" / f"crop{k}.png"), cv2.IMREAD_GRAYSCALE) > 0
+        t = masks[k][y:y + 150, x:x + 200]
+        if t.sum() > 200:
+            ious.append(iou(m, t))
+        else:  # no object in the crop: (almost) no foreground, not a whole frame of it
+            assert m.mean() < 0.05
+    assert not ious or np.mean(ious) > 0.8

@@ -1,0 +1,222 @@
+"""The README's path on fixed-camera recordings, with no hand-added flags: does the user get the gain?
+
+Per set: ``cyclecorr prepare FRAMES PREP``, then ``cyclecorr train --config cpu --data PREP --loss
+identical --set model.head_init=pca`` (IV) and ``--loss cycle+identical --init IV`` (CCL + IV), the
+commands of README.md, run in-process through the CLI. Only the benchmark's own bookkeeping is
+added: the training size and length (``--size``, ``--steps``), and ``validation.save_models`` so that
+every validated checkpoint can be scored against the truth. Each checkpoint, the untrained start,
+the written model (``model.safetensors``) and the last step are evaluated on the set's cross-scene
+keypoint test set (true PCK@10, AUC).
+
+Sets (all from the simulator's paper mode: one fixed top-down camera, the 12 objects shuffled in
+every frame): ``paper-0/1/2`` as rendered (three seeds), and ``occluder-3/4``: the same kind of
+set with a dark arm-like occluder entering from a side in 80% of the frames and 10% of the frames
+replaced by crops of another size (the camera test must still say fixed; the crops are left out
+of the camera test and get their own masks).
+
+Reported: whether the recipe ran (the line ``train`` printed), the written checkpoint's true
+PCK@10 beside the best checkpoint's and the start's, per run; and, over all runs and checkpoints,
+the Spearman correlation of each label-free validation score with the true PCK@10 (within runs,
+then pooled).
+
+    python benchmarks/fixed_camera_path.py --frames 200 --size 120 160 --steps 100 --every 20
+
+Results in ``benchmarks/results/fixed_camera_path/`` (resumable: finished runs and evaluations are
+reused).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+RESULTS = ROOT / "benchmarks" / "results" / "fixed_camera_path"
+LABEL_FREE = ("cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg", "identical_fg")
+
+
+def occlude(folder: Path, seed: int) -> None:
+    """An arm-like bar entering from a side in 80% of the frames; 10% of the frames become crops."""
+    rng = np.random.default_rng(seed)
+    files = sorted(folder.glob("*.png"))
+    for k, path in enumerate(files):
+        img = cv2.imread(str(path))
+        h, w = img.shape[:2]
+        if rng.uniform() < 0.8:
+            thick = int(rng.uniform(0.1, 0.16) * h)
+            y0, reach = rng.uniform(0.2, 0.8) * h, rng.uniform(0.3, 0.6) * w
+            side = rng.integers(0, 2)
+            start = (w + thick, int(y0)) if side else (-thick, int(y0))
+            end = (int(w - reach), int(y0 + rng.uniform(-0.2, 0.2) * h)) if side else \
+                (int(reach), int(y0 + rng.uniform(-0.2, 0.2) * h))
+            arm = np.zeros((h, w), np.uint8)
+            cv2.line(arm, start, end, 1, thick)
+            cv2.circle(arm, end, int(thick * 0.8), 1, -1)
+            img[arm > 0] = (np.array([55, 60, 70]) + rng.integers(0, 20, 3)).astype(np.uint8)
+        if k % 10 == 5:
+            y, x = int(rng.integers(0, h // 5)), int(rng.integers(0, w // 5))
+            img = img[y:y + int(h * 0.75), x:x + int(w * 0.75)]
+        cv2.imwrite(str(path), img)
+
+
+def make_set(name: str, seed: int, a: argparse.Namespace) -> Path:
+    from cyclecorr.sim import generate_paper
+
+    folder = a.work / "data" / name
+    if (folder / "done.json").is_file():
+        return folder
+    generate_paper(folder, a.frames, test=a.test, seed=seed, scene_conf={"height": a.render[0], "width": a.render[1]},
+                   progress=False)
+    if name.startswith("occluder"):
+        occlude(folder / "train", seed)
+    (folder / "done.json").write_text(json.dumps({"seed": seed, "frames": a.frames}))
+    return folder
+
+
+def cli(*args: str) -> None:
+    from cyclecorr.cli import main
+
+    code = main([str(x) for x in args])
+    if code != 0:
+        raise RuntimeError(f"cyclecorr {' '.join(map(str, args))} exited with {code}")
+
+
+def train_runs(folder: Path, a: argparse.Namespace, log_lines: list[str]) -> dict[str, Path]:
+    prep, runs = a.work / "prep" / folder.name, a.work / "runs" / folder.name
+    if not (prep / "prepare.json").is_file():
+        cli("prepare", folder / "train", prep, "--overwrite")
+    common = ["--config", "cpu", "--data", prep, "--size", *a.size, "--steps", a.steps,
+              "--set", "validation.save_models=true", "--set", f"validation.every={a.every}",
+              "--set", f"trainer.checkpoint_every={a.every}"]
+    handler = _Capture(log_lines)
+    logging.getLogger("cyclecorr.train").addHandler(handler)
+    try:
+        if not (runs / "iv" / "summary.json").is_file():
+            cli("train", *common, "--loss", "identical", "--set", "model.head_init=pca", "--out", runs / "iv")
+        if not (runs / "ccl" / "summary.json").is_file():
+            cli("train", *common, "--loss", "cycle+identical", "--init", runs / "iv", "--out", runs / "ccl")
+    finally:
+        logging.getLogger("cyclecorr.train").removeHandler(handler)
+    return {"iv": runs / "iv", "ccl": runs / "ccl"}
+
+
+class _Capture(logging.Handler):
+    def __init__(self, lines: list[str]) -> None:
+        super().__init__()
+        self.lines = lines
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(record.getMessage())
+
+
+def true_score(model: Path, test_json: Path, cache: Path) -> dict[str, float]:
+    from cyclecorr.eval import run_benchmark
+    from cyclecorr.eval.datasets import load_dataset
+
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    data = load_dataset("coco", test_json)
+    data.cross_scene()
+    data.limit_pairs(200, 0)
+    (r,) = run_benchmark([model], data, {"resize": None}, names=["m"], progress=False, strict=True)
+    out = {"pck@10": r.metrics["keypoints"]["pck@10"]["mean"], "auc": r.metrics["keypoints"]["auc"]["mean"]}
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(out))
+    return out
+
+
+def spearman(x: list[float], y: list[float]) -> float:
+    from scipy.stats import spearmanr
+
+    ok = [i for i in range(len(x)) if np.isfinite(x[i]) and np.isfinite(y[i])]
+    if len(ok) < 3:
+        return float("nan")
+    return float(spearmanr([x[i] for i in ok], [y[i] for i in ok]).statistic)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--sets", nargs="+", default=["paper-0", "paper-1", "paper-2", "occluder-3", "occluder-4"])
+    p.add_argument("--frames", type=int, default=200)
+    p.add_argument("--test", type=int, default=40)
+    p.add_argument("--render", type=int, nargs=2, default=[240, 320])
+    p.add_argument("--size", type=int, nargs=2, default=[120, 160])
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--every", type=int, default=20)
+    p.add_argument("--work", type=Path, default=RESULTS)
+    a = p.parse_args(argv)
+    a.work.mkdir(parents=True, exist_ok=True)
+    results = json.loads((a.work / "summary.json").read_text()) if (a.work / "summary.json").is_file() else {}
+    for name in a.sets:
+        if name in results:
+            continue
+        seed = int(name.rsplit("-", 1)[1])
+        folder = make_set(name, seed, a)
+        lines: list[str] = []
+        runs = train_runs(folder, a, lines)
+        test_json = folder / "test" / "annotations.json"
+        row: dict[str, Any] = {"recipe": next((m for m in lines if "fixed-camera" in m and "training with" in m), None),
+                               "prepare": json.loads((a.work / "prep" / name / "prepare.json").read_text())["camera"]}
+        for key, run in runs.items():
+            summary = json.loads((run / "summary.json").read_text())
+            checkpoints = {}
+            for h in summary["history"]:
+                path = run / "validation" / f"step={h['step']}.safetensors"
+                if path.is_file():
+                    truth = true_score(path, test_json, a.work / "eval" / name / key / f"step={h['step']}.json")
+                    checkpoints[h["step"]] = {"truth": truth, **{s: h.get(s) for s in LABEL_FREE if s in h}}
+            written = true_score(run / "model.safetensors", test_json, a.work / "eval" / name / key / "written.json")
+            last = true_score(run / "last.safetensors", test_json, a.work / "eval" / name / key / "last.json")
+            best_step = max(checkpoints, key=lambda s: checkpoints[s]["truth"]["pck@10"])
+            row[key] = {"written": summary["written"], "written_truth": written, "last_truth": last,
+                        "best_step": best_step, "best_truth": checkpoints[best_step]["truth"],
+                        "start_truth": checkpoints.get(0, {}).get("truth"), "checkpoints": checkpoints,
+                        "sentence": summary["sentence"]}
+        results[name] = row
+        (a.work / "summary.json").write_text(json.dumps(results, indent=1))
+        print(f"{name}: done", flush=True)
+    print(report(results))
+    (a.work / "table.md").write_text(report(results))
+    return 0
+
+
+def report(results: dict[str, Any]) -> str:
+    lines = ["| set | recipe ran | camera shift (cells at 640) | run | written | PCK@10 written | best (step) | start | last |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    per_score: dict[str, list[float]] = {s: [] for s in LABEL_FREE}
+    pooled: dict[str, tuple[list[float], list[float]]] = {s: ([], []) for s in LABEL_FREE}
+    for name, row in results.items():
+        for key in ("iv", "ccl"):
+            r = row[key]
+            start = r["start_truth"]["pck@10"] if r["start_truth"] else float("nan")
+            lines.append(f"| {name} | {'yes' if row['recipe'] else 'no'} | {row['prepare'].get('shift_cells', float('nan')):.3f} | "
+                         f"{'IV' if key == 'iv' else 'CCL + IV'} | {r['written']} | {r['written_truth']['pck@10']:.3f} | "
+                         f"{r['best_truth']['pck@10']:.3f} ({r['best_step']}) | {start:.3f} | {r['last_truth']['pck@10']:.3f} |")
+            steps = sorted(r["checkpoints"], key=int)
+            truth = [r["checkpoints"][s]["truth"]["pck@10"] for s in steps]
+            for s in LABEL_FREE:
+                vals = [r["checkpoints"][st].get(s) for st in steps]
+                if all(v is not None for v in vals):
+                    per_score[s].append(spearman(vals, truth))
+                    pooled[s][0].extend(vals)
+                    pooled[s][1].extend(truth)
+    lines += ["", "| label-free score | mean within-run Spearman with true PCK@10 (runs) | pooled Spearman (checkpoints) |",
+              "|---|---|---|"]
+    for s in LABEL_FREE:
+        if per_score[s]:
+            within = [v for v in per_score[s] if np.isfinite(v)]
+            lines.append(f"| {s} | {np.mean(within):+.2f} ({len(within)}) | {spearman(*pooled[s]):+.2f} ({len(pooled[s][0])}) |")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
