@@ -81,8 +81,8 @@ def moved_set(src: Path, src_masks: Path, out: Path, cells: float, seed: int) ->
 
 
 def row(a: argparse.Namespace, cells: float, data: Path, test, annotations: Path) -> dict[str, Any]:
-    from cyclecorr.foreground import camera_report
     from cyclecorr.data.images import find_images
+    from cyclecorr.foreground import camera_report
 
     sec = a.results / a.name
     folder = data / f"moved-{cells:g}"
