@@ -8,7 +8,9 @@ runs, so ``cyclecorr --help`` is fast and one broken optional dependency breaks 
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
+import os
 import sys
 
 # name -> module; the order is the order in ``cyclecorr --help``.
@@ -43,6 +45,51 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def user_error_classes() -> tuple[type[BaseException], ...]:
+    """The exception classes a user's input, files or machine can cause: one line, no traceback.
+
+    Bad values and missing or unreadable files (``ValueError``, ``KeyError``, ``OSError``: a full
+    disk, a folder without write permission), PIL's refusal of an image too large to decode, and
+    Lightning's configuration errors (``--accelerator gpu`` without a GPU). Classes of libraries a
+    command has not imported cannot have been raised, so they are looked up only when loaded
+    (``cyclecorr --help`` imports neither). Anything else is a bug and keeps its traceback.
+    """
+    classes: list[type[BaseException]] = [ValueError, KeyError, OSError]
+    pil = sys.modules.get("PIL.Image")
+    if pil is not None:
+        classes.append(pil.DecompressionBombError)
+    lightning = sys.modules.get("lightning.fabric.utilities.exceptions")
+    if lightning is not None:
+        classes.append(lightning.MisconfigurationException)
+    return tuple(classes)
+
+
+def error_line(err: BaseException) -> str:
+    """``err`` as one line: an ``OSError`` of the system names its file and the reason."""
+    if isinstance(err, OSError) and err.filename is not None and err.strerror:
+        name = f"{err.filename} -> {err.filename2}" if err.filename2 is not None else str(err.filename)
+        text = f"{name}: {err.strerror}"
+        if isinstance(err, PermissionError):
+            text += " (check its permissions, or choose another path)"
+        elif err.errno == errno.ENOSPC:
+            text += " (free some space, or choose another path)"
+    elif type(err).__name__ == "DecompressionBombError":
+        text = f"an image is too large to decode safely ({err})"
+    else:
+        text = str(err) or type(err).__name__
+    return " ".join(line.strip() for line in text.splitlines() if line.strip())
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at the null device: the reader of a pipe left (``cyclecorr list | head -1``),
+    and the interpreter's last flush must not fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):  # stdout without a file descriptor (tests)
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -50,11 +97,15 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args._run(args) or 0)
-    except (FileNotFoundError, ValueError, KeyError) as err:  # user errors: one clear line, no traceback
-        print(f"cyclecorr {args.command}: error: {err}", file=sys.stderr)
+        code = int(args._run(args) or 0)
+        sys.stdout.flush()  # a closed pipe fails here, inside the handlers below
+        return code
+    except BrokenPipeError:  # the reader stopped reading: nothing left to say
+        _quiet_stdout()
+        return 0
+    except user_error_classes() as err:  # user errors: one clear line, no traceback
+        print(f"cyclecorr {args.command}: error: {error_line(err)}", file=sys.stderr)
         return 1
-
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -27,3 +27,23 @@ def registered(names: Callable[[], Iterable[str]], what: str) -> Callable[[str],
 
     check.__name__ = what  # argparse names the type in its own messages
     return check
+
+
+def check_device(name: str, option: str = "--device") -> str:
+    """``name`` when torch knows the device and this machine has it; else ``ValueError`` naming
+    ``option`` and what to use (``--device bogus``, ``--device cuda`` without CUDA)."""
+    import torch
+
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError, TypeError):
+        raise ValueError(f"{option} {name}: not a device; use cpu, cuda, cuda:N or mps") from None
+    available = {"cpu": lambda: True, "cuda": torch.cuda.is_available,
+                 "mps": lambda: getattr(torch.backends, "mps", None) is not None and torch.backends.mps.is_available()}
+    if device.type not in available or not available[device.type]():
+        raise ValueError(f"{option} {name}: this machine has no {device.type} device that torch can use; "
+                         "use --device cpu")
+    if device.type == "cuda" and device.index is not None and device.index >= torch.cuda.device_count():
+        raise ValueError(f"{option} {name}: this machine has {torch.cuda.device_count()} CUDA device(s) "
+                         f"(cuda:0 to cuda:{torch.cuda.device_count() - 1})")
+    return name

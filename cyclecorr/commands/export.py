@@ -47,7 +47,11 @@ def run(args: argparse.Namespace) -> int:
     from cyclecorr.api import as_image_tensor
     from cyclecorr.export import export_and_check, sample_photo
     from cyclecorr.models import load_any
+    from cyclecorr.utils import check_output_file
 
+    # the output first: a bad --out should not cost a model load, a trace and a parity check
+    out = check_output_file(args.out or _default_out(args.model, args.format, args.upsample, args.fp16),
+                            "output file (--out)")
     model = load_any(args.model)
     if args.image:
         from cyclecorr.data.images import load_image
@@ -55,7 +59,6 @@ def run(args: argparse.Namespace) -> int:
         image, source = as_image_tensor(load_image(args.image)), args.image
     else:
         image, source = sample_photo()
-    out = args.out or _default_out(args.model, args.format, args.upsample, args.fp16)
     check = export_and_check(model, out, args.format, image=image, upsample=args.upsample, half=args.fp16,
                              image_size=args.size)
     print(f"wrote {check.path} ({args.format}, traced at {args.size[0]}x{args.size[1]}, "

@@ -23,11 +23,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from cyclecorr.api import DescriptorModel
+    from cyclecorr.commands import check_device
     from cyclecorr.data.images import load_image
     from cyclecorr.grasp import predict_grasps, read_depth, read_intrinsics, read_reference
+    from cyclecorr.utils import check_output_file
 
+    check_device(args.device)
+    if args.out:  # before the model and the images: a bad --out costs nothing
+        check_output_file(args.out, "output file (--out)")
     ref_path, objects = read_reference(args.reference)
-    model = DescriptorModel.load(args.model, device=args.device)
+    model = DescriptorModel.load(args.model, device=check_device(args.device))
     depth = read_depth(args.depth, args.depth_scale) if args.depth else None
     K = read_intrinsics(args.intrinsics) if args.intrinsics else None
     grasps = predict_grasps(model, load_image(ref_path), objects, load_image(args.image), depth, K)

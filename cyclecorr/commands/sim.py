@@ -118,8 +118,10 @@ def run(args: argparse.Namespace) -> int:
 
     from cyclecorr.sim import assets as sim_assets
     from cyclecorr.sim import writers
+    from cyclecorr.utils import check_output_dir
 
     console = Console()
+    check_output_dir(args.out, "output folder (--out)")  # before any scene is built
     if args.mode != "unordered":
         wrong = [
             flag

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+from pathlib import Path
 
 HELP = "train a descriptor network (cycle, identical, cycle+identical or distributional loss)"
 
@@ -122,13 +123,15 @@ def run(args: argparse.Namespace) -> int:
     overrides += [parse_override(item) for item in args.set]
     presets = list(args.config or [])
 
+    def named(err: ConfigValueError) -> ConfigValueError:
+        """``err`` naming the option that set its key, when an option did."""
+        return ConfigValueError(f"{FLAGS[err.key]}: {err}", err.key) if err.key in given else err
+
     def build() -> dict:
         try:
             return build_config(presets, overrides)
         except ConfigValueError as err:
-            if err.key in given:
-                raise ConfigValueError(f"{FLAGS[err.key]}: {err}", err.key) from None
-            raise
+            raise named(err) from None
 
     conf = build()
     if args.print_config:
@@ -144,6 +147,13 @@ def run(args: argparse.Namespace) -> int:
     from cyclecorr.train.callbacks import quiet_lightning
 
     quiet_lightning()
+    from cyclecorr.train.run import check_run_start, resolve_resume
+
+    resume = None if args.resume in ("none", "no", "") else args.resume
+    try:  # the hardware settings, the run folder and the checkpoint to resume: before the data scan
+        check_run_start(conf, resolve_resume(Path(conf["out"]), resume)[0])
+    except ConfigValueError as err:
+        raise named(err) from None
     if args.recipe == "auto" and conf["data"]["kind"] == "unordered" and conf["data"]["root"]:
         from cyclecorr.train.recipe import detect_recipe
 
@@ -157,7 +167,6 @@ def run(args: argparse.Namespace) -> int:
                 logging.getLogger("cyclecorr.train").info(recipe.message)
     from cyclecorr.train.run import train
 
-    resume = None if args.resume in ("none", "no", "") else args.resume
     path = train(conf, resume=resume)
     summary = json.loads((path.parent / "summary.json").read_text())
     print(f"{summary['sentence']}\nmodel written to {path}")

@@ -19,10 +19,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from cyclecorr.api import DescriptorModel
+    from cyclecorr.commands import check_device
     from cyclecorr.viz.viewer import ViewerState, check_port, load_viewer_images, make_server
 
     check_port(args.port)  # before the model load and the descriptors
-    model = DescriptorModel.load(args.model, device=args.device)
+    check_device(args.device)
+    model = DescriptorModel.load(args.model, device=check_device(args.device))
     state = ViewerState(model, load_viewer_images(args.images, args.max_side))
     server = make_server(state, args.port)
     host, port = server.server_address[:2]

@@ -47,15 +47,17 @@ def run(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from cyclecorr.api import DescriptorModel
+    from cyclecorr.commands import check_device
     from cyclecorr.data.images import load_image
     from cyclecorr.utils import check_output_dir, check_output_file
 
+    check_device(args.device)
     # the output first: a bad --out should not cost a model load and a forward pass
     if args.what == "pca":
         check_output_dir(args.out, "output folder (--out)")
     else:
         check_output_file(args.out, "output file (--out)")
-    model = DescriptorModel.load(args.model, device=args.device)
+    model = DescriptorModel.load(args.model, device=check_device(args.device))
     if args.what == "heatmap":
         from cyclecorr.viz.heatmap import plot_matching_heatmaps
 

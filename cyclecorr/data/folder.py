@@ -66,7 +66,7 @@ def _refuse_depth_images(source: Path, paths: Sequence[Path], pattern: str | Non
             with Image.open(path) as img:
                 if img.mode in _DEPTH_MODES:
                     depth.append(path)
-        except (OSError, ValueError, SyntaxError):
+        except (OSError, ValueError, SyntaxError, Image.DecompressionBombError):
             continue  # unreadable files are the scan's business (skipped and counted)
     if depth:
         hint = (f"the pattern {pattern!r} lets them through: narrow it" if pattern else
@@ -105,7 +105,7 @@ def _log_sizes(source: Path, paths: Sequence[Path]) -> dict[str, int]:
         try:
             with Image.open(path) as img:
                 counts[f"{img.size[0]}x{img.size[1]}"] += 1
-        except (OSError, ValueError, SyntaxError):
+        except (OSError, ValueError, SyntaxError, Image.DecompressionBombError):
             continue
     if len(counts) > 1:
         shown = ", ".join(f"{size} ({n} images)" for size, n in counts.most_common(5))

@@ -126,7 +126,7 @@ def _header_size(path: Path) -> tuple[int, int]:
     try:
         with Image.open(path) as pil:
             return pil.height, pil.width
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, Image.DecompressionBombError) as err:
         raise RGBDFrameError(f"{path}: cannot read image header ({err})") from err
 
 

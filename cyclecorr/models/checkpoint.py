@@ -45,6 +45,17 @@ def _check_file(path: Path, what: str) -> None:
         raise CheckpointError(path, f"is empty (0 bytes): not a {what}; was it written completely?")
 
 
+def check_finite(path: str | Path, tensors: Mapping[str, Any]) -> None:
+    """:class:`CheckpointError` naming ``path`` and the first tensors holding NaN or infinite
+    values: a model with such weights gives NaN descriptors everywhere, so it is never loaded."""
+    bad = [k for k, v in tensors.items()
+           if isinstance(v, torch.Tensor) and v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if bad:
+        shown = ", ".join(bad[:3]) + (f" ... ({len(bad)} in all)" if len(bad) > 3 else "")
+        raise CheckpointError(path, f"weights with NaN or infinite values ({shown}): the model is broken "
+                              "(a diverged training run?); use an earlier checkpoint")
+
+
 def read_training_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load a Lightning training checkpoint (``.ckpt``) safely and check it holds model weights.
 
@@ -89,6 +100,7 @@ def read_training_checkpoint(path: str | Path) -> dict[str, Any]:
     bad = [k for k, v in model.items() if not isinstance(v, torch.Tensor)]
     if bad:
         raise CheckpointError(path, f"state_dict entries that are not tensors: {bad[:5]}")
+    check_finite(path, model)
     return dict(ckpt)
 
 
@@ -99,11 +111,12 @@ def _check_safetensors(path: Path) -> None:
     _check_file(path, "safetensors file")
     try:
         with safe_open(str(path), framework="pt", device="cpu") as f:
-            keys = list(f.keys())
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as err:  # noqa: BLE001 - safetensors raises its own error types
         raise CheckpointError(path, f"not a safetensors file, or truncated ({err})") from None
-    if not keys:
+    if not tensors:
         raise CheckpointError(path, "holds no tensors")
+    check_finite(path, tensors)
 
 
 def check_weights_file(path: str | Path) -> str:
@@ -149,7 +162,9 @@ def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
         return load_model(p).state_dict()
     from safetensors.torch import load_file
 
-    return load_file(str(p))
+    state = load_file(str(p))
+    check_finite(p, state)
+    return state
 
 
 def _version() -> str:
@@ -288,6 +303,7 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
         state = load_file(str(path), device="cpu")
     except Exception as e:  # noqa: BLE001 - a header that reads but tensor data that does not
         raise CheckpointError(path, f"tensor data cannot be read ({type(e).__name__}: {e})") from None
+    check_finite(path, state)
     return _build_with_weights(path, info["config"], state, map_location)
 
 
@@ -365,6 +381,24 @@ def _training_checkpoint_model(path: Path, map_location: str | torch.device):
     if not state:
         raise ValueError(f"{path}: the checkpoint's state_dict has no 'model.*' entries")
     return _build_with_weights(path, config, state, map_location)
+
+
+def stored_model_config(path: str | Path) -> dict[str, Any] | None:
+    """The network configuration saved with the model at ``path`` (``backbone``, ``dim``,
+    ``head``, ...), read without building it: a cyclecorr ``.safetensors`` file's metadata, or a
+    training ``.ckpt``'s ``hyper_parameters["conf"]["model"]``; ``None`` for a file that stores none
+    (a plain state dict). Errors as :func:`check_weights_file`."""
+    kind, file = resolve_model_path(path)
+    if kind == "ckpt":
+        hyper = read_training_checkpoint(file).get("hyper_parameters")
+        conf = hyper.get("conf") if isinstance(hyper, Mapping) else None
+        model = conf.get("model") if isinstance(conf, Mapping) else None
+        return dict(model) if isinstance(model, Mapping) else None
+    try:
+        return read_checkpoint_info(file)["config"]
+    except CheckpointError:
+        _check_safetensors(file)  # a plain state dict has no cyclecorr metadata; anything else is an error
+        return None
 
 
 def load_any(path: str | Path, map_location: str | torch.device = "cpu"):

@@ -183,7 +183,7 @@ def _readable_image(path: Path) -> bool:
         with Image.open(path) as img:
             img.load()
         return True
-    except (OSError, ValueError):
+    except (OSError, ValueError, Image.DecompressionBombError):
         return False
 
 

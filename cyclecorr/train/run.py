@@ -40,6 +40,7 @@ from cyclecorr.train.module import DescriptorTrainer
 from cyclecorr.train.pairing import retrieval_candidates
 from cyclecorr.train.resume import StepSampler, newest_valid_checkpoint, remove_partial_files
 from cyclecorr.train.validation import build_validation
+from cyclecorr.utils import ConfigValueError
 
 log = logging.getLogger("cyclecorr.train")
 
@@ -90,13 +91,126 @@ def report_camera(dataset, conf: dict[str, Any]) -> dict[str, Any] | None:
 def load_initial_weights(module: DescriptorTrainer, path: str) -> None:
     """Initialise the network from an earlier model: weights only, the optimizer starts fresh."""
     from cyclecorr.models.checkpoint import load_state_dict_file
+    from cyclecorr.models.weights import short_list, state_dict_differences
 
     p = Path(path)
     state = load_state_dict_file(p)  # model, run folder or training checkpoint; clear errors naming the file
-    missing, unexpected = module.model.load_state_dict(state, strict=False)
-    if missing or unexpected:
-        raise ValueError(f"{p}: does not fit the model ({len(missing)} missing, {len(unexpected)} unexpected keys)")
+    missing, unexpected, shapes = state_dict_differences(module.model.state_dict(), state)
+    if missing or unexpected or shapes:
+        detail = "; ".join(part for part in (f"tensors of other shapes: {short_list(shapes, 3)}" if shapes else "",
+                                             f"missing: {short_list(missing, 3)}" if missing else "",
+                                             f"unexpected: {short_list(unexpected, 3)}" if unexpected else "") if part)
+        raise ValueError(f"{p}: does not fit the model of this run ({len(missing)} missing, {len(unexpected)} "
+                         f"unexpected keys, {len(shapes)} of other shapes: {detail}); use the model.backbone, "
+                         "model.dim and model.head it was trained with")
+    module.model.load_state_dict(state)
     log.info("initialised the network from %s (fresh optimizer)", p)
+
+
+# The hardware settings Lightning checks when the trainer is built (config key -> Trainer argument).
+TRAINER_KEYS = {"trainer.accelerator": "accelerator", "trainer.devices": "devices", "trainer.strategy": "strategy",
+                "trainer.num_nodes": "num_nodes", "trainer.precision": "precision"}
+
+
+def check_trainer_settings(conf: dict[str, Any]) -> None:
+    """Lightning's own checks of accelerator, devices, strategy, nodes and precision, before any
+    data is read: a trainer is built with them alone (nothing is written, no process started).
+
+    ``--accelerator gpu`` on a machine without one, ``--devices 0`` or ``--devices abc`` are a
+    :class:`~cyclecorr.utils.ConfigValueError` naming the key, the value and Lightning's reason.
+    """
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+
+    t = conf["trainer"]
+    kwargs = {arg: t[key.split(".")[1]] for key, arg in TRAINER_KEYS.items()}
+    kwargs["precision"] = precision_for(conf)
+    previous = logging.root.manager.disable
+    logging.disable(logging.INFO)  # the probe's "GPU available: ..." lines belong to the real trainer
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            pl.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                       enable_model_summary=False, **kwargs)
+    except (MisconfigurationException, ValueError, TypeError) as err:
+        text = " ".join(str(err).split())
+        # the key Lightning's message is about (its messages on devices name the accelerator too)
+        words = {"trainer.devices": ("devices",), "trainer.strategy": ("strategy",), "trainer.precision": ("precision",),
+                 "trainer.num_nodes": ("num_nodes", "nodes"), "trainer.accelerator": ("accelerator", "gpu", "backend")}
+        key = next((k for k, found in words.items() if any(w in text.lower() for w in found)), "trainer.accelerator")
+        settings = ", ".join(f"{k} {t[k.split('.')[1]]!r}" for k in ("trainer.accelerator", "trainer.devices"))
+        raise ConfigValueError(f"config {key}: {t[key.split('.')[1]]!r} does not work on this machine ({settings}): "
+                               f"{text[:300]}", key) from None
+    finally:
+        logging.disable(previous)
+
+
+ARCHITECTURE_KEYS = ("backbone", "dim", "head")
+
+
+def check_model_fits(conf: dict[str, Any], path: str | Path, what: str) -> None:
+    """``ValueError`` naming ``path`` when the network stored there (its saved configuration) has
+    another backbone, descriptor dimension or head than ``conf["model"]``; checked before the data
+    scan. Files without a stored configuration (a plain state dict) are compared when loaded."""
+    from cyclecorr.models.checkpoint import stored_model_config
+    from cyclecorr.models.descriptor import DescriptorNet
+
+    stored = stored_model_config(path)
+    if stored is None:
+        return
+    wanted = conf["model"]
+    default_head = DescriptorNet.default_conf["head"]
+    differ = []
+    for key in ARCHITECTURE_KEYS:
+        have, want = stored.get(key), wanted.get(key)
+        if key == "head":
+            have, want = {**default_head, **(have or {})}, {**default_head, **(want or {})}
+        if have != want:
+            differ.append(f"model.{key} is {have!r} there but {want!r} here")
+    if differ:
+        hint = (" (--set model.dim=..., --backbone ...), or resume with the run's own config.yaml, or "
+                "--resume none / another --out to start anew" if what == "resume" else
+                " (--backbone ..., --set model.dim=...)")
+        raise ValueError(f"{path}: the {'checkpoint to resume' if what == 'resume' else 'start model (--init)'} "
+                         f"does not fit this run's network: {'; '.join(differ)}; use the same settings{hint}")
+
+
+def check_split_file(path: Path) -> None:
+    """``ValueError`` naming ``path`` (a run's ``split.json``) unless it is a JSON object whose
+    ``validation`` entry lists image paths; a missing file passes (a new run writes it)."""
+    if not path.is_file():
+        return
+    try:
+        record = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"{path}: cannot read the run's validation split ({err}); delete it to split anew") from None
+    if not isinstance(record, dict):
+        raise ValueError(f"{path}: expected a JSON object with a 'validation' list, got {type(record).__name__}; "
+                         "delete the file to split anew")
+    held = record.get("validation")
+    if not isinstance(held, list) or not all(isinstance(p, str) for p in held):
+        raise ValueError(f"{path}: 'validation' must be a list of image paths, got {held!r:.80}; delete the file to "
+                         "split anew")
+
+
+def resolve_resume(out: Path, resume: str | None) -> tuple[Path | None, int]:
+    """The training checkpoint a run resumes from and its step: ``"auto"`` the newest valid one in
+    ``OUT/checkpoints``, a path that checkpoint, ``None`` none (``(None, 0)``)."""
+    if resume == "auto":
+        return newest_valid_checkpoint(out / "checkpoints")
+    if resume:
+        return Path(resume), int(read_training_checkpoint(resume).get("global_step", 0))
+    return None, 0
+
+
+def check_run_start(conf: dict[str, Any], ckpt_path: Path | None) -> None:
+    """The checks that need no data, before the data scan: Lightning's hardware settings, the
+    run folder's ``split.json``, and that the resumed checkpoint or the start model fits."""
+    check_trainer_settings(conf)
+    check_split_file(Path(conf["out"]) / "split.json")
+    if ckpt_path is not None:
+        check_model_fits(conf, ckpt_path, "resume")
+    elif conf["init"]:
+        check_model_fits(conf, conf["init"], "init")
 
 
 def init_head(module: DescriptorTrainer, loader, conf: dict[str, Any]) -> dict[str, float]:
@@ -147,12 +261,8 @@ def train(
     pl.seed_everything(t["seed"], workers=True, verbose=False)
     remove_partial_files(out, ckpt_dir)
 
-    ckpt_path, start_step = None, 0
-    if resume == "auto":
-        ckpt_path, start_step = newest_valid_checkpoint(ckpt_dir)
-    elif resume:
-        ckpt_path = Path(resume)
-        start_step = int(read_training_checkpoint(ckpt_path).get("global_step", 0))
+    ckpt_path, start_step = resolve_resume(out, resume)
+    check_run_start(conf, ckpt_path)
     max_steps = int(t["max_steps"])
     if ckpt_path is not None and max_steps >= 0 and start_step >= max_steps:
         raise ValueError(
