@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import difflib
+import math
 import os
 import re
 from collections import OrderedDict
@@ -57,9 +58,41 @@ ConfigLoader.add_implicit_resolver(
 )
 
 
+def _refuse_aliases(self: yaml.SafeLoader, parent: Any, index: Any) -> Any:
+    """``Composer.compose_node`` refusing aliases: a config never needs them, and nested aliases
+    (the "billion laughs") would expand to a document too large to build."""
+    if self.check_event(yaml.events.AliasEvent):
+        event = self.peek_event()
+        raise yaml.composer.ComposerError(
+            None, None, f"YAML aliases (*{event.anchor}) are not allowed in cyclecorr configs: write the value out",
+            event.start_mark)
+    return yaml.SafeLoader.compose_node(self, parent, index)
+
+
+def _unique_keys(self: yaml.SafeLoader, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+    """``construct_mapping`` refusing a key given twice (PyYAML keeps the last one silently)."""
+    seen: set[Any] = set()
+    for key_node, _ in node.value:
+        key = self.construct_object(key_node, deep=True)
+        try:
+            duplicate = key in seen
+            seen.add(key)
+        except TypeError:  # an unhashable key: construct_mapping names it
+            continue
+        if duplicate:
+            raise yaml.constructor.ConstructorError(
+                None, None, f"duplicate key {key!r} (each key may appear once in a mapping)", key_node.start_mark)
+    return yaml.SafeLoader.construct_mapping(self, node, deep=deep)
+
+
+ConfigLoader.compose_node = _refuse_aliases  # type: ignore[method-assign]
+ConfigLoader.construct_mapping = _unique_keys  # type: ignore[method-assign]
+
+
 def load_yaml(text: str | IO[str], source: str) -> Any:
     """Parse YAML with :class:`ConfigLoader`; malformed input is a ``ValueError`` naming ``source``,
-    the line and column and what is wrong (no parser traceback)."""
+    the line and column and what is wrong (no parser traceback). A key given twice in a mapping and
+    aliases (``*name``) are errors too."""
     try:
         return yaml.load(text, Loader=ConfigLoader)  # noqa: S506 - ConfigLoader is a SafeLoader
     except yaml.YAMLError as err:
@@ -69,6 +102,38 @@ def load_yaml(text: str | IO[str], source: str) -> Any:
         context = getattr(err, "context", None)
         detail = f"{problem} ({context})" if context else problem
         raise ValueError(f"{where}: malformed YAML: {detail}") from None
+
+
+def in_range(value: Any, low: float | None = None, high: float | None = None, low_open: bool = False,
+             high_open: bool = False) -> bool:
+    """Whether ``value`` is a finite number (not a bool, not NaN or infinite) in the interval from
+    ``low`` to ``high`` (``None``: unbounded; ``*_open``: the bound itself excluded)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        return False
+    return not ((low is not None and (value <= low if low_open else value < low))
+                or (high is not None and (value >= high if high_open else value > high)))
+
+
+def range_text(low: float | None = None, high: float | None = None, low_open: bool = False,
+               high_open: bool = False) -> str:
+    """The interval of :func:`in_range` in words: ``">= 1"``, ``"in (0, 1]"``."""
+    if high is None and low is None:
+        return ""
+    if high is None:
+        return f"{'>' if low_open else '>='} {low}"
+    if low is None:
+        return f"{'<' if high_open else '<='} {high}"
+    return f"in {'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
+
+
+def check_range(value: Any, name: str, low: float | None = None, high: float | None = None, low_open: bool = False,
+                high_open: bool = False) -> Any:
+    """``value`` when it is a finite number in the interval (:func:`in_range`); else ``ValueError``
+    naming ``name``, the value and the range. The one range check of every command and config."""
+    if not in_range(value, low, high, low_open, high_open):
+        text = range_text(low, high, low_open, high_open)
+        raise ValueError(f"{name}: {value!r} is out of range; must be a finite number{' ' + text if text else ''}")
+    return value
 
 
 def _type_names(types: tuple[type, ...]) -> str:

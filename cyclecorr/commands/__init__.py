@@ -29,6 +29,29 @@ def registered(names: Callable[[], Iterable[str]], what: str) -> Callable[[str],
     return check
 
 
+def number(kind: type = float, low: float | None = None, high: float | None = None, low_open: bool = False,
+           high_open: bool = False) -> Callable[[str], float]:
+    """An argparse ``type``: a finite number of ``kind`` (``int`` or ``float``) in the interval
+    (``cyclecorr.utils.in_range``, the range check of the configs too). NaN, infinities and values
+    outside are one error line naming the option, the value and the range."""
+
+    def parse(text: str) -> float:
+        from cyclecorr.utils import in_range, range_text
+
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"expected {'a whole number' if kind is int else 'a number'}, got {text!r}") from None
+        if not in_range(value, low, high, low_open, high_open):
+            where = range_text(low, high, low_open, high_open)
+            raise argparse.ArgumentTypeError(f"{text} is out of range; must be a finite number{' ' + where if where else ''}")
+        return value
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
 def check_device(name: str, option: str = "--device") -> str:
     """``name`` when torch knows the device and this machine has it; else ``ValueError`` naming
     ``option`` and what to use (``--device bogus``, ``--device cuda`` without CUDA)."""

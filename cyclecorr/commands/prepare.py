@@ -8,19 +8,21 @@ HELP = "turn a video or a photo folder into a training folder (drops blurry and 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from cyclecorr.commands import number
+
     parser.add_argument("input", help="a video file (anything OpenCV reads), a folder of images, or a list file")
     parser.add_argument("output", help="output folder (images/, masks/, contact_sheet.png, frames.csv, prepare.json)")
-    parser.add_argument("--stride", type=int, default=1, help="use every N-th frame / image (default 1)")
-    parser.add_argument("--resize", type=int, default=None, metavar="PIXELS",
+    parser.add_argument("--stride", type=number(int, 1), default=1, help="use every N-th frame / image (default 1)")
+    parser.add_argument("--resize", type=number(int, 8), default=None, metavar="PIXELS",
                         help="shrink written frames to this long side (default: unchanged)")
-    parser.add_argument("--max-frames", type=int, default=None, help="stop after this many kept frames")
-    parser.add_argument("--blur-threshold", type=float, default=None,
+    parser.add_argument("--max-frames", type=number(int, 1), default=None, help="stop after this many kept frames")
+    parser.add_argument("--blur-threshold", type=number(float, 0), default=None,
                         help="fixed variance-of-Laplacian threshold (default: automatic, relative to the video)")
-    parser.add_argument("--duplicate-threshold", type=float, default=0.002, metavar="FRACTION",
+    parser.add_argument("--duplicate-threshold", type=number(float, 0, 1), default=0.002, metavar="FRACTION",
                         help="a frame is a duplicate when less than this fraction of its thumbnail changed "
                              "since the last kept frame (default 0.002; 0 keeps duplicates)")
     parser.add_argument("--format", choices=["png", "jpg"], default="png", help="image format of the frames")
-    parser.add_argument("--jpeg-quality", type=int, default=95)
+    parser.add_argument("--jpeg-quality", type=number(int, 0, 100), default=95, help="0 to 100 (95)")
     parser.add_argument("--masks", choices=["auto", "always", "none"], default="auto",
                         help="foreground masks: when the set looks fixed-camera (auto), always, or never")
     parser.add_argument("--overwrite", action="store_true", help="replace an earlier prepare output folder")

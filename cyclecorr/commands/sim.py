@@ -35,6 +35,8 @@ def _range(text: str) -> tuple[int, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from cyclecorr.commands import number
+
     parser.add_argument(
         "mode",
         choices=["unordered", "multiview", "benchmark", "paper"],
@@ -62,7 +64,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--pair-points", type=int, default=500, help="paper: correspondences per pair at most (500)")
     parser.add_argument("--seed", type=int, default=0, help="random seed: same seed, same files")
     parser.add_argument("--size", type=_size, default=(240, 320), metavar="HxW", help="image size (240x320)")
-    parser.add_argument("--hfov", type=float, default=60.0, help="horizontal field of view in degrees (60)")
+    parser.add_argument("--hfov", type=number(float, 0, 180, low_open=True, high_open=True), default=60.0,
+                        help="horizontal field of view in degrees, in (0, 180) (60)")
     parser.add_argument(
         "--objects",
         type=Path,
@@ -82,7 +85,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--jitter",
-        type=float,
+        type=number(float, 0),
         default=0.0,
         metavar="M",
         help="unordered: per-frame camera jitter, metres (~radians x 2) (0)",

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -25,10 +26,12 @@ from cyclecorr.utils import (  # noqa: F401 - nested and parse_override are re-e
     ConfigKeyError,
     ConfigValueError,
     Registry,
+    in_range,
     load_yaml,
     merge_conf,
     nested,
     parse_override,
+    range_text,
 )
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
@@ -182,19 +185,9 @@ CONF_TYPES: dict[str, tuple[type, ...]] = {
 
 def _interval(low: float | None = None, high: float | None = None, low_open: bool = False,
               high_open: bool = False) -> tuple[Callable[[Any], bool], str]:
-    """A range rule: (test, description) for numbers in the interval."""
-
-    def test(v: Any) -> bool:
-        return not ((low is not None and (v <= low if low_open else v < low))
-                    or (high is not None and (v >= high if high_open else v > high)))
-
-    if high is None:
-        text = f"{'>' if low_open else '>='} {low}"
-    elif low is None:
-        text = f"{'<' if high_open else '<='} {high}"
-    else:
-        text = f"in {'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
-    return test, text
+    """A range rule: (test, description) for finite numbers in the interval (NaN and infinities
+    fail every rule: ``cyclecorr.utils.in_range``)."""
+    return (lambda v: in_range(v, low, high, low_open, high_open)), range_text(low, high, low_open, high_open)
 
 
 def _one_of(*choices: str) -> tuple[Callable[[Any], bool], str]:
@@ -207,6 +200,8 @@ def _registered(registry: Registry) -> tuple[Callable[[Any], bool], Callable[[],
 
 
 _POSITIVE = _interval(1)
+# The smallest training side: 4 descriptor cells of the stride-8 networks (the cycle needs cells to choose among).
+MIN_TRAINING_SIDE = 32
 _FRACTION = _interval(0, 1)
 # Dotted key -> (test, description), checked by build_config on numbers (and the listed strings);
 # the description of a registered name is a function, so that it lists the names registered by then.
@@ -222,7 +217,10 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = 
     "loss.variance_unit": _one_of("cells", "pixels", "normalized"),
     "loss.weight_identical": _interval(0),
     "data.kind": _registered(DATA_KINDS),
-    "data.size": ((lambda v: len(v) == 2 and all(x >= 1 for x in v)), "two positive integers [H, W]"),
+    "data.size": ((lambda v: len(v) == 2 and all(in_range(x, MIN_TRAINING_SIDE) for x in v)),
+                  f"two positive integers [H, W] of at least {MIN_TRAINING_SIDE} pixels: the losses match points "
+                  f"between descriptor cells of 8 pixels, and a smaller image has fewer than "
+                  f"{MIN_TRAINING_SIDE // 8}x{MIN_TRAINING_SIDE // 8} of them"),
     "data.num_workers": _interval(0),
     "data.rgbd.points": _POSITIVE,
     "data.rgbd.gaps": ((lambda v: len(v) > 0 and all(x >= 1 for x in v)), "a non-empty list of positive frame gaps"),
@@ -245,6 +243,7 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = 
     "trainer.num_nodes": _POSITIVE,
     "trainer.checkpoint_every": _POSITIVE,
     "trainer.log_every": _POSITIVE,
+    "trainer.seed": _interval(0, 2**32 - 1),  # numpy's seeds
     "validation.fraction": _interval(0, 1, high_open=True),
     "validation.min_images": _interval(2),
     "validation.max_images": _interval(2),
@@ -265,8 +264,32 @@ def _get(conf: dict[str, Any], key: str) -> Any:
     return conf
 
 
+def _non_finite(conf: Any, prefix: str = "") -> tuple[str, float] | None:
+    """The first key (dotted) of ``conf`` holding a NaN or infinite number, with that number."""
+    if isinstance(conf, dict):
+        for key, value in conf.items():
+            found = _non_finite(value, f"{prefix}{key}.")
+            if found:
+                return found
+    elif isinstance(conf, (list, tuple)):
+        for value in conf:
+            found = _non_finite(value, prefix)
+            if found:
+                return found
+    elif isinstance(conf, float) and not math.isfinite(conf):
+        return prefix[:-1], conf
+    return None
+
+
 def check_ranges(conf: dict[str, Any]) -> None:
-    """Check ``conf`` against ``RANGE_RULES``; ``ConfigValueError`` names the key, value and range."""
+    """Check ``conf`` against ``RANGE_RULES``; ``ConfigValueError`` names the key, value and range.
+    No number anywhere may be NaN or infinite (``.nan``, ``.inf`` in YAML, ``--lr inf``)."""
+    found = _non_finite(conf)
+    if found:
+        key, value = found
+        rule = RANGE_RULES.get(key)
+        must = f"; must be {rule[1]}" if rule is not None and isinstance(rule[1], str) else ""
+        raise ConfigValueError(f"config {key}: {value!r} is not a finite number{must}", key)
     for key, (test, text) in RANGE_RULES.items():
         value = _get(conf, key)
         if value is None or isinstance(value, bool):
