@@ -61,6 +61,9 @@ def user_error_classes() -> tuple[type[BaseException], ...]:
     lightning = sys.modules.get("lightning.fabric.utilities.exceptions")
     if lightning is not None:
         classes.append(lightning.MisconfigurationException)
+    torch = sys.modules.get("torch")
+    if torch is not None and hasattr(torch, "OutOfMemoryError"):
+        classes.append(torch.OutOfMemoryError)  # a batch or images too large for the device
     return tuple(classes)
 
 
@@ -75,6 +78,10 @@ def error_line(err: BaseException) -> str:
             text += " (free some space, or choose another path)"
     elif type(err).__name__ == "DecompressionBombError":
         text = f"an image is too large to decode safely ({err})"
+    elif type(err).__name__ == "OutOfMemoryError":
+        first = (str(err).splitlines() or [""])[0]
+        text = (f"out of device memory ({first[:200]}); use a smaller --batch-size or --size, fewer points, "
+                "or --device cpu")
     else:
         text = str(err) or type(err).__name__
     return " ".join(line.strip() for line in text.splitlines() if line.strip())

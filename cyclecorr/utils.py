@@ -126,13 +126,15 @@ def range_text(low: float | None = None, high: float | None = None, low_open: bo
     return f"in {'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
 
 
-def check_range(value: Any, name: str, low: float | None = None, high: float | None = None, low_open: bool = False,
-                high_open: bool = False) -> Any:
+def check_range(value: Any, name: str = "", low: float | None = None, high: float | None = None,
+                low_open: bool = False, high_open: bool = False) -> Any:
     """``value`` when it is a finite number in the interval (:func:`in_range`); else ``ValueError``
-    naming ``name``, the value and the range. The one range check of every command and config."""
+    naming ``name`` (when given), the value and the range. The range check of the commands' options
+    (``cyclecorr.commands.number``) and of the configs (``RANGE_RULES``)."""
     if not in_range(value, low, high, low_open, high_open):
         text = range_text(low, high, low_open, high_open)
-        raise ValueError(f"{name}: {value!r} is out of range; must be a finite number{' ' + text if text else ''}")
+        prefix = f"{name}: " if name else ""
+        raise ValueError(f"{prefix}{value!r} is out of range; must be a finite number{' ' + text if text else ''}")
     return value
 
 

@@ -36,17 +36,17 @@ def number(kind: type = float, low: float | None = None, high: float | None = No
     outside are one error line naming the option, the value and the range."""
 
     def parse(text: str) -> float:
-        from cyclecorr.utils import in_range, range_text
+        from cyclecorr.utils import check_range
 
         try:
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(
                 f"expected {'a whole number' if kind is int else 'a number'}, got {text!r}") from None
-        if not in_range(value, low, high, low_open, high_open):
-            where = range_text(low, high, low_open, high_open)
-            raise argparse.ArgumentTypeError(f"{text} is out of range; must be a finite number{' ' + where if where else ''}")
-        return value
+        try:
+            return check_range(value, "", low, high, low_open, high_open)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
 
     parse.__name__ = kind.__name__
     return parse

@@ -124,7 +124,6 @@ def run(args: argparse.Namespace) -> int:
     from cyclecorr.utils import check_output_dir
 
     console = Console()
-    check_output_dir(args.out, "output folder (--out)")  # before any scene is built
     if args.mode != "unordered":
         wrong = [
             flag
@@ -154,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
         ]
         if wrong:
             raise ValueError(f"{', '.join(wrong)} do not apply to the paper mode (its scenes are fixed by the mode)")
+    check_output_dir(args.out, "output folder (--out)")  # before any scene is built
     assets = [] if args.only_objects else sim_assets.builtin_assets()
     if args.objects is not None:
         # the paper mode takes the first 12 objects: the user's meshes come first there

@@ -31,6 +31,9 @@ def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
             sd = sd[key]
     if not isinstance(sd, dict) or not all(isinstance(v, torch.Tensor) for v in sd.values()):
         raise ValueError(f"{path}: not a state dict (a mapping of names to tensors)")
+    from cyclecorr.models.checkpoint import check_finite
+
+    check_finite(path, sd)
     return sd
 
 

@@ -46,6 +46,27 @@ def test_system_errors_are_one_line(hostile, cli, tmp_path, monkeypatch, error, 
     one_error(err, "train", *names)
 
 
+def test_out_of_device_memory_is_one_line(hostile, cli, tmp_path, monkeypatch):
+    def fail(*args, **kwargs):
+        raise torch.OutOfMemoryError("CUDA out of memory. Tried to allocate 2.00 GiB\nmore details")
+
+    monkeypatch.setattr("cyclecorr.train.run.train", fail)
+    code, _, err = cli("train", "--data", hostile["images"], "--out", tmp_path / "run", "--recipe", "none")
+    assert code == 1
+    one_error(err, "train", "out of device memory", "Tried to allocate 2.00 GiB", "--batch-size")
+
+
+def test_other_runtime_errors_keep_their_traceback(hostile, tmp_path, monkeypatch):
+    from cyclecorr.cli import main
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr("cyclecorr.train.run.train", fail)
+    with pytest.raises(RuntimeError, match="a bug"):
+        main(["train", "--data", str(hostile["images"]), "--out", str(tmp_path / "run"), "--recipe", "none"])
+
+
 # ----------------------------------------------------------------------- Lightning settings
 @pytest.mark.parametrize("argv, names", [
     (["--devices", "0"], ["--devices", "trainer.devices", "0"]),
