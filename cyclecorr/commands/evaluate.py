@@ -101,6 +101,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
+    from cyclecorr.commands import check_device
     from cyclecorr.eval.benchmark import check_model_files, load_benchmark_dataset, run_benchmark
     from cyclecorr.eval.report import FILES, rich_table, write_report
     from cyclecorr.utils import check_output_dir
@@ -128,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
 
     # before any work: an unusable --out, or checkpoint files that cannot load (those are skipped
     # like any failing method, but known before the dataset is read)
+    check_device(args.device)
     check_output_dir(args.out, "output folder (--out)")
     failed = check_model_files(args.method)
     for name, reason in failed.items():

@@ -138,7 +138,7 @@ def check_trainer_settings(conf: dict[str, Any]) -> None:
                  "trainer.num_nodes": ("num_nodes", "nodes"), "trainer.accelerator": ("accelerator", "gpu", "backend")}
         key = next((k for k, found in words.items() if any(w in text.lower() for w in found)), "trainer.accelerator")
         settings = ", ".join(f"{k} {t[k.split('.')[1]]!r}" for k in ("trainer.accelerator", "trainer.devices"))
-        raise ConfigValueError(f"config {key}: {t[key.split('.')[1]]!r} does not work on this machine ({settings}): "
+        raise ConfigValueError(f"config {key}: {t[key.split('.')[1]]!r} is refused by Lightning here ({settings}): "
                                f"{text[:300]}", key) from None
     finally:
         logging.disable(previous)

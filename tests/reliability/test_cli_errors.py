@@ -161,7 +161,7 @@ def test_a_decompression_bomb_raised_anywhere_is_one_line(hostile, cli, tmp_path
 
 
 # ------------------------------------------------------------------------------- devices
-@pytest.mark.parametrize("command", ["viz", "view", "grasp"])
+@pytest.mark.parametrize("command", ["viz", "view", "grasp", "evaluate"])
 @pytest.mark.parametrize("device, problem", [
     ("bogus", "not a device"),
     pytest.param("cuda", "no cuda device", marks=pytest.mark.skipif(torch.cuda.is_available(), reason="has CUDA")),
@@ -172,7 +172,9 @@ def test_bad_device(hostile, cli, tmp_path, command, device, problem):
     reference.write_text(json.dumps({"image": str(image), "objects": [{"name": "a", "points": [[5, 5], [20, 20]]}]}))
     argv = {"viz": ["viz", "pca", "--model", hostile["model"], image, "--out", tmp_path / "pca"],
             "view": ["view", "--model", hostile["model"], image, image, "--port", "0"],
-            "grasp": ["grasp", "--model", hostile["model"], "--reference", reference, "--image", image]}[command]
+            "grasp": ["grasp", "--model", hostile["model"], "--reference", reference, "--image", image],
+            "evaluate": ["evaluate", "--data", hostile["coco"], "--format", "coco", "--method", hostile["model"],
+                         "--out", tmp_path / "ev", "--no-progress", "--quiet"]}[command]
     code, _, err = cli(*argv, "--device", device)
     assert code == 1
     one_error(err, command, f"--device {device}", problem)
