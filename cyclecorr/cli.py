@@ -49,10 +49,11 @@ def user_error_classes() -> tuple[type[BaseException], ...]:
     """The exception classes a user's input, files or machine can cause: one line, no traceback.
 
     Bad values and missing or unreadable files (``ValueError``, ``KeyError``, ``OSError``: a full
-    disk, a folder without write permission), PIL's refusal of an image too large to decode, and
-    Lightning's configuration errors (``--accelerator gpu`` without a GPU). Classes of libraries a
-    command has not imported cannot have been raised, so they are looked up only when loaded
-    (``cyclecorr --help`` imports neither). Anything else is a bug and keeps its traceback.
+    disk, a folder without write permission), PIL's refusal of an image too large to decode,
+    Lightning's configuration errors (``--accelerator gpu`` without a GPU) and torch running out of
+    device memory. Classes of libraries a command has not imported cannot have been raised, so they
+    are looked up only when loaded (``cyclecorr --help`` imports none of them). Anything else is a
+    bug and keeps its traceback.
     """
     classes: list[type[BaseException]] = [ValueError, KeyError, OSError]
     pil = sys.modules.get("PIL.Image")
@@ -80,8 +81,8 @@ def error_line(err: BaseException) -> str:
         text = f"an image is too large to decode safely ({err})"
     elif type(err).__name__ == "OutOfMemoryError":
         first = (str(err).splitlines() or [""])[0]
-        text = (f"out of device memory ({first[:200]}); use a smaller --batch-size or --size, fewer points, "
-                "or --device cpu")
+        text = (f"out of device memory ({first[:200]}); use a smaller batch (--batch-size), smaller images "
+                "(--size) or fewer points, or the CPU")
     else:
         text = str(err) or type(err).__name__
     return " ".join(line.strip() for line in text.splitlines() if line.strip())
@@ -113,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     except user_error_classes() as err:  # user errors: one clear line, no traceback
         print(f"cyclecorr {args.command}: error: {error_line(err)}", file=sys.stderr)
         return 1
+
 
 if __name__ == "__main__":
     sys.exit(main())
