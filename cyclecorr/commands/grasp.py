@@ -10,12 +10,14 @@ HELP = "predict grasp axes (2D, and a 6D gripper pose with depth) from a referen
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from cyclecorr.commands import MODEL_HELP as MODEL_PATH_HELP
+    from cyclecorr.commands import number
 
     p.add_argument("--model", required=True, help=MODEL_PATH_HELP)
     p.add_argument("--reference", required=True, help="JSON: {image, objects: [{name, points: [[x1,y1],[x2,y2]]}]}")
     p.add_argument("--image", required=True)
     p.add_argument("--depth", help="depth of IMAGE: 16-bit PNG (millimetres) or .npy (metres)")
-    p.add_argument("--depth-scale", type=float, default=1000.0, help="PNG depth units per metre")
+    p.add_argument("--depth-scale", type=number(float, 0, low_open=True), default=1000.0,
+                   help="PNG depth units per metre (> 0)")
     p.add_argument("--intrinsics", help="3x3 camera matrix text file (needed with --depth)")
     p.add_argument("--out", help="write the predictions as JSON")
     p.add_argument("--device", default="cpu")

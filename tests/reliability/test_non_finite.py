@@ -104,10 +104,13 @@ def test_yaml_without_aliases_or_duplicates_still_reads():
     ("sim", ["--hfov", "500"], "--hfov"),
     ("sim", ["--jitter", "nan"], "--jitter"),
     ("sim", ["--jitter", "-0.1"], "--jitter"),
+    ("grasp", ["--depth-scale", "nan"], "--depth-scale"),
+    ("grasp", ["--depth-scale", "0"], "--depth-scale"),
 ])
 def test_option_values_outside_their_range(hostile, cli, tmp_path, command, argv, option):
-    positional = ([hostile["images"], tmp_path / "out"] if command == "prepare" else
-                  ["unordered", "--out", tmp_path / "out"])
+    positional = {"prepare": [hostile["images"], tmp_path / "out"], "sim": ["unordered", "--out", tmp_path / "out"],
+                  "grasp": ["--model", hostile["model"], "--reference", tmp_path / "ref.json", "--image",
+                            hostile["images"] / "good0.png", "--out", tmp_path / "out"]}[command]
     code, _, err = cli(command, *positional, *argv)
     assert code == 2
     one_error(err, command, option, "out of range; must be a finite number")
