@@ -108,7 +108,9 @@ def in_range(value: Any, low: float | None = None, high: float | None = None, lo
              high_open: bool = False) -> bool:
     """Whether ``value`` is a finite number (not a bool, not NaN or infinite) in the interval from
     ``low`` to ``high`` (``None``: unbounded; ``*_open``: the bound itself excluded)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    if isinstance(value, float) and not math.isfinite(value):  # ints are finite (and may not fit a float)
         return False
     return not ((low is not None and (value <= low if low_open else value < low))
                 or (high is not None and (value >= high if high_open else value > high)))
@@ -130,7 +132,7 @@ def check_range(value: Any, name: str = "", low: float | None = None, high: floa
                 low_open: bool = False, high_open: bool = False) -> Any:
     """``value`` when it is a finite number in the interval (:func:`in_range`); else ``ValueError``
     naming ``name`` (when given), the value and the range. The range check of the commands' options
-    (``cyclecorr.commands.number``) and of the configs (``RANGE_RULES``)."""
+    (``cyclecorr.commands.number``); the configs' ``RANGE_RULES`` test with :func:`in_range` too."""
     if not in_range(value, low, high, low_open, high_open):
         text = range_text(low, high, low_open, high_open)
         prefix = f"{name}: " if name else ""

@@ -199,9 +199,9 @@ def _registered(registry: Registry) -> tuple[Callable[[Any], bool], Callable[[],
     return (lambda v: v in registry), (lambda: "one of " + ", ".join(registry.list()))
 
 
-_POSITIVE = _interval(1)
 # The smallest training side: 4 descriptor cells of the stride-8 networks (the cycle needs cells to choose among).
 MIN_TRAINING_SIDE = 32
+_POSITIVE = _interval(1)
 _FRACTION = _interval(0, 1)
 # Dotted key -> (test, description), checked by build_config on numbers (and the listed strings);
 # the description of a registered name is a function, so that it lists the names registered by then.

@@ -19,6 +19,7 @@ from cyclecorr.utils import check_range, in_range, load_yaml
     (0.5, (0, 1), True), (0, (0, 1), True), (1, (0, 1), True), (0, (0, None, True), False),
     (math.nan, (None, None), False), (math.inf, (0, None), False), (-math.inf, (None, 0), False),
     (True, (0, 1), False), ("1", (0, 1), False), (2, (0, 1), False), (2**32 - 1, (0, 2**32 - 1), True),
+    (10**400, (0, None), True), (10**400, (0, 2**32 - 1), False),
 ])
 def test_in_range(value, bounds, ok):
     assert in_range(value, *bounds) is ok
@@ -41,6 +42,7 @@ def test_check_range_names_the_value_and_the_range():
     (["--foreground-fraction", "nan"], ["--foreground-fraction", "sampling.foreground_fraction"]),
     (["--set", "trainer.seed=-1"], ["trainer.seed", "-1 is out of range", "[0, 4294967295]"]),
     (["--set", "trainer.seed=4294967296"], ["trainer.seed", "4294967296 is out of range"]),
+    (["--set", "trainer.seed=1" + "0" * 400], ["trainer.seed", "is out of range"]),
     (["--size", "8", "8"], ["--size", "data.size", "at least 32 pixels", "descriptor cells of 8 pixels"]),
     (["--size", "24", "640"], ["--size", "data.size", "at least 32 pixels"]),
 ])
