@@ -138,8 +138,11 @@ def check_trainer_settings(conf: dict[str, Any]) -> None:
                  "trainer.num_nodes": ("num_nodes", "nodes"), "trainer.accelerator": ("accelerator", "gpu", "backend")}
         key = next((k for k, found in words.items() if any(w in text.lower() for w in found)), "trainer.accelerator")
         settings = ", ".join(f"{k} {t[k.split('.')[1]]!r}" for k in ("trainer.accelerator", "trainer.devices"))
+        hint = {"trainer.accelerator": "auto (what this machine has), cpu, or a GPU kind it has (cuda, mps)",
+                "trainer.devices": "auto, a count >= 1, or a list of device ids the accelerator has",
+                "trainer.strategy": "auto, ddp, ... (Lightning's strategy names)"}.get(key)
         raise ConfigValueError(f"config {key}: {t[key.split('.')[1]]!r} is refused by Lightning here ({settings}): "
-                               f"{text[:300]}", key) from None
+                               f"{text[:300]}" + (f"; use {hint}" if hint else ""), key) from None
     finally:
         logging.disable(previous)
 
