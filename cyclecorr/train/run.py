@@ -150,16 +150,17 @@ def check_trainer_settings(conf: dict[str, Any]) -> None:
 ARCHITECTURE_KEYS = ("backbone", "dim", "head")
 
 
-def check_model_fits(conf: dict[str, Any], path: str | Path, what: str) -> None:
+def check_model_fits(conf: dict[str, Any], path: str | Path, what: str) -> bool:
     """``ValueError`` naming ``path`` when the network stored there (its saved configuration) has
     another backbone, descriptor dimension or head than ``conf["model"]``; checked before the data
-    scan. Files without a stored configuration (a plain state dict) are compared when loaded."""
+    scan. ``False`` for a file without a stored configuration (a checkpoint without hyper-parameters):
+    its tensors are compared when the network exists (:func:`check_checkpoint_tensors`)."""
     from cyclecorr.models.checkpoint import stored_model_config
     from cyclecorr.models.descriptor import DescriptorNet
 
     stored = stored_model_config(path)
     if stored is None:
-        return
+        return False
     wanted = conf["model"]
     default_head = DescriptorNet.default_conf["head"]
     differ = []
@@ -175,6 +176,22 @@ def check_model_fits(conf: dict[str, Any], path: str | Path, what: str) -> None:
                 " (--backbone ..., --set model.dim=...)")
         raise ValueError(f"{path}: the {'checkpoint to resume' if what == 'resume' else 'start model (--init)'} "
                          f"does not fit this run's network: {'; '.join(differ)}; use the same settings{hint}")
+    return True
+
+
+def check_checkpoint_tensors(module: DescriptorTrainer, path: Path) -> None:
+    """``ValueError`` naming the training checkpoint ``path`` when its ``model.*`` tensors do not fit
+    ``module``'s network (names or shapes), before Lightning would fail on them while loading."""
+    from cyclecorr.models.weights import short_list, state_dict_differences
+
+    state = {k[len("model."):]: v for k, v in read_training_checkpoint(path)["state_dict"].items()
+             if k.startswith("model.")}
+    missing, unexpected, shapes = state_dict_differences(module.model.state_dict(), state)
+    if missing or unexpected or shapes:
+        raise ValueError(f"{path}: the checkpoint to resume does not fit this run's network ({len(missing)} missing, "
+                         f"{len(unexpected)} unexpected, {len(shapes)} tensors of other shapes: "
+                         f"{short_list(shapes or missing or unexpected, 3)}); resume with the run's own settings, or "
+                         "--resume none / another --out to start anew")
 
 
 def check_split_file(path: Path) -> None:
@@ -205,15 +222,17 @@ def resolve_resume(out: Path, resume: str | None) -> tuple[Path | None, int]:
     return None, 0
 
 
-def check_run_start(conf: dict[str, Any], ckpt_path: Path | None) -> None:
+def check_run_start(conf: dict[str, Any], ckpt_path: Path | None) -> bool:
     """The checks that need no data, before the data scan: Lightning's hardware settings, the
-    run folder's ``split.json``, and that the resumed checkpoint or the start model fits."""
+    run folder's ``split.json``, and that the resumed checkpoint or the start model fits. ``False``
+    when that file stores no configuration to compare (its tensors are compared on loading)."""
     check_trainer_settings(conf)
     check_split_file(Path(conf["out"]) / "split.json")
     if ckpt_path is not None:
-        check_model_fits(conf, ckpt_path, "resume")
-    elif conf["init"]:
-        check_model_fits(conf, conf["init"], "init")
+        return check_model_fits(conf, ckpt_path, "resume")
+    if conf["init"]:
+        return check_model_fits(conf, conf["init"], "init")
+    return True
 
 
 def init_head(module: DescriptorTrainer, loader, conf: dict[str, Any]) -> dict[str, float]:
@@ -265,7 +284,7 @@ def train(
     remove_partial_files(out, ckpt_dir)
 
     ckpt_path, start_step = resolve_resume(out, resume)
-    check_run_start(conf, ckpt_path)
+    compared = check_run_start(conf, ckpt_path)
     max_steps = int(t["max_steps"])
     if ckpt_path is not None and max_steps >= 0 and start_step >= max_steps:
         raise ValueError(
@@ -291,6 +310,8 @@ def train(
         persistent_workers=conf["data"]["num_workers"] > 0,
     )
     module = DescriptorTrainer(conf)
+    if ckpt_path is not None and not compared:
+        check_checkpoint_tensors(module, ckpt_path)
     if conf["init"] and ckpt_path is None:
         load_initial_weights(module, conf["init"])
     elif ckpt_path is None and conf["model"]["head_init"] != "random":

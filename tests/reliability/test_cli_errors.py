@@ -131,6 +131,19 @@ def test_a_checkpoint_without_its_configuration_is_named_when_it_does_not_fit(ho
         load_initial_weights(DescriptorTrainer(conf), str(bare))
 
 
+def test_resuming_a_checkpoint_without_its_configuration_names_it(hostile, cli, tmp_path):
+    from cyclecorr.models import load_model
+
+    bare = tmp_path / "bare.ckpt"
+    torch.save({"state_dict": {f"model.{k}": v for k, v in load_model(hostile["model"]).state_dict().items()},
+                "global_step": 1}, bare)
+    code, _, err = cli("train", "--data", hostile["images"], "--out", tmp_path / "run", "--recipe", "none",
+                       "--resume", bare, "--size", "32", "32", "--val-fraction", "0", "--steps", "3",
+                       "--set", "data.num_workers=0", *SMALL, "--set", "model.dim=16")
+    assert code == 1
+    one_error(err, "train", "bare.ckpt", "does not fit this run's network", "other shapes")
+
+
 # ---------------------------------------------------------------------- decompression bombs
 def test_a_decompression_bomb_is_skipped_by_the_training_scan(hostile, bomb, tmp_path):
     from cyclecorr.data.folder import UnorderedImageDataset
