@@ -210,6 +210,12 @@ class _Sheet:
 
 
 def _check_conf(conf: dict[str, Any]) -> None:
+    from cyclecorr.utils import check_range
+
+    if conf["blur_threshold"] is not None:
+        check_range(conf["blur_threshold"], "blur_threshold", 0)
+    check_range(conf["duplicate_fraction"], "duplicate_fraction", 0, 1)
+    check_range(conf["duplicate_level"], "duplicate_level", 0, 255)
     if int(conf["stride"]) < 1:
         raise ValueError(f"stride must be >= 1, got {conf['stride']}")
     if conf["resize"] is not None and int(conf["resize"]) < 8:

@@ -293,3 +293,11 @@ def test_moving_camera_says_why_no_masks_and_how_to_override(tmp_path, photo, ca
     summary = prepare(video, tmp_path / "out3", {"masks": "none"}, log=None)
     assert summary["masks_decision"] == {"written": False, "reason": "--masks none",
                                          "override": summary["masks_decision"]["override"]}
+
+
+@pytest.mark.parametrize("key, value", [("blur_threshold", float("nan")), ("blur_threshold", -1.0),
+                                        ("duplicate_fraction", 2.0), ("duplicate_fraction", float("inf")),
+                                        ("duplicate_level", float("nan"))])
+def test_the_library_refuses_non_finite_and_out_of_range_settings(tmp_path, key, value):
+    with pytest.raises(ValueError, match=key):
+        prepare(tmp_path, tmp_path / "out", {key: value}, log=None)
