@@ -9,7 +9,7 @@ the written model (``model.safetensors``) and the last step are evaluated on the
 keypoint test set (true PCK@10, AUC).
 
 Sets (all from the simulator's paper mode: one fixed top-down camera, the 12 objects shuffled in
-every frame): ``paper-0/1/2`` as rendered (three seeds), and ``occluder-3/4``: the same kind of
+every frame): ``paper-0/1/2/5`` as rendered (four seeds), and ``occluder-3/4``: the same kind of
 set with a dark arm-like occluder entering from a side in 80% of the frames and 10% of the frames
 replaced by crops of another size (the camera test must still say fixed; the crops are left out
 of the camera test and get their own masks).
@@ -19,7 +19,7 @@ PCK@10 beside the best checkpoint's and the start's, per run; and, over all runs
 the Spearman correlation of each label-free validation score with the true PCK@10 (within runs,
 then pooled).
 
-    python benchmarks/fixed_camera_path.py --frames 200 --size 120 160 --steps 100 --every 20
+    python benchmarks/fixed_camera_path.py --frames 150 --size 120 160 --steps 80 --every 20
 
 Results in ``benchmarks/results/fixed_camera_path/`` (resumable: finished runs and evaluations are
 reused).
@@ -118,6 +118,14 @@ class _Capture(logging.Handler):
         self.lines.append(record.getMessage())
 
 
+def recipe_ran(run: Path) -> bool:
+    """The run trained with masks and the fixed-camera settings (its saved configuration)."""
+    import yaml
+
+    conf = yaml.safe_load((run / "config.yaml").read_text())
+    return bool(conf["data"]["masks"]) and float(conf["background"]["randomize"]) > 0
+
+
 def true_score(model: Path, test_json: Path, cache: Path) -> dict[str, float]:
     from cyclecorr.eval import run_benchmark
     from cyclecorr.eval.datasets import load_dataset
@@ -145,12 +153,12 @@ def spearman(x: list[float], y: list[float]) -> float:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--sets", nargs="+", default=["paper-0", "paper-1", "paper-2", "occluder-3", "occluder-4"])
-    p.add_argument("--frames", type=int, default=200)
+    p.add_argument("--sets", nargs="+", default=["paper-0", "paper-1", "paper-2", "occluder-3", "occluder-4", "paper-5"])
+    p.add_argument("--frames", type=int, default=150)
     p.add_argument("--test", type=int, default=40)
     p.add_argument("--render", type=int, nargs=2, default=[240, 320])
     p.add_argument("--size", type=int, nargs=2, default=[120, 160])
-    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--steps", type=int, default=80)
     p.add_argument("--every", type=int, default=20)
     p.add_argument("--work", type=Path, default=RESULTS)
     a = p.parse_args(argv)
@@ -164,8 +172,9 @@ def main(argv=None) -> int:
         lines: list[str] = []
         runs = train_runs(folder, a, lines)
         test_json = folder / "test" / "annotations.json"
-        row: dict[str, Any] = {"recipe": next((m for m in lines if "fixed-camera" in m and "training with" in m), None),
-                               "prepare": json.loads((a.work / "prep" / name / "prepare.json").read_text())["camera"]}
+        row: dict[str, Any] = {"recipe": recipe_ran(runs["ccl"]), "recipe_line": next(
+            (m for m in lines if "fixed-camera" in m and "training with" in m), None),
+            "prepare": json.loads((a.work / "prep" / name / "prepare.json").read_text())["camera"]}
         for key, run in runs.items():
             summary = json.loads((run / "summary.json").read_text())
             checkpoints = {}
