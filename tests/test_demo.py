@@ -52,10 +52,11 @@ def test_tiny_demo_writes_every_report_file(tiny_run):
     assert report.name == "report.md" and report.is_file()
     for name in ("pck.png", "demo.json", "configs/demo.yaml", "configs/identical.yaml", "configs/ccl.yaml",
                  "eval/results.json", "eval/results.csv", "eval/results.md", "models/identical/model.safetensors",
-                 "models/ccl/model.safetensors"):
+                 "models/identical/last.safetensors", "models/identical/validation/step=0.safetensors",
+                 "models/ccl/model.safetensors", "models/ccl/last.safetensors"):
         assert (out / name).is_file(), name
     heatmaps = sorted(out.glob("heatmap-*.png"))
-    assert len(heatmaps) == 2 * conf["heatmaps"]["queries"]  # identical-view and CCL
+    assert len(heatmaps) == 2 * conf["heatmaps"]["queries"]  # the two written models
     text = report.read_text()
     for heat in heatmaps:
         assert f"]({heat.name})" in text  # linked from the report
@@ -64,33 +65,67 @@ def test_tiny_demo_writes_every_report_file(tiny_run):
     assert "PCK@10" in printed and str(report) in printed
 
 
-def test_tiny_demo_reports_validation_beside_the_true_numbers(tiny_run):
+def test_tiny_demo_applies_the_recipe_of_cyclecorr_train(tiny_run):
+    """The paper-mode frames come from a fixed camera: the recipe computes masks and adds fixed-camera."""
+    conf, report, printed = tiny_run
+    demo = json.loads((report.parent / "demo.json").read_text())
+    recipe = demo["recipe"]
+    assert recipe["presets"] == ["cpu", "fixed-camera"] and recipe["masks_computed"]
+    masks = Path(recipe["masks"])
+    assert (masks / "masks.json").is_file() and masks.parent == Path(demo["data"]["root"])  # cached with the data
+    assert len(list(masks.glob("*.png"))) == conf["sim"]["train_frames"]
+    assert "fixed camera" in recipe["message"] and recipe["message"] in printed.replace("\n", "")
+    for name in ("identical", "ccl"):
+        run = yaml.safe_load((report.parent / "configs" / f"{name}.yaml").read_text())
+        assert run["data"]["masks"] == recipe["masks"] and run["data"]["root"] == demo["data"]["train"]
+        # the fixed-camera preset, under the demo's own settings
+        assert run["background"]["randomize"] == 0.5 and run["augment"]["affine"]["degrees"] == 180
+        assert run["sampling"]["num_points"] == conf["train"]["num_points"]
+        assert run["validation"]["save_models"] is True and run["validation"]["confidence"] == 0.95
+    # the true masks are there for tests, never for training
+    assert Path(demo["data"]["true_masks"]).is_dir() and "train-masks" not in recipe["masks"]
+    assert "fixed camera" in report.read_text()
+
+
+def test_tiny_demo_reports_start_written_and_last_with_the_selection(tiny_run):
     conf, report, _ = tiny_run
     text = report.read_text()
-    assert "## Validation: what each run kept" in text
+    assert "## Validation: what each run kept" in text and "What each run selected and why" in text
     demo = json.loads((report.parent / "demo.json").read_text())
-    for name in ("identical view", "CCL"):
+    roles = demo["roles"]
+    assert set(roles) == {"baseline", "start", "IV written", "IV last", "CCL + IV written", "CCL + IV last"}
+    for role, label in roles.items():
+        assert label in demo["metrics"], role
+    for name in ("IV", "CCL + IV"):
         summary = demo["validation"][name]
-        # no masks, no labels: no label-free score is trusted, the start is kept (docs/validation.md)
-        assert summary["score"] == "start" and summary["written"] == "start"
-        assert all("cycle" in h for h in summary["history"])
+        assert summary["score"] == "fg_to_fg"  # the recipe's masks: the label-free score that tracks accuracy
         assert [h["step"] for h in summary["history"]][0] == 0
+        assert all("decision" in h and "reason" in h["decision"] for h in summary["history"])
         assert summary["sentence"] in text
-    # the start and both last models were evaluated too: true numbers next to the label-free ones
-    for label in ("start (untrained, PCA head)", "identical-view, last step", "CCL, last step"):
-        assert label in demo["metrics"]
-    rows = [line for line in text.splitlines() if line.startswith("| identical view |") or line.startswith("| CCL |")]
+        assert f"**{name}** wrote {summary['written']}" in text
+        assert all(h["decision"]["reason"] in text for h in summary["history"])
+    # paired intervals: each written model against the start and against its last step
+    compared = {(c["a"], c["b"]) for c in demo["comparisons"]}
+    for name in ("IV", "CCL + IV"):
+        assert (roles[f"{name} written"], roles["start"]) in compared
+        assert (roles[f"{name} written"], roles[f"{name} last"]) in compared
+    for c in demo["comparisons"]:
+        low, high = c["interval"]
+        assert low <= c["auc_difference"] <= high
+        assert f"{c['a']} is {c['verdict']} {c['b']}" in text
+    rows = [line for line in text.splitlines() if line.startswith("| IV |") or line.startswith("| CCL + IV |")]
     assert len(rows) == 2 and all(line.count("|") == 10 for line in rows)
 
 
 def test_tiny_demo_table_has_a_finite_row_per_method(tiny_run):
     conf, report, _ = tiny_run
     rows = _table_rows(report.read_text())
-    assert [r[0] for r in rows] == [
-        conf["eval"]["baseline"],
-        f"identical-view (kept of {conf['train']['steps_identical']} steps)",
-        f"CCL (kept of +{conf['train']['steps_cycle']} steps)",
-    ]
+    steps = conf["train"]["steps_identical"], conf["train"]["steps_cycle"]
+    names = [r[0] for r in rows]
+    assert names[:2] == [conf["eval"]["baseline"], "start (untrained, PCA head)"]
+    assert names[2].startswith("IV written (") and names[3] == f"IV last (step {steps[0]})"
+    assert names[4].startswith("CCL + IV written (") and names[5] == f"CCL + IV last (step +{steps[1]})"
+    assert len(rows) == 6
     for row in rows:
         assert len(row) == 8  # method + the paper's seven columns
         for cell in row[1:]:
@@ -100,7 +135,8 @@ def test_tiny_demo_table_has_a_finite_row_per_method(tiny_run):
     summary = json.loads((report.parent / "demo.json").read_text())
     for metrics in summary["metrics"].values():
         assert 0.0 <= metrics["pck@3"]["mean"] <= metrics["pck@50"]["mean"] <= 1.0  # PCK rises with k
-    assert set(summary["timings"]) >= {"identical-view training", "CCL training", "evaluation"}
+    assert set(summary["timings"]) >= {"recipe (camera test, masks)", "identical-view training", "CCL training",
+                                       "evaluation"}
     assert all(s["wall_s"] > 0 and s["cpu_s"] >= 0 for s in summary["timings"].values())
 
 
@@ -108,7 +144,7 @@ def test_tiny_demo_ccl_keeps_the_paper_settings_and_starts_from_identical_view(t
     _, report, _ = tiny_run
     ccl = yaml.safe_load((report.parent / "configs" / "ccl.yaml").read_text())
     iv = yaml.safe_load((report.parent / "configs" / "identical.yaml").read_text())
-    assert ccl["loss"]["name"] == "cycle" and iv["loss"]["name"] == "identical"
+    assert ccl["loss"]["name"] == "cycle+identical" and iv["loss"]["name"] == "identical"
     assert ccl["loss"]["quantile"] == 0.35 and ccl["loss"]["quantile_drop"] is True
     assert ccl["loss"]["variance_scaling"] is True and ccl["loss"]["temperature"] == 0.03
     assert ccl["init"] == str(report.parent / "models" / "identical" / "model.safetensors")
@@ -119,36 +155,38 @@ def test_second_run_reuses_the_cached_data(tiny_run):
     conf, _, printed = tiny_run
     assert "reusing" not in printed  # the first run rendered
     marker_times = {p: p.stat().st_mtime_ns for p in Path(conf["cache"]).glob("*/" + MARKER)}
-    assert len(marker_times) == 2  # training frames and benchmark
+    assert len(marker_times) == 1  # the paper-mode folder: training frames and test set
+    (folder,) = (p.parent for p in marker_times)
+    assert folder.name.startswith("paper-") and {"train", "train-masks", "test"} <= {p.name for p in folder.iterdir()}
     console, buffer = _console()
     data = simulate(conf, console)
-    assert data["train_reused"] and data["bench_reused"]
-    assert buffer.getvalue().count("reusing cached") == 2
+    assert data["reused"] and data["bench"] == folder / "test"
+    assert buffer.getvalue().count("reusing cached") == 1
     assert {p: p.stat().st_mtime_ns for p in marker_times} == marker_times  # nothing rewritten
 
 
 def test_changed_setting_gets_its_own_cache_folder():
-    base = {"frames": 6, "size": [96, 128], "jitter": 0.02, "seed": 0, "objects": ["a", "b"]}
-    assert cache_key("train", base) == cache_key("train", dict(base))
-    for change in ({"frames": 7}, {"size": [96, 96]}, {"jitter": 0.0}, {"seed": 1}, {"objects": ["a"]}):
-        assert cache_key("train", {**base, **change}) != cache_key("train", base)
+    base = {"frames": 6, "test": 4, "size": [96, 128], "keypoints": 10, "seed": 0, "objects": ["a", "b"]}
+    assert cache_key("paper", base) == cache_key("paper", dict(base))
+    for change in ({"frames": 7}, {"test": 5}, {"size": [96, 96]}, {"keypoints": 5}, {"seed": 1}, {"objects": ["a"]}):
+        assert cache_key("paper", {**base, **change}) != cache_key("paper", base)
 
 
 def test_half_written_cache_folder_is_rendered_again(tmp_path):
     conf = tiny_conf({"cache": str(tmp_path / "cache"), "progress": False,
                       "sim": {"train_frames": 3, "bench_scenes": 2}})
     first = simulate(conf, _console()[0])
-    train_dir = first["train"].parent
+    root = first["root"]
     # an interrupted run: marker gone, a frame missing; and a stale .partial folder beside it
-    (train_dir / MARKER).unlink()
+    (root / MARKER).unlink()
     sorted(first["train"].glob("*.png"))[0].unlink()
-    (train_dir.with_name(train_dir.name + ".partial")).mkdir()
+    (root.with_name(root.name + ".partial")).mkdir()
     console, buffer = _console()
     again = simulate(conf, console)
-    assert not again["train_reused"] and again["bench_reused"]
+    assert not again["reused"]
     assert "incomplete" in buffer.getvalue() and MARKER in buffer.getvalue()
-    assert (train_dir / MARKER).is_file() and len(list(again["train"].glob("*.png"))) == 3
-    assert not train_dir.with_name(train_dir.name + ".partial").exists()
+    assert (root / MARKER).is_file() and len(list(again["train"].glob("*.png"))) == 3
+    assert not root.with_name(root.name + ".partial").exists()
     # a marker whose frames are missing is not trusted either
     sorted(again["train"].glob("*.png"))[0].unlink()
     with pytest.raises(DemoError, match="2 frames but 3 expected"):

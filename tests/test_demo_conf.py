@@ -39,7 +39,7 @@ def test_flags_map_onto_the_same_keys_and_set_wins(captured):
     "item, message",
     [("train.steps_identicl=40", "unknown configuration key 'train.steps_identicl' (did you mean 'train.steps_identical'"),
      ("train.steps_identical=many", "config train.steps_identical: expected int, got 'many'"),
-     ("sim.train_size=[96, x]", "config sim.train_size: expected a list of int"),
+     ("sim.size=[96, x]", "config sim.size: expected a list of int"),
      ("train=3", "config train: expected mapping"),
      ("train.steps_identical=[1", "--set train.steps_identical=[1, line 1"),
      ("train.steps_identical", "must look like key.sub=value")],

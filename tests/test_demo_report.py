@@ -23,18 +23,58 @@ def _result(method: str, errors: list[float]) -> SimpleNamespace:
                            metrics={"num_pairs": 2, "num_keypoints": len(e), "keypoints": keypoints})
 
 
+ROLES = {"baseline": "ImageNet", "start": "start", "IV written": "IV written (step 2 of 4)", "IV last": "IV last",
+         "CCL + IV written": "CCL + IV written (its start)", "CCL + IV last": "CCL + IV last"}
+
+
 def test_findings_are_written_from_the_numbers():
-    base = _result("ImageNet", [1.0, 2.0, 1.5, 3.0])
-    iv = _result("IV", [40.0, 45.0, 30.0, 49.0])
-    ccl = _result("CCL", [1.0, 2.0, 1.5, 3.0])  # the same errors as the baseline: no difference
+    good, bad = [1.0, 2.0, 1.5, 3.0], [40.0, 45.0, 30.0, 49.0]
+    errors = {"baseline": good, "start": bad, "IV written": good, "IV last": bad, "CCL + IV written": good,
+              "CCL + IV last": [1.0, 2.0, 1.5, 3.5]}
+    results = [_result(ROLES[role], e) for role, e in errors.items()]
     heat = [{"model": "IV", "variance_present": 4.0, "variance_absent": 9.0},
             {"model": "IV", "variance_present": 9.0, "variance_absent": 4.0}]
-    lines = report.findings([base, iv, ccl], heat, tiny_conf())
-    assert lines[0].startswith("On 2 cross-scene pairs (4 keypoints), the best AUC@[1..50] is")
-    assert any(line.startswith("CCL is better than IV: AUC difference +") for line in lines)
-    assert any(line.startswith("CCL is not distinguishable from ImageNet: AUC difference +0.000") for line in lines)
-    assert any(line.startswith("IV is worse than ImageNet") for line in lines)
+    lines = report.findings(results, heat, tiny_conf(), ROLES)
+    assert lines[0].startswith("On 2 cross-scene pairs of the test set (4 keypoints), the best AUC@[1..50] is")
+    assert any(line.startswith("IV written (step 2 of 4) is better than start: AUC difference +") for line in lines)
+    assert any(line.startswith("IV written (step 2 of 4) is better than IV last") for line in lines)
+    assert any(line.startswith("CCL + IV written (its start) is not distinguishable from IV written (step 2 of 4): "
+                               "AUC difference +0.000 [+0.000, +0.000]") for line in lines)
+    assert any(line.startswith("start is worse than ImageNet") for line in lines)
+    assert any(line.startswith("So training gave a measured gain over the untrained start here: IV written")
+               for line in lines)
     assert "for 1 of 2 query point(s)" in lines[-1]
+    # no gain: said so
+    flat = [_result(ROLES[role], good) for role in errors]
+    assert any(line.startswith("So no written model is measurably above the untrained start")
+               for line in report.findings(flat, [], tiny_conf(), ROLES))
+
+
+def test_paired_comparison_is_the_library_interval_clustered_by_pair():
+    from cyclecorr.eval.metrics import paired_difference
+
+    a, b = _result("a", [1.0, 9.0, 20.0, 3.0]), _result("b", [2.0, 30.0, 25.0, 3.0])
+    mean, low, high = report.compare(a, b)
+    expected = paired_difference(keypoint_auc(np.concatenate(a.errors)), keypoint_auc(np.concatenate(b.errors)),
+                                 np.array([0, 0, 1, 1]))
+    assert (mean, low, high) == expected and low < mean < high
+    assert report.compare(a, _result("c", [1.0, 2.0, 3.0])) is None  # not the same keypoints
+
+
+def test_selection_is_said_in_words():
+    summary = {"score": "fg_to_fg", "confidence": 0.95, "written": "step 2", "sentence": "training improved it",
+               "start": 0.5, "best": {"step": 2, "value": 0.7}, "last": {"step": 4, "value": 0.6},
+               "history": [{"step": 0, "fg_to_fg": 0.5, "decision": {"replace": True, "reason": "first model"}},
+                           {"step": 2, "fg_to_fg": 0.7, "decision": {"replace": True, "reason": "gain +0.2 clears"}},
+                           {"step": 4, "fg_to_fg": 0.6, "decision": {"replace": False, "reason": "gain -0.1 within"}}]}
+    (line, decisions) = report.selection_lines({"IV": {"summary": summary}})
+    assert line.startswith("- **IV** wrote step 2 by fg_to_fg") and "training improved it" in line
+    assert decisions == ("  Decisions: step 0 0.500: kept (first model); step 2 0.700: replaced the kept model "
+                         "(gain +0.2 clears); step 4 0.600: kept step 2 (gain -0.1 within).")
+    results = [_result(ROLES[r], [1.0, 2.0, 3.0, 4.0]) for r in ("start", "IV written", "IV last")]
+    lines = report.validation_lines({"IV": {"summary": summary}}, results, ROLES)
+    row = next(x for x in lines if x.startswith("| IV |"))
+    assert row.count("|") == 10 and "| step 2 |" in row
 
 
 def test_configs_and_summary_files(tmp_path):

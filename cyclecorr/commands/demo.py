@@ -6,8 +6,8 @@ import argparse
 from pathlib import Path
 
 HELP = (
-    "run the whole method on simulated data: render a training set and a benchmark (cached), train "
-    "identical-view then CCL, evaluate against ImageNet features, write a report folder"
+    "run the whole method on simulated data: render the paper-mode training set and test set (cached), "
+    "choose the recipe, train identical view then CCL + IV, evaluate against the untrained start, write a report folder"
 )
 
 
@@ -38,15 +38,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tiny", action="store_true",
                         help="a tiny configuration (a few frames and steps; about a minute): checks the pipeline only")
     parser.add_argument("--steps-identical", type=_positive, default=None, metavar="N",
-                        help="identical-view training steps (80)")
-    parser.add_argument("--steps-cycle", type=_positive, default=None, metavar="N", help="CCL training steps (80)")
+                        help="identical-view training steps (100)")
+    parser.add_argument("--steps-cycle", type=_positive, default=None, metavar="N", help="CCL + IV training steps (100)")
     parser.add_argument("--train-frames", type=_positive, default=None, metavar="N",
                         help="simulated training frames (200)")
-    parser.add_argument("--bench-scenes", type=_positive, default=None, metavar="N", help="benchmark scenes (20)")
+    parser.add_argument("--bench-scenes", type=_positive, default=None, metavar="N", help="test scenes, one image each (40)")
     parser.add_argument("--size", type=_size, default=None, metavar="HxW",
                         help="training size; the evaluation runs at its long side (120x160)")
     parser.add_argument("--max-pairs", type=_positive, default=None, metavar="N",
-                        help="cross-scene benchmark pairs evaluated (60)")
+                        help="cross-scene test pairs evaluated (200)")
     parser.add_argument("--seed", type=int, default=None, help="seed of the data, the training and the pair sample (0)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",

@@ -37,12 +37,13 @@ from cyclecorr.demo.pipeline import (
     Timer,
     cache_key,
     cached,
+    choose_recipe,
     default_cache,
     prepare_out,
     simulate,
     training_conf,
 )
-from cyclecorr.demo.report import findings, pick_queries, validation_lines, write_report
+from cyclecorr.demo.report import compare, findings, model_rows, pick_queries, validation_lines, write_report
 from cyclecorr.demo.run import run_demo
 
 __all__ = [
@@ -56,9 +57,12 @@ __all__ = [
     "build_conf",
     "cache_key",
     "cached",
+    "choose_recipe",
     "default_cache",
     "default_conf",
+    "compare",
     "findings",
+    "model_rows",
     "pick_queries",
     "prepare_out",
     "run_demo",

@@ -11,35 +11,36 @@ default_conf: dict[str, Any] = {
     "cache": None,  # None: $XDG_CACHE_HOME/cyclecorr/demo or ~/.cache/cyclecorr/demo
     "seed": 0,
     "sim": {
+        # the simulator's paper mode (cyclecorr.sim.generate_paper, docs/sim.md): one fixed top-down
+        # camera over the 12 objects, all shuffled every frame; a test set of other scenes
         "train_frames": 200,  # unordered-RGB training frames
-        "train_size": [240, 320],  # rendered size (H, W); the loader scales to train.size
-        "jitter": 0.02,  # per-frame camera jitter (m): breaks the static-background shortcut (docs/method.md, Pitfalls)
-        "bench_scenes": 20,
-        "bench_views": 3,
-        "bench_size": [240, 320],
-        "keypoints": 10,  # per object
+        "bench_scenes": 40,  # test scenes, one image each (every pair is a cross-scene pair)
+        "size": [240, 320],  # rendered size (H, W) of both; the loader scales to train.size
+        "keypoints": 10,  # per object in the test set
     },
     "train": {
-        "preset": "cpu",
+        "preset": "cpu",  # under the recipe's presets (fixed-camera for these frames), under the settings below
         "size": [120, 160],  # training resolution (H, W); the evaluation runs at its long side
-        "steps_identical": 80,
-        "steps_cycle": 80,
+        "steps_identical": 100,
+        "steps_cycle": 100,
+        "ccl_loss": "cycle+identical",  # the second run's loss, from the first run's written model
         "batch_size": 4,
         "num_points": 500,
         "num_workers": 1,
         # The start that measured best without labels (benchmarks/README.md): the ImageNet features
         # reduced to 64-D by PCA, their BatchNorm statistics kept. Validation keeps the best model of
-        # each run, the start included, so a run that makes matching worse hands on its start.
+        # each run, the start included: a candidate replaces the kept model only when its paired gain
+        # clears its noise (validation.confidence); with the recipe's masks the score is fg_to_fg.
         "head_init": "pca",
         "freeze_batchnorm": True,
-        "validations": 4,  # validations per run after the start (at evenly spaced steps)
+        "validations": 4,  # validations per run after the start (validation.every = steps / validations)
+        "recipe": True,  # choose the recipe from the frames, as `cyclecorr train --recipe auto` does
         "overrides": [],  # extra "key.sub=value" strings for both runs (cyclecorr train --set)
     },
     "eval": {
         "baseline": "imagenet-efficientnet_lite0",
-        "max_pairs": 60,  # seeded sample of the cross-scene pairs
+        "max_pairs": 200,  # seeded sample of the test set's (cross-scene) pairs
         "resize": None,  # long side of the methods' input; None: max(train.size)
-        "cross_scene": True,  # only pairs of images from different scenes
     },
     "heatmaps": {"queries": 2},  # query points shown (each: target with the object, target without)
     "progress": True,
@@ -47,9 +48,9 @@ default_conf: dict[str, Any] = {
 
 # Tiny: the whole pipeline in well under a minute of CPU (tests, a quick smoke run).
 TINY: dict[str, Any] = {
-    "sim": {"train_frames": 10, "train_size": [96, 128], "bench_scenes": 4, "bench_views": 1, "bench_size": [96, 128]},
+    "sim": {"train_frames": 10, "bench_scenes": 4, "size": [96, 128]},
     "train": {"size": [64, 96], "steps_identical": 2, "steps_cycle": 2, "batch_size": 2, "num_points": 64,
-              "num_workers": 0},
+              "num_workers": 0, "validations": 1},
     "eval": {"max_pairs": 4},
     "heatmaps": {"queries": 1},
 }

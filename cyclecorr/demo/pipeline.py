@@ -31,6 +31,7 @@ if TYPE_CHECKING:
     from cyclecorr.eval.datasets import EvalDataset
     from cyclecorr.eval.matching import EvalResult
     from cyclecorr.sim import ObjectAsset
+    from cyclecorr.train.recipe import Recipe
 
 CACHE_VERSION = 1  # bump when the simulator's output for the same settings changes
 MARKER = "complete.json"  # written last into a finished cache folder
@@ -153,42 +154,86 @@ def _require_simulator() -> list[ObjectAsset]:
 
 
 def simulate(conf: dict[str, Any], console: Console) -> dict[str, Any]:
-    """Render (or reuse) the training frames and the benchmark; returns their folders and summaries."""
-    from cyclecorr.sim import generate_benchmark, generate_unordered
+    """Render (or reuse) the simulator's paper-mode set (:func:`cyclecorr.sim.generate_paper`).
 
-    assets = _require_simulator()
+    Returns ``root`` (the cache folder), ``train`` (the training frames), ``true_masks`` (their true
+    foreground masks: for tests, never for training), ``bench`` (the test set: other scenes, one
+    image each, COCO keypoints), ``reused`` and the object names.
+    """
+    from cyclecorr.sim import generate_paper, paper_assets
+
+    assets = paper_assets(_require_simulator())
     s, seed = conf["sim"], conf["seed"]
     cache = Path(conf["cache"]) if conf["cache"] else default_cache()
     _writable(cache, "cache folder")
     names = [a.name for a in assets]
-    train_settings = {"frames": s["train_frames"], "size": list(s["train_size"]), "jitter": s["jitter"], "seed": seed,
-                      "objects": names}
-    bench_settings = {"scenes": s["bench_scenes"], "views": s["bench_views"], "size": list(s["bench_size"]),
-                      "keypoints": s["keypoints"], "seed": seed + 1000, "objects": names}
+    settings = {"frames": s["train_frames"], "test": s["bench_scenes"], "size": list(s["size"]),
+                "keypoints": s["keypoints"], "seed": seed, "objects": names}
 
-    def build_train(folder: Path) -> dict:
-        h, w = s["train_size"]
-        return generate_unordered(folder / "frames", s["train_frames"], seed=seed, assets=assets,
-                                  scene_conf={"height": h, "width": w}, jitter=s["jitter"], progress=conf["progress"])
+    def build(folder: Path) -> dict:
+        h, w = s["size"]
+        return generate_paper(folder, num=s["train_frames"], test=s["bench_scenes"], seed=seed, assets=assets,
+                              scene_conf={"height": h, "width": w}, num_keypoints=s["keypoints"],
+                              progress=conf["progress"])
 
-    def build_bench(folder: Path) -> dict:
-        h, w = s["bench_size"]
-        return generate_benchmark(folder, s["bench_scenes"], views=s["bench_views"], seed=seed + 1000, assets=assets,
-                                  scene_conf={"height": h, "width": w}, num_keypoints=s["keypoints"], write_masks=False,
-                                  progress=conf["progress"])
-
-    train_dir, train_reused = cached(cache, "train", train_settings, build_train, console)
-    bench_dir, bench_reused = cached(cache, "bench", bench_settings, build_bench, console)
-    frames = train_dir / "frames"
+    root, reused = cached(cache, "paper", settings, build, console)
+    frames = root / "train"
     num = len(list(frames.glob("*.png")))
     if num != s["train_frames"]:  # a marker with missing files: do not train on a damaged set silently
-        raise DemoError(f"{frames}: {num} frames but {s['train_frames']} expected; delete {train_dir} to render it again")
-    return {"train": frames, "train_reused": train_reused, "bench": bench_dir, "bench_reused": bench_reused,
-            "objects": names}
+        raise DemoError(f"{frames}: {num} frames but {s['train_frames']} expected; delete {root} to render it again")
+    return {"root": root, "train": frames, "true_masks": root / "train-masks", "bench": root / "test",
+            "reused": reused, "objects": names}
 
 
-def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init: Path | None) -> dict[str, Any]:
-    """The ``cyclecorr.train`` configuration of one demo run."""
+def choose_recipe(conf: dict[str, Any], data: dict[str, Any], console: Console) -> Recipe | None:
+    """The recipe for the training frames, chosen as ``cyclecorr train --recipe auto`` chooses it
+    (:func:`cyclecorr.train.recipe.detect_recipe`), its message printed; None: the frames ask for
+    nothing (a moving camera) or ``train.recipe`` is off.
+
+    Masks it computes go into the data's cache folder (``masks/``, reused with the data), not
+    into a run folder: each demo removes its earlier runs, and both runs train on the same frames.
+    """
+    from cyclecorr.train.recipe import detect_recipe
+
+    if not conf["train"]["recipe"]:
+        console.print("  recipe: off (train.recipe=false): training with the configured settings only")
+        return None
+    recipe_log = logging.getLogger("cyclecorr.train")
+    level = recipe_log.level
+    recipe_log.setLevel(logging.WARNING)  # the demo prints the recipe's own line below
+    try:
+        recipe = detect_recipe(data["train"], data["root"], None, long_side=max(conf["train"]["size"]))
+    finally:
+        recipe_log.setLevel(level)
+    if recipe is None:
+        console.print("  recipe: the camera test found a moving camera: training with the configured settings")
+    elif recipe.message:
+        console.print(f"  recipe: {recipe.message}")
+    return recipe
+
+
+def run_presets(conf: dict[str, Any], recipe: Recipe | None) -> list[str]:
+    """The presets of both runs: the demo's (``train.preset``), then the recipe's, as ``cyclecorr train`` layers them."""
+    presets = [conf["train"]["preset"]]
+    return presets + [p for p in (recipe.presets if recipe else []) if p not in presets]
+
+
+def recipe_record(conf: dict[str, Any], recipe: Recipe | None) -> dict[str, Any]:
+    """What the report and ``demo.json`` say about the recipe: presets, masks (and whether they
+    were computed: ``masks.json`` there), the recipe's message."""
+    masks = recipe.masks if recipe else None
+    return {"presets": run_presets(conf, recipe), "masks": masks, "message": recipe.message if recipe else "",
+            "masks_computed": bool(masks) and (Path(masks) / "masks.json").is_file()}
+
+
+def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init: Path | None,
+                  recipe: Recipe | None = None) -> dict[str, Any]:
+    """The ``cyclecorr.train`` configuration of one demo run.
+
+    As ``cyclecorr train`` layers them: the demo's preset, then the recipe's presets (e.g.
+    ``fixed-camera``), then the demo's own settings and ``train.overrides``; the recipe sets
+    ``data.root`` and ``data.masks``.
+    """
     from cyclecorr.train.config import build_config
     from cyclecorr.utils import nested, parse_override
 
@@ -196,19 +241,24 @@ def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init
     steps = t["steps_identical"] if loss == "identical" else t["steps_cycle"]
     if steps < 1:
         raise DemoError(f"train.steps_{'identical' if loss == 'identical' else 'cycle'} must be at least 1, got {steps}")
+    every = max(1, steps // max(1, t["validations"]))
     values = {
         "data.root": str(frames), "data.size": list(t["size"]), "data.num_workers": t["num_workers"],
         "loss.name": loss, "sampling.num_points": t["num_points"],
         "trainer.batch_size": t["batch_size"], "trainer.max_steps": steps, "trainer.batches_per_epoch": steps,
-        "trainer.epochs": 1, "trainer.checkpoint_every": max(1, steps // max(1, t["validations"])),
+        "trainer.epochs": 1, "trainer.checkpoint_every": steps,
         "trainer.log_every": max(1, min(5, steps)), "trainer.progress_bar": False, "trainer.seed": conf["seed"],
         "out": str(out), "init": str(init) if init else None,
         "model.head_init": t["head_init"], "model.freeze_batchnorm": t["freeze_batchnorm"],
-        "validation.save_models": True,  # the report evaluates the start and the last model too
+        "validation.every": every,
+        "validation.save_models": True,  # the report evaluates the start too (validation/step=0.safetensors)
     }
+    presets = run_presets(conf, recipe)
+    if recipe is not None:
+        values.update({"data.root": recipe.root, "data.masks": recipe.masks})
     overrides = [nested(k, v) for k, v in values.items()] + [parse_override(o) for o in t["overrides"]]
-    resolved = build_config(t["preset"], overrides)
-    if loss == "cycle":
+    resolved = build_config(presets, overrides)
+    if loss.startswith("cycle"):
         changed = {k: resolved["loss"][k] for k, v in PAPER_CCL.items() if resolved["loss"][k] != v}
         if changed:
             logging.getLogger("cyclecorr.demo").warning("CCL runs with non-paper loss settings: %s", changed)
@@ -285,8 +335,7 @@ def load_benchmark(conf: dict[str, Any], bench: Path) -> EvalDataset:
         dataset = load_dataset("coco", bench / sim_layout.ANNOTATIONS)
     finally:
         eval_log.setLevel(level)
-    if conf["eval"]["cross_scene"]:
-        dataset.cross_scene()  # the file gives each image's scene_id
+    dataset.cross_scene()  # one image per test scene: every pair is cross-scene already
     # one direction per image pair (A -> B, not also B -> A): the two are nearly the same test, and
     # with sources before targets no descriptor image has to wait in the evaluation's cache
     dataset.one_direction()
@@ -297,10 +346,13 @@ def load_benchmark(conf: dict[str, Any], bench: Path) -> EvalDataset:
 
 
 def run_record(run: Path, steps: int) -> dict[str, Any]:
-    """What a demo training run's validation says (``summary.json``) and its start model."""
+    """What a demo training run's validation says (``summary.json``) and its models: ``written``
+    (``model.safetensors``, the kept one), ``last`` (``last.safetensors``) and ``start_model`` (the
+    network at step 0, ``validation/step=0.safetensors``; None when missing)."""
     summary = json.loads((run / "summary.json").read_text())
     start = run / "validation" / "step=0.safetensors"
-    return {"summary": summary, "steps": steps, "start_model": start if start.is_file() else None}
+    return {"summary": summary, "steps": steps, "written": run / "model.safetensors", "last": run / "last.safetensors",
+            "start_model": start if start.is_file() else None}
 
 
 def evaluate_methods(conf: dict[str, Any], dataset: EvalDataset, models: dict[str, Path], console: Console,

@@ -94,143 +94,253 @@ def heatmap_figures(conf: dict[str, Any], bench: Path, queries: list[dict[str, A
 
 
 # -- report -------------------------------------------------------------------------------------
-def _paired_auc_difference(a: EvalResult, b: EvalResult) -> tuple[float, float] | None:
-    """Mean and 95% half-width of the per-keypoint AUC score difference ``a - b`` (same keypoints)."""
-    from cyclecorr.eval.metrics import keypoint_auc
+START = "start (untrained, PCA head)"
+
+
+def ccl_name(loss: str) -> str:
+    """The report's name of the second run: ``CCL + IV`` for ``cycle+identical``, else ``CCL``."""
+    return "CCL + IV" if loss == "cycle+identical" else "CCL"
+
+
+def _written_text(summary: dict[str, Any], steps: int, plus: bool) -> str:
+    written = summary.get("written", "start")
+    if written == "start":
+        return "its start"
+    return f"{written} of {'+' if plus else ''}{steps}"
+
+
+def model_rows(runs: dict[str, dict[str, Any]]) -> dict[str, tuple[str, Path]]:
+    """The evaluated models, in the table's order: ``{label: (role, path)}``. Roles: ``start`` (the
+    untrained network every run begins from: the PCA head on the ImageNet features, what
+    ``--steps 0`` writes), and for each run ``<run> written`` (``model.safetensors``, the model its
+    validation kept) and ``<run> last`` (``last.safetensors``, the network after its last step)."""
+    rows: dict[str, tuple[str, Path]] = {}
+    first = next(iter(runs.values()))
+    if first["start_model"] is not None:
+        rows[START] = ("start", Path(first["start_model"]))
+    for k, (name, run) in enumerate(runs.items()):
+        plus = k > 0
+        steps = f"{'+' if plus else ''}{run['steps']}"
+        rows[f"{name} written ({_written_text(run['summary'], run['steps'], plus)})"] = (f"{name} written", run["written"])
+        rows[f"{name} last (step {steps})"] = (f"{name} last", run["last"])
+    return rows
+
+
+def compare(a: EvalResult, b: EvalResult, confidence: float = 0.95) -> tuple[float, float, float] | None:
+    """``(mean, low, high)`` of the per-keypoint AUC score difference ``a - b`` over the same
+    keypoints, with its ``confidence`` interval, cluster-robust over the pairs
+    (:func:`cyclecorr.eval.metrics.paired_difference`); None when the two saw different keypoints."""
+    from cyclecorr.eval.metrics import keypoint_auc, paired_difference
 
     if [len(e) for e in a.errors] != [len(e) for e in b.errors] or [p["name"] for p in a.pairs] != [p["name"] for p in b.pairs]:
         return None
-    diff = keypoint_auc(np.concatenate(a.errors)) - keypoint_auc(np.concatenate(b.errors))
-    if len(diff) < 2:
+    clusters = np.concatenate([np.full(len(e), i) for i, e in enumerate(a.errors)]) if a.errors else np.zeros(0)
+    if len(clusters) < 2:
         return None
-    return float(diff.mean()), float(1.96 * diff.std(ddof=1) / np.sqrt(len(diff)))
+    return paired_difference(keypoint_auc(np.concatenate(a.errors)), keypoint_auc(np.concatenate(b.errors)),
+                             clusters, confidence)
 
 
-def findings(results: list[EvalResult], heat: list[dict[str, Any]], conf: dict[str, Any]) -> list[str]:
-    """Plain sentences on what the numbers show (written from the numbers, not fixed)."""
+def verdict(d: tuple[float, float, float]) -> str:
+    """``better than`` / ``worse than`` (the interval excludes 0) or ``not distinguishable from``."""
+    mean, low, high = d
+    return "better than" if low > 0 else "worse than" if high < 0 else "not distinguishable from"
+
+
+def _difference_text(d: tuple[float, float, float]) -> str:
+    mean, low, high = d
+    return f"AUC difference {mean:+.3f} [{low:+.3f}, {high:+.3f}]"
+
+
+def comparisons(roles: dict[str, str]) -> list[tuple[str, str]]:
+    """The paired comparisons the report states, as role pairs ``(a, b)`` (``a - b``)."""
+    runs = [r[: -len(" written")] for r in roles if r.endswith(" written")]
+    pairs = []
+    for run in runs:
+        pairs += [(f"{run} written", "start"), (f"{run} written", f"{run} last")]
+    if len(runs) > 1:
+        pairs.append((f"{runs[-1]} written", f"{runs[0]} written"))
+    pairs += [("start", "baseline"), (f"{runs[-1]} written", "baseline")] if runs else []
+    return [(a, b) for a, b in pairs if a in roles and b in roles]
+
+
+def findings(results: list[EvalResult], heat: list[dict[str, Any]], conf: dict[str, Any],
+             roles: dict[str, str]) -> list[str]:
+    """Plain sentences on what the numbers show (written from the numbers, not fixed).
+
+    ``roles``: ``baseline``, ``start``, ``<run> written``, ``<run> last`` -> the method's label.
+    """
     from cyclecorr.eval.report import format_number as f
 
-    base, iv, ccl = results
+    by = {r.method: r for r in results}
     key = {r.method: r.metrics["keypoints"] for r in results}
+    first = results[0]
     lines = []
     best = max(results, key=lambda r: r.metrics["keypoints"]["auc"]["mean"])
-    n = base.metrics["num_keypoints"]
     lines.append(
-        f"On {base.metrics['num_pairs']} cross-scene pairs ({n} keypoints), the best AUC@[1..50] is "
-        f"{f(best.metrics['keypoints']['auc']['mean'])} ({best.method}); PCK@10: "
-        + ", ".join(f"{r.method} {f(key[r.method]['pck@10']['mean'])}" for r in results) + "."
+        f"On {first.metrics['num_pairs']} cross-scene pairs of the test set ({first.metrics['num_keypoints']} "
+        f"keypoints), the best AUC@[1..50] is {f(best.metrics['keypoints']['auc']['mean'])} ({best.method}); AUC: "
+        + ", ".join(f"{r.method} {f(key[r.method]['auc']['mean'])}" for r in results) + "."
     )
-    for a, b in ((ccl, iv), (ccl, base), (iv, base)):
-        d = _paired_auc_difference(a, b)
+    gains = {}
+    for a, b in comparisons(roles):
+        if roles[a] not in by or roles[b] not in by:
+            continue
+        d = compare(by[roles[a]], by[roles[b]])
         if d is None:
             continue
-        mean, half = d
-        verdict = ("better than" if mean > 0 else "worse than") if abs(mean) > half else "not distinguishable from"
-        lines.append(f"{a.method} is {verdict} {b.method}: AUC difference {mean:+.3f} ± {half:.3f} "
-                     f"(95% interval over keypoints, paired).")
-    steps = conf["train"]["steps_identical"], conf["train"]["steps_cycle"]
+        gains[(a, b)] = d
+        lines.append(f"{roles[a]} is {verdict(d)} {roles[b]}: {_difference_text(d)} "
+                     "(paired over the same keypoints, 95% interval, clustered by pair).")
+    over_start = [(a, d) for (a, b), d in gains.items() if b == "start"]
+    if over_start:
+        won = [roles[a] for a, d in over_start if d[1] > 0]
+        lost = [roles[a] for a, d in over_start if d[2] < 0]
+        if won:
+            lines.append(f"So training gave a measured gain over the untrained start here: {', '.join(won)}.")
+        else:
+            lines.append("So no written model is measurably above the untrained start in this run"
+                         + (f" ({', '.join(lost)} below it)" if lost else "") + ".")
+    t = conf["train"]
     lines.append(
-        f"These are short CPU runs ({steps[0]} identical-view and {steps[1]} CCL steps of batch "
-        f"{conf['train']['batch_size']} at {conf['train']['size'][0]}x{conf['train']['size'][1]}, against the paper's "
-        "10 epochs of 2000 steps at 480x640 on a GPU), on simulated scenes, with one seed: they show that the "
-        "pipeline runs end to end, not how the methods compare after full training. A trained model that does "
-        "not beat the untrained ImageNet features here is an expected outcome of so little training."
+        f"These are short CPU runs ({t['steps_identical']} identical-view and {t['steps_cycle']} "
+        f"{ccl_name(t['ccl_loss'])} steps of batch {t['batch_size']} at {t['size'][0]}x{t['size'][1]}, against the "
+        "paper's 10 epochs of 2000 steps at 480x640 on a GPU), on simulated scenes, with one seed and one "
+        "test set: an interval here covers the test keypoints, not the seeds. benchmarks/README.md (paper "
+        "regime) repeats the comparison over three seeds at 300 steps."
     )
     for label in dict.fromkeys(r["model"] for r in heat):
         mine = [r for r in heat if r["model"] == label]
         wider = sum(r["variance_absent"] > r["variance_present"] for r in mine)
         lines.append(
             f"Heatmaps, {label}: the matching distribution is wider in the scene without the object than in the "
-            f"scene with it for {wider} of {len(mine)} query point(s) (variances in the table above)."
+            f"scene with it for {wider} of {len(mine)} query point(s) (variances in the table below)."
         )
     return lines
 
 
-def validation_lines(runs: dict[str, dict[str, Any]], results: list[EvalResult], others: list[EvalResult]) -> list[str]:
-    """The report's validation section: each run's label-free scores (start, best, last) beside the
-    true benchmark numbers of the start, the model the run wrote, and its last step."""
-    from cyclecorr.eval.report import format_number as f
+def decision_text(summary: dict[str, Any]) -> str:
+    """Each validation's decision in words: step, score, and whether it replaced the kept model."""
+    score = summary.get("score")
+    parts = []
+    kept = None
+    for h in summary.get("history", []):
+        d = h.get("decision") or {}
+        value = h.get(score)
+        shown = f"{value:.3f}" if isinstance(value, (int, float)) and np.isfinite(value) else "n/a"
+        if d.get("replace"):
+            kept = h["step"]
+            what = "kept" if d.get("reason") == "first model" else "replaced the kept model"
+        else:
+            what = f"kept step {kept}" if kept is not None else "not kept"
+        parts.append(f"step {h['step']} {shown}: {what} ({d.get('reason', 'no decision recorded')})")
+    return "; ".join(parts)
 
-    pck = {r.method: r.metrics["keypoints"]["pck@10"]["mean"] for r in results + others}
-    auc = {r.method: r.metrics["keypoints"]["auc"]["mean"] for r in results + others}
-    start_label = "start (untrained, PCA head)"
-    written = {"identical view": results[1].method, "CCL": results[2].method}
-    last = {"identical view": "identical-view, last step", "CCL": "CCL, last step"}
-    lines = ["## Validation: what each run kept", "",
-             "Each training run held out a share of its frames and scored the network without labels at the start "
-             "and during training (docs/validation.md); it wrote the best-scoring model, the start included. The "
-             "true numbers on the benchmark, which the runs never saw, show whether that choice was right.", "",
-             "| run | label-free score | start | best (step) | last (step) | model written | true PCK@10 / AUC: "
-             "start | written | last |", "|---|---|---|---|---|---|---|---|---|"]
+
+def selection_lines(runs: dict[str, dict[str, Any]]) -> list[str]:
+    """What each run selected and why: summary.json's sentence, its written model and the decisions."""
+    lines = []
     for name, run in runs.items():
         s = run["summary"]
-        if not s.get("score"):
-            lines.append(f"| {name} | (no validation: {s['sentence']}) | | | | {s['written']} | | | |")
+        how = (f" by {s['score']} (95% paired interval over the held-out points)" if s.get("confidence")
+               else f" by {s.get('score')}")
+        lines.append(f"- **{name}** wrote {s.get('written', 'start')}{how}: {s['sentence']}.")
+        if s.get("history"):
+            lines.append(f"  Decisions: {decision_text(s)}.")
+    return lines
+
+
+def validation_lines(runs: dict[str, dict[str, Any]], results: list[EvalResult], roles: dict[str, str]) -> list[str]:
+    """The report's validation section: each run's label-free scores (start, best, last) beside the
+    true test-set AUC of its start, the model it wrote and its last step, then what each run
+    selected and why."""
+    from cyclecorr.eval.report import format_number as f
+
+    auc = {r.method: r.metrics["keypoints"]["auc"]["mean"] for r in results}
+
+    def true(role: str) -> str:
+        label = roles.get(role)
+        return f(auc[label]) if label in auc else "n/a"
+
+    lines = ["## Validation: what each run kept", "",
+             "Each training run held out a share of its frames and scored the network without labels at the start "
+             "and during training (docs/validation.md). With the recipe's foreground masks the score is fg_to_fg "
+             "(the share of foreground points whose nearest match lands on the other image's foreground); a later "
+             "model replaces the kept one only when its paired gain clears a 95% interval. The run writes the kept "
+             "model (model.safetensors), the start included, and its last step (last.safetensors). The test set's "
+             "true AUC, which the runs never saw, shows whether the choice was right. The start of the second run "
+             "is the model the first run wrote.", "",
+             "| run | label-free score | start | best (step) | last (step) | model written | test AUC: start | "
+             "written | last |", "|---|---|---|---|---|---|---|---|---|"]
+    names = list(runs)
+    for k, (name, run) in enumerate(runs.items()):
+        s = run["summary"]
+        start_role = "start" if k == 0 else f"{names[k - 1]} written"
+        if not s.get("score") or s["score"] == "start":
+            lines.append(f"| {name} | (none: {s['sentence']}) | | | | {s['written']} | {true(start_role)} | "
+                         f"{true(f'{name} written')} | {true(f'{name} last')} |")
             continue
-        start_pck = f"{f(pck[start_label])} / {f(auc[start_label])}" if start_label in pck else "n/a"
-        row_last = last[name]
-        score, values = s["score"], [s["start"], s["best"]["value"], s["last"]["value"]]
-        if score == "start":  # the rule keeps the start; show the cycle score for information
-            by_step = {h["step"]: h for h in s["history"]}
-            score = "none reliable: start kept (cycle shown)"
-            values = [by_step[k].get("cycle") if k in by_step else None
-                      for k in (0, s["best"]["step"], s["last"]["step"])]
-        cells = [f(v) if v is not None else "n/a" for v in values]
+        cells = [f(v) if v is not None else "n/a" for v in (s["start"], s["best"]["value"], s["last"]["value"])]
         lines.append(
-            f"| {name} | {score} | {cells[0]} | "
-            f"{cells[1]} ({s['best']['step']}) | {cells[2]} ({s['last']['step']}) | "
-            f"{s['written']} | {start_pck} | {f(pck[written[name]])} / {f(auc[written[name]])} | "
-            f"{f(pck[row_last]) if row_last in pck else 'n/a'} / {f(auc[row_last]) if row_last in auc else 'n/a'} |")
-    lines += [""] + [f"- {name}: {r['summary']['sentence']}." for name, r in runs.items()] + [""]
+            f"| {name} | {s['score']} | {cells[0]} | {cells[1]} ({s['best']['step']}) | {cells[2]} ({s['last']['step']}) "
+            f"| {s['written']} | {true(start_role)} | {true(f'{name} written')} | {true(f'{name} last')} |")
+    lines += ["", "What each run selected and why:", ""] + selection_lines(runs) + [""]
     return lines
 
 
 def write_report(conf: dict[str, Any], out: Path, data: dict[str, Any], dataset: EvalDataset, results: list[EvalResult],
                  heat: list[dict[str, Any]], timer: Timer, configs: dict[str, Path],
-                 validation: list[str] | None = None) -> Path:
+                 validation: list[str] | None = None, roles: dict[str, str] | None = None,
+                 recipe: dict[str, Any] | None = None) -> Path:
     """``report.md``: the table, the plot, what the numbers show, validation, heatmaps, data, configs, timings."""
     from cyclecorr.eval.report import markdown_table
 
-    t = conf["train"]
+    t, s = conf["train"], conf["sim"]
+    ccl = ccl_name(t["ccl_loss"])
     lines = ["# cyclecorr demo report", ""]
     lines += [
-        "Simulated tabletop data, identical-view training, CCL training from it, and keypoint matching on "
-        "cross-scene pairs of a simulated benchmark. Errors are in benchmark pixels "
-        f"({conf['sim']['bench_size'][0]}x{conf['sim']['bench_size'][1]}); the methods ran on images with long "
-        f"side {conf['eval']['resize'] or max(t['size'])}.", "",
+        "The simulator's paper mode (one fixed top-down camera, the 12 objects shuffled every frame), the "
+        f"recipe chosen from the frames, identical-view (IV) training, {ccl} training from the model IV wrote, "
+        "and keypoint matching on the cross-scene pairs of the paper mode's test set (other scenes). Errors are "
+        f"in test-image pixels ({s['size'][0]}x{s['size'][1]}); the methods ran on images with long side "
+        f"{conf['eval']['resize'] or max(t['size'])}. Rows: the untrained ImageNet features, the untrained start "
+        "every run begins from (PCA head), and for each run the model it wrote (chosen by its validation) and its "
+        "last step.", "",
         "## Keypoint matching (mean ± std over keypoints)", "", markdown_table(results),
         "![PCK](pck.png)", "",
         "## What the numbers show", "",
     ]
-    lines += [f"- {s}" for s in findings(results, heat, conf)] + [""]
+    lines += [f"- {x}" for x in findings(results, heat, conf, roles or {})] + [""]
     lines += validation or []
     lines += ["## Uncertainty heatmaps", "",
               "Each figure: the query point in its source image, then the matching distribution (softmax of cosine "
               "similarities, tau 0.03) in a scene that contains the object (target 1) and in a scene that does not "
               "(target 2). The cross is the expectation, the dashed circle one standard deviation. The figure titles "
-              "give variances in the pixels of the images the model saw; the table below converts them to benchmark "
+              "give variances in the pixels of the images the model saw; the table below converts them to test-image "
               "pixels. A point without a correspondence should give a spread distribution (a large variance).", "",
               "| model | query | object | variance, object present [px²] | variance, object absent [px²] | "
               "error of the expectation, present [px] | figure |", "|---|---|---|---|---|---|---|"]
     for r in heat:
         lines.append(f"| {r['model']} | {r['query']} | {r['object']} | {r['variance_present']:.0f} | "
                      f"{r['variance_absent']:.0f} | {r['error_present']:.1f} | ![]({r['figure']}) |")
-    lines += ["", "## Data", ""]
-    reused = {True: "reused from the cache", False: "rendered now"}
+    lines += ["", "## Data and recipe", ""]
+    reused = "reused from the cache" if data["reused"] else "rendered now"
     lines += [
-        f"- training: {conf['sim']['train_frames']} unordered RGB frames ({conf['sim']['train_size'][0]}x"
-        f"{conf['sim']['train_size'][1]}, one camera with {conf['sim']['jitter']} m jitter, objects re-arranged per "
-        f"frame), {reused[data['train_reused']]}: `{data['train']}`",
-        f"- benchmark: {conf['sim']['bench_scenes']} scenes x {conf['sim']['bench_views']} views, "
-        f"{reused[data['bench_reused']]}: `{data['bench']}`; evaluated {len(dataset.pairs)} cross-scene pairs, "
-        f"{dataset.num_points} keypoints ({len(dataset.images)} images)",
-        f"- objects: {', '.join(data['objects'])}", "",
-        "## Configurations", "",
+        f"- training: {s['train_frames']} unordered RGB frames ({s['size'][0]}x{s['size'][1]}, one fixed top-down "
+        f"camera, the 12 objects shuffled every frame; trained at {t['size'][0]}x{t['size'][1]}), {reused}: "
+        f"`{data['train']}` (the true masks beside it, `train-masks/`, are not used for training)",
+        f"- test: {s['bench_scenes']} other scenes, one image each, {reused}: `{data['bench']}`; evaluated "
+        f"{len(dataset.pairs)} cross-scene pairs, {dataset.num_points} keypoints ({len(dataset.images)} images)",
+        f"- objects: {', '.join(data['objects'])}",
     ]
+    if recipe is not None:
+        lines.append(f"- recipe: {recipe['message'] or 'none'}; presets {' + '.join(recipe['presets'])} (under the "
+                     f"demo's own settings); masks: `{recipe['masks']}`")
+    lines += ["", "## Configurations", ""]
     lines += [f"- {name}: [configs/{p.name}](configs/{p.name})" for name, p in configs.items()]
     lines += ["", "## Timings", "", "| stage | wall [s] | CPU [s] |", "|---|---|---|"]
-    for name, s in timer.stages.items():
-        lines.append(f"| {name} | {s['wall_s']:.1f} | {s['cpu_s']:.1f} |")
+    for name, st in timer.stages.items():
+        lines.append(f"| {name} | {st['wall_s']:.1f} | {st['cpu_s']:.1f} |")
     total = timer.total()
     lines.append(f"| total | {total['wall_s']:.1f} | {total['cpu_s']:.1f} |")
     lines += ["", "CPU is user + system time of the demo process and its finished children, on "
@@ -241,7 +351,7 @@ def write_report(conf: dict[str, Any], out: Path, data: dict[str, Any], dataset:
 
 
 # -- the files beside the report ----------------------------------------------------------------
-TITLE = "cross-scene keypoints (simulated benchmark)"
+TITLE = "cross-scene keypoints (paper-mode test set)"
 
 
 def write_evaluation(conf: dict[str, Any], out: Path, results: list[EvalResult]) -> None:
@@ -274,12 +384,22 @@ def write_configs(out: Path, conf: dict[str, Any], iv_conf: dict[str, Any], ccl_
 
 
 def write_summary(out: Path, report: Path, conf: dict[str, Any], timer: Timer, data: dict[str, Any],
-                  results: list[EvalResult], heat: list[dict[str, Any]], runs: dict[str, dict[str, Any]]) -> Path:
-    """``demo.json``: configuration, timings, every evaluated model's metrics, heatmap numbers, validation."""
+                  results: list[EvalResult], heat: list[dict[str, Any]], runs: dict[str, dict[str, Any]],
+                  recipe: dict[str, Any] | None = None, roles: dict[str, str] | None = None) -> Path:
+    """``demo.json``: configuration, timings, every evaluated model's metrics, heatmap numbers,
+    validation, the recipe, the rows' roles and the paired comparisons."""
+    by = {r.method: r for r in results}
+    compared = []
+    for a, b in comparisons(roles or {}):
+        d = compare(by[roles[a]], by[roles[b]]) if roles[a] in by and roles[b] in by else None
+        if d is not None:
+            compared.append({"a": roles[a], "b": roles[b], "auc_difference": d[0], "interval": [d[1], d[2]],
+                             "verdict": verdict(d)})
     summary = {
         "report": str(report), "conf": conf, "timings": timer.stages, "total": timer.total(),
         "data": {k: str(v) if isinstance(v, Path) else v for k, v in data.items()},
-        "metrics": {r.method: r.metrics["keypoints"] for r in results}, "heatmaps": heat,
+        "recipe": recipe, "roles": roles or {},
+        "metrics": {r.method: r.metrics["keypoints"] for r in results}, "comparisons": compared, "heatmaps": heat,
         "validation": {name: r["summary"] for name, r in runs.items()},
     }
     path = out / "demo.json"

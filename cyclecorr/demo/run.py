@@ -1,4 +1,4 @@
-"""``run_demo``: the five stages in order, each timed (pipeline, then report)."""
+"""``run_demo``: the stages in order, each timed (pipeline, then report)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,11 @@ from typing import TYPE_CHECKING, Any
 from cyclecorr.demo.conf import default_conf
 from cyclecorr.demo.pipeline import (
     Timer,
+    choose_recipe,
     evaluate_methods,
     load_benchmark,
     prepare_out,
+    recipe_record,
     run_record,
     simulate,
     train_model,
@@ -18,6 +20,8 @@ from cyclecorr.demo.pipeline import (
 )
 from cyclecorr.demo.report import (
     TITLE,
+    ccl_name,
+    model_rows,
     validation_lines,
     write_configs,
     write_evaluation,
@@ -44,43 +48,46 @@ def run_demo(conf: dict[str, Any] | None = None, console: Console | None = None)
     prepare_out(out)
     timer = Timer()
     t = conf["train"]
+    ccl = ccl_name(t["ccl_loss"])
 
-    console.rule("[bold]1/5 data: simulator")
+    console.rule("[bold]1/5 data: simulator, paper mode (fixed top-down camera)")
     with timer.stage("data (simulator)"):
         data = simulate(conf, console)
+    with timer.stage("recipe (camera test, masks)"):
+        recipe = choose_recipe(conf, data, console)
 
     console.rule(f"[bold]2/5 identical-view training ({t['steps_identical']} steps)")
-    iv_conf = training_conf(conf, "identical", data["train"], out / "models" / "identical", None)
+    iv_conf = training_conf(conf, "identical", data["train"], out / "models" / "identical", None, recipe)
     with timer.stage("identical-view training"):
         iv = train_model(conf, iv_conf, "identical view", console)
+    runs = {"IV": run_record(iv.parent, t["steps_identical"])}
+    console.print(f"  IV: {runs['IV']['summary']['sentence']}")
 
-    console.rule(f"[bold]3/5 CCL training from it ({t['steps_cycle']} steps)")
-    ccl_conf = training_conf(conf, "cycle", data["train"], out / "models" / "ccl", iv)
+    console.rule(f"[bold]3/5 {ccl} training from IV's written model ({t['steps_cycle']} steps)")
+    ccl_conf = training_conf(conf, t["ccl_loss"], data["train"], out / "models" / "ccl", iv, recipe)
     with timer.stage("CCL training"):
-        ccl = train_model(conf, ccl_conf, "CCL", console)
+        ccl_path = train_model(conf, ccl_conf, ccl, console)
+    runs[ccl] = run_record(ccl_path.parent, t["steps_cycle"])
+    console.print(f"  {ccl}: {runs[ccl]['summary']['sentence']}")
 
-    console.rule("[bold]4/5 evaluation: cross-scene keypoint matching")
-    runs = {"identical view": run_record(iv.parent, t["steps_identical"]), "CCL": run_record(ccl.parent, t["steps_cycle"])}
-    models = {f"identical-view (kept of {t['steps_identical']} steps)": iv,
-              f"CCL (kept of +{t['steps_cycle']} steps)": ccl}
-    # the rows of the validation table: the start (PCA head), and each run's last model
-    extra = {"start (untrained, PCA head)": runs["identical view"]["start_model"],
-             "identical-view, last step": iv.parent / "last.safetensors",
-             "CCL, last step": ccl.parent / "last.safetensors"}
+    console.rule("[bold]4/5 evaluation: the test set's cross-scene keypoint pairs")
+    rows = model_rows(runs)  # the start (what --steps 0 writes), then each run's written and last model
     with timer.stage("evaluation"):
         dataset = load_benchmark(conf, data["bench"])
         console.print(f"  {dataset!r}")
-        results = evaluate_methods(conf, dataset, models, console)
-        others = evaluate_methods(conf, dataset, {k: v for k, v in extra.items() if v is not None}, console,
-                                  baseline=False)
+        results = evaluate_methods(conf, dataset, {label: path for label, (_, path) in rows.items()}, console)
 
     console.rule("[bold]5/5 report")
+    written = {label: path for label, (role, path) in rows.items() if role.endswith("written")}
     with timer.stage("report (heatmaps, files)"):
         write_evaluation(conf, out, results)
-        heat = write_heatmaps(conf, out, data["bench"], dataset, models)
+        heat = write_heatmaps(conf, out, data["bench"], dataset, written)
         configs = write_configs(out, conf, iv_conf, ccl_conf)
-    report = write_report(conf, out, data, dataset, results, heat, timer, configs, validation_lines(runs, results, others))
-    write_summary(out, report, conf, timer, data, results + others, heat, runs)
+    roles = {"baseline": conf["eval"]["baseline"], **{role: label for label, (role, _) in rows.items()}}
+    recipe_info = recipe_record(conf, recipe)
+    report = write_report(conf, out, data, dataset, results, heat, timer, configs,
+                          validation_lines(runs, results, roles), roles=roles, recipe=recipe_info)
+    write_summary(out, report, conf, timer, data, results, heat, runs, recipe=recipe_info, roles=roles)
     from cyclecorr.eval.report import rich_table
 
     console.print(rich_table(results, TITLE))

@@ -111,3 +111,39 @@ def summarize(pair_errors: Sequence[np.ndarray], pair_diagonals: Sequence[float]
         "num_keypoints": int(errors.size),
         "num_pairs": len(nonempty),
     }
+
+
+def paired_difference(a: np.ndarray, b: np.ndarray, clusters: np.ndarray | None = None,
+                      confidence: float = 0.95) -> tuple[float, float, float]:
+    """``(mean, low, high)``: the mean of the paired difference ``a - b`` (the same points scored
+    twice, e.g. per-keypoint AUC scores of two models) and its two-sided ``confidence`` interval.
+
+    Values of one cluster (``clusters (N,)``: the keypoints of one pair, the points of one image) are
+    not independent, so the standard error is cluster-robust: for the differences ``d_ij`` of
+    cluster ``i``, ``se = sqrt(sum_i (sum_j (d_ij - mean d))^2) / N`` (None: every value its own
+    cluster, ``se = std(d) / sqrt(N)``), and the interval is ``mean ± z se`` with the normal ``z``.
+    Points where either value is NaN are left out; none left gives NaNs. ``confidence`` 0 gives a
+    zero-width interval. The training's model selection (``cyclecorr.train.selection``) and the demo
+    both use it.
+    """
+    from statistics import NormalDist
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or (clusters is not None and np.shape(clusters) != a.shape):
+        raise ValueError(f"paired_difference: {a.shape} against {b.shape} values (clusters "
+                         f"{None if clusters is None else np.shape(clusters)}): not the same points")
+    ok = np.isfinite(a) & np.isfinite(b)
+    if not ok.any():
+        return float("nan"), float("nan"), float("nan")
+    d = a[ok] - b[ok]
+    mean = float(d.mean())
+    if confidence <= 0:
+        return mean, mean, mean
+    if clusters is None:
+        deviations = d - mean
+    else:
+        _, inverse = np.unique(np.asarray(clusters)[ok], return_inverse=True)
+        deviations = np.bincount(inverse, weights=d - mean)
+    se = float(np.sqrt(np.sum(deviations ** 2)) / d.size)
+    half = NormalDist().inv_cdf(0.5 + confidence / 2) * se
+    return mean, mean - half, mean + half

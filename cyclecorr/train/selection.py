@@ -16,9 +16,10 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from statistics import NormalDist
 
 import numpy as np
+
+from cyclecorr.eval.metrics import paired_difference
 
 
 @dataclass
@@ -67,19 +68,7 @@ def paired_gain(candidate: PointScores, kept: PointScores, confidence: float) ->
     interval)."""
     if candidate.values.shape != kept.values.shape or not np.array_equal(candidate.clusters, kept.clusters):
         raise ValueError("paired_gain: the two models were scored on different points")
-    ok = np.isfinite(candidate.values) & np.isfinite(kept.values)
-    if not ok.any():
-        return float("nan"), float("nan"), float("nan")
-    d = candidate.values[ok] - kept.values[ok]
-    clusters = candidate.clusters[ok]
-    gain = float(d.mean())
-    if confidence <= 0:
-        return gain, gain, gain
-    _, inverse = np.unique(clusters, return_inverse=True)
-    sums = np.bincount(inverse, weights=d - gain)
-    se = float(np.sqrt(np.sum(sums ** 2)) / d.size)
-    half = NormalDist().inv_cdf(0.5 + confidence / 2) * se
-    return gain, gain - half, gain + half
+    return paired_difference(candidate.values, kept.values, candidate.clusters, confidence)
 
 
 def decide(candidate: PointScores | None, kept: PointScores | None, confidence: float) -> Decision:
