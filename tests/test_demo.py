@@ -73,7 +73,7 @@ def test_tiny_demo_applies_the_recipe_of_cyclecorr_train(tiny_run):
     assert recipe["presets"] == ["cpu", "fixed-camera"] and recipe["masks_computed"]
     masks = Path(recipe["masks"])
     assert (masks / "masks.json").is_file() and masks.parent == Path(demo["data"]["root"])  # cached with the data
-    assert len(list(masks.glob("*.png"))) == conf["sim"]["train_frames"]
+    assert len(list(masks.glob("frame-*.png"))) == conf["sim"]["train_frames"]  # one per frame (and background.png)
     assert "fixed camera" in recipe["message"] and recipe["message"] in printed.replace("\n", "")
     for name in ("identical", "ccl"):
         run = yaml.safe_load((report.parent / "configs" / f"{name}.yaml").read_text())

@@ -160,7 +160,8 @@ def simulate(conf: dict[str, Any], console: Console) -> dict[str, Any]:
     foreground masks: for tests, never for training), ``bench`` (the test set: other scenes, one
     image each, COCO keypoints), ``reused`` and the object names.
     """
-    from cyclecorr.sim import generate_paper, paper_assets
+    from cyclecorr.sim import generate_paper
+    from cyclecorr.sim.writers import paper_assets
 
     assets = paper_assets(_require_simulator())
     s, seed = conf["sim"], conf["seed"]
