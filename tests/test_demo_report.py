@@ -38,16 +38,39 @@ def test_findings_are_written_from_the_numbers():
     assert lines[0].startswith("On 2 cross-scene pairs of the test set (4 keypoints), the best AUC@[1..50] is")
     assert any(line.startswith("IV written (step 2 of 4) is better than start: AUC difference +") for line in lines)
     assert any(line.startswith("IV written (step 2 of 4) is better than IV last") for line in lines)
-    assert any(line.startswith("CCL + IV written (its start) is not distinguishable from IV written (step 2 of 4): "
-                               "AUC difference +0.000 [+0.000, +0.000]") for line in lines)
+    assert ("CCL + IV written (its start) is the same model as IV written (step 2 of 4) (validation kept its start)."
+            in lines)
+    assert any(line.startswith("CCL + IV written (its start) is not distinguishable from ImageNet: AUC difference "
+                               "+0.000 [+0.000, +0.000]") for line in lines)
     assert any(line.startswith("start is worse than ImageNet") for line in lines)
-    assert any(line.startswith("So training gave a measured gain over the untrained start here: IV written")
+    assert any(line.startswith("So training gave a measured gain over the untrained start, and validation kept it: IV written")
                for line in lines)
     assert "for 1 of 2 query point(s)" in lines[-1]
+    # a gain in the last step that validation did not keep: said so, with what the validation saw
+    missed = {**errors, "IV written": bad, "CCL + IV written": bad}
+    runs = {"IV": {"summary": {"score": "fg_to_fg", "start": 0.9, "last": {"step": 4, "value": 0.8},
+                               "written": "start"}}}
+    lines = report.findings([_result(ROLES[role], e) for role, e in missed.items()], [], tiny_conf(), ROLES, runs)
+    assert "So no written model is measurably above the untrained start in this run." in lines
+    assert any(line.startswith("Training did give a measured gain, CCL + IV last over the untrained start, but "
+                               "CCL + IV's validation did not select it") for line in lines)
+    assert not any(line.startswith("Training did give a measured gain, IV last") for line in lines)  # not above
     # no gain: said so
     flat = [_result(ROLES[role], good) for role in errors]
     assert any(line.startswith("So no written model is measurably above the untrained start")
                for line in report.findings(flat, [], tiny_conf(), ROLES))
+
+
+def test_a_written_start_is_evaluated_once():
+    rows = {"start": ("start", Path("s")), "IV written (its start)": ("IV written", Path("a")),
+            "IV last": ("IV last", Path("b")), "C written (its start)": ("C written", Path("c")),
+            "C last": ("C last", Path("d"))}
+    runs = {"IV": {"summary": {"written": "start"}}, "C": {"summary": {"written": "start"}}}
+    assert report.same_weights(runs, rows) == {"IV written (its start)": "start", "C written (its start)": "start"}
+    runs["IV"]["summary"]["written"] = "step 2"
+    assert report.same_weights(runs, rows) == {"C written (its start)": "IV written (its start)"}
+    runs["C"]["summary"]["written"] = "step 4"
+    assert report.same_weights(runs, rows) == {}
 
 
 def test_paired_comparison_is_the_library_interval_clustered_by_pair():

@@ -163,7 +163,10 @@ def simulate(conf: dict[str, Any], console: Console) -> dict[str, Any]:
     from cyclecorr.sim import generate_paper
     from cyclecorr.sim.writers import paper_assets
 
-    assets = paper_assets(_require_simulator())
+    try:
+        assets = paper_assets(_require_simulator())
+    except ValueError as err:  # fewer than the paper mode's 12 objects: the message says what to install
+        raise DemoError(str(err)) from None
     s, seed = conf["sim"], conf["seed"]
     cache = Path(conf["cache"]) if conf["cache"] else default_cache()
     _writable(cache, "cache folder")

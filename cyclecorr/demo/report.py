@@ -126,6 +126,22 @@ def model_rows(runs: dict[str, dict[str, Any]]) -> dict[str, tuple[str, Path]]:
     return rows
 
 
+def same_weights(runs: dict[str, dict[str, Any]], rows: dict[str, tuple[str, Path]]) -> dict[str, str]:
+    """``{label: label of the row with the same weights}`` for each written model that is its run's
+    start (summary.json ``written: start``): IV's start is the untrained start, a later run's start
+    is the model the run before it wrote."""
+    label = {role: lab for lab, (role, _) in rows.items()}
+    same: dict[str, str] = {}
+    previous = "start"
+    for name, run in runs.items():
+        mine = f"{name} written"
+        if run["summary"].get("written") == "start" and previous in label and mine in label:
+            twin = label[previous]
+            same[label[mine]] = same.get(twin, twin)
+        previous = mine
+    return same
+
+
 def compare(a: EvalResult, b: EvalResult, confidence: float = 0.95) -> tuple[float, float, float] | None:
     """``(mean, low, high)`` of the per-keypoint AUC score difference ``a - b`` over the same
     keypoints, with its ``confidence`` interval, cluster-robust over the pairs
@@ -157,18 +173,26 @@ def comparisons(roles: dict[str, str]) -> list[tuple[str, str]]:
     runs = [r[: -len(" written")] for r in roles if r.endswith(" written")]
     pairs = []
     for run in runs:
-        pairs += [(f"{run} written", "start"), (f"{run} written", f"{run} last")]
+        pairs += [(f"{run} written", "start"), (f"{run} written", f"{run} last"), (f"{run} last", "start")]
     if len(runs) > 1:
         pairs.append((f"{runs[-1]} written", f"{runs[0]} written"))
     pairs += [("start", "baseline"), (f"{runs[-1]} written", "baseline")] if runs else []
     return [(a, b) for a, b in pairs if a in roles and b in roles]
 
 
+SAME = "the same model as"
+
+
+def _same_errors(a: EvalResult, b: EvalResult) -> bool:
+    return len(a.errors) == len(b.errors) and all(np.array_equal(x, y) for x, y in zip(a.errors, b.errors))
+
+
 def findings(results: list[EvalResult], heat: list[dict[str, Any]], conf: dict[str, Any],
-             roles: dict[str, str]) -> list[str]:
+             roles: dict[str, str], runs: dict[str, dict[str, Any]] | None = None) -> list[str]:
     """Plain sentences on what the numbers show (written from the numbers, not fixed).
 
-    ``roles``: ``baseline``, ``start``, ``<run> written``, ``<run> last`` -> the method's label.
+    ``roles``: ``baseline``, ``start``, ``<run> written``, ``<run> last`` -> the method's label;
+    ``runs``: each run's record (``summary``: its summary.json), for what its validation saw.
     """
     from cyclecorr.eval.report import format_number as f
 
@@ -186,21 +210,37 @@ def findings(results: list[EvalResult], heat: list[dict[str, Any]], conf: dict[s
     for a, b in comparisons(roles):
         if roles[a] not in by or roles[b] not in by:
             continue
+        if b != "baseline" and a.endswith(" written") and _same_errors(by[roles[a]], by[roles[b]]):
+            gains[(a, b)] = (0.0, 0.0, 0.0)
+            kept = "its last step" if b.endswith(" last") else "its start"
+            lines.append(f"{roles[a]} is {SAME} {roles[b]} (validation kept {kept}).")
+            continue
         d = compare(by[roles[a]], by[roles[b]])
         if d is None:
             continue
         gains[(a, b)] = d
         lines.append(f"{roles[a]} is {verdict(d)} {roles[b]}: {_difference_text(d)} "
                      "(paired over the same keypoints, 95% interval, clustered by pair).")
-    over_start = [(a, d) for (a, b), d in gains.items() if b == "start"]
-    if over_start:
-        won = [roles[a] for a, d in over_start if d[1] > 0]
-        lost = [roles[a] for a, d in over_start if d[2] < 0]
-        if won:
-            lines.append(f"So training gave a measured gain over the untrained start here: {', '.join(won)}.")
-        else:
-            lines.append("So no written model is measurably above the untrained start in this run"
-                         + (f" ({', '.join(lost)} below it)" if lost else "") + ".")
+    written = [a for (a, b), d in gains.items() if b == "start" and a.endswith(" written")]
+    won = [roles[a] for a in written if gains[(a, "start")][1] > 0]
+    trained = [a for (a, b), d in gains.items() if b == "start" and a.endswith(" last") and d[1] > 0]
+    if won:
+        lines.append(f"So training gave a measured gain over the untrained start, and validation kept it: "
+                     f"{', '.join(won)}.")
+    elif written:
+        lines.append("So no written model is measurably above the untrained start in this run.")
+    for a in trained:
+        run = a[: -len(" last")]
+        if roles.get(f"{run} written") in won:
+            continue
+        s = (runs or {}).get(run, {}).get("summary", {})
+        seen = ""
+        if s.get("score") and s.get("start") is not None and s.get("last"):
+            seen = (f": its label-free {s['score']} score went from {f(s['start'])} at the start to "
+                    f"{f(s['last']['value'])} at step {s['last']['step']}, while the test AUC went from "
+                    f"{f(key[roles['start']]['auc']['mean'])} (untrained start) to {f(key[roles[a]]['auc']['mean'])}")
+        lines.append(f"Training did give a measured gain, {roles[a]} over the untrained start, but {run}'s validation "
+                     f"did not select it{seen}; the written model is {s.get('written', 'n/a')}.")
     t = conf["train"]
     lines.append(
         f"These are short CPU runs ({t['steps_identical']} identical-view and {t['steps_cycle']} "
@@ -291,7 +331,7 @@ def validation_lines(runs: dict[str, dict[str, Any]], results: list[EvalResult],
 def write_report(conf: dict[str, Any], out: Path, data: dict[str, Any], dataset: EvalDataset, results: list[EvalResult],
                  heat: list[dict[str, Any]], timer: Timer, configs: dict[str, Path],
                  validation: list[str] | None = None, roles: dict[str, str] | None = None,
-                 recipe: dict[str, Any] | None = None) -> Path:
+                 recipe: dict[str, Any] | None = None, runs: dict[str, dict[str, Any]] | None = None) -> Path:
     """``report.md``: the table, the plot, what the numbers show, validation, heatmaps, data, configs, timings."""
     from cyclecorr.eval.report import markdown_table
 
@@ -310,7 +350,7 @@ def write_report(conf: dict[str, Any], out: Path, data: dict[str, Any], dataset:
         "![PCK](pck.png)", "",
         "## What the numbers show", "",
     ]
-    lines += [f"- {x}" for x in findings(results, heat, conf, roles or {})] + [""]
+    lines += [f"- {x}" for x in findings(results, heat, conf, roles or {}, runs)] + [""]
     lines += validation or []
     lines += ["## Uncertainty heatmaps", "",
               "Each figure: the query point in its source image, then the matching distribution (softmax of cosine "
@@ -393,8 +433,9 @@ def write_summary(out: Path, report: Path, conf: dict[str, Any], timer: Timer, d
     for a, b in comparisons(roles or {}):
         d = compare(by[roles[a]], by[roles[b]]) if roles[a] in by and roles[b] in by else None
         if d is not None:
+            same = b != "baseline" and a.endswith(" written") and _same_errors(by[roles[a]], by[roles[b]])
             compared.append({"a": roles[a], "b": roles[b], "auc_difference": d[0], "interval": [d[1], d[2]],
-                             "verdict": verdict(d)})
+                             "verdict": SAME if same else verdict(d)})
     summary = {
         "report": str(report), "conf": conf, "timings": timer.stages, "total": timer.total(),
         "data": {k: str(v) if isinstance(v, Path) else v for k, v in data.items()},

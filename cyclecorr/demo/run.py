@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -22,6 +23,7 @@ from cyclecorr.demo.report import (
     TITLE,
     ccl_name,
     model_rows,
+    same_weights,
     validation_lines,
     write_configs,
     write_evaluation,
@@ -72,10 +74,16 @@ def run_demo(conf: dict[str, Any] | None = None, console: Console | None = None)
 
     console.rule("[bold]4/5 evaluation: the test set's cross-scene keypoint pairs")
     rows = model_rows(runs)  # the start (what --steps 0 writes), then each run's written and last model
+    same = same_weights(runs, rows)  # a written model that is its run's start: evaluated once
     with timer.stage("evaluation"):
         dataset = load_benchmark(conf, data["bench"])
         console.print(f"  {dataset!r}")
-        results = evaluate_methods(conf, dataset, {label: path for label, (_, path) in rows.items()}, console)
+        unique = {label: path for label, (_, path) in rows.items() if label not in same}
+        evaluated = {r.method: r for r in evaluate_methods(conf, dataset, unique, console)}
+        for label, twin in same.items():
+            console.print(f"  {label}: the weights of {twin} (validation kept its start), not evaluated twice")
+        results = [evaluated[label] if label in evaluated else replace(evaluated[same[label]], method=label)
+                   for label in [conf["eval"]["baseline"], *rows]]
 
     console.rule("[bold]5/5 report")
     written = {label: path for label, (role, path) in rows.items() if role.endswith("written")}
@@ -86,7 +94,7 @@ def run_demo(conf: dict[str, Any] | None = None, console: Console | None = None)
     roles = {"baseline": conf["eval"]["baseline"], **{role: label for label, (role, _) in rows.items()}}
     recipe_info = recipe_record(conf, recipe)
     report = write_report(conf, out, data, dataset, results, heat, timer, configs,
-                          validation_lines(runs, results, roles), roles=roles, recipe=recipe_info)
+                          validation_lines(runs, results, roles), roles=roles, recipe=recipe_info, runs=runs)
     write_summary(out, report, conf, timer, data, results, heat, runs, recipe=recipe_info, roles=roles)
     from cyclecorr.eval.report import rich_table
 
