@@ -21,6 +21,14 @@ from cyclecorr.demo import MARKER, DemoError, cache_key, prepare_out, run_demo, 
 CELL = re.compile(r"^(-?\d*\.\d{3})±(\d*\.\d{3})$")
 
 
+def _need_paper_objects() -> None:
+    """The demo renders the simulator's paper mode: its 12 objects need robosuite's meshes."""
+    from cyclecorr.sim import builtin_assets
+
+    if len([a for a in builtin_assets() if a.name != "tray"]) < 12:
+        pytest.skip("the paper mode's 12 objects need robosuite's meshes (pip install --no-deps robosuite==1.5.2)")
+
+
 def _console() -> tuple[Console, io.StringIO]:
     buffer = io.StringIO()
     return Console(file=buffer, width=160), buffer
@@ -28,6 +36,7 @@ def _console() -> tuple[Console, io.StringIO]:
 
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
+    _need_paper_objects()
     root = tmp_path_factory.mktemp("demo")
     conf = tiny_conf({"out": str(root / "report"), "cache": str(root / "cache"), "progress": False})
     console, buffer = _console()
@@ -173,6 +182,7 @@ def test_changed_setting_gets_its_own_cache_folder():
 
 
 def test_half_written_cache_folder_is_rendered_again(tmp_path):
+    _need_paper_objects()
     conf = tiny_conf({"cache": str(tmp_path / "cache"), "progress": False,
                       "sim": {"train_frames": 3, "bench_scenes": 2}})
     first = simulate(conf, _console()[0])

@@ -6,26 +6,31 @@ the jobs: ``conf`` (``default_conf``, ``TINY``, ``build_conf``, ``DemoError``), 
 query points, heatmaps, statistics, the prose, ``report.md`` and the files beside it) and ``run``
 (``run_demo``, which calls them in order and times them).
 
-1. **Data.** The tabletop simulator (``cyclecorr.sim``) renders an unordered-RGB training set
-   (one camera, objects re-arranged every frame) and a keypoint benchmark (many scenes, COCO
-   keypoints). Both are cached under ``cache`` in folders named by their settings and a hash of
-   them, so a changed setting regenerates and a second run reuses them. A folder counts as
-   complete only with its ``complete.json`` marker (written last, after an atomic rename from a
-   ``.partial`` folder); one without it is removed and rendered again.
-2. **Identical-view training** (``cyclecorr.train``, ``cpu`` preset, fewer steps, smaller images).
-3. **CCL training** from the identical-view weights (weights only, fresh optimizer) with the paper's
-   loss settings (q = 0.35, variance scaling 1/(1+X), tau = 0.03).
-4. **Evaluation** (``cyclecorr.eval``) of the untrained ImageNet features, the identical-view model
-   and the CCL model on cross-scene pairs of the benchmark (object-pose and background changes).
-5. **Report**: ``report.md`` (table, plot, heatmaps, statement of what the numbers show, timings),
-   ``pck.png``, ``heatmap-*.png``, ``configs/*.yaml``, ``eval/results.*``, ``demo.json``.
+1. **Data.** The simulator's paper mode (``cyclecorr.sim.generate_paper``): unordered RGB frames
+   from one fixed top-down camera, the 12 objects shuffled every frame (true masks beside them, for
+   tests only), and a COCO-keypoint test set of other scenes (one image each). Cached under
+   ``cache`` in a folder named by its settings and a hash of them, so a changed setting regenerates
+   and a second run reuses it. A folder counts as complete only with its ``complete.json`` marker
+   (written last, after an atomic rename from a ``.partial`` folder); one without it is removed and
+   rendered again. The **recipe** is then chosen as ``cyclecorr train`` chooses it
+   (``cyclecorr.train.recipe.detect_recipe``): a fixed camera gives masks computed from the frames
+   (into the cache folder) and the ``fixed-camera`` preset under the demo's own settings.
+2. **Identical-view training** (``cyclecorr.train``, ``cpu`` + recipe presets, fewer steps, smaller
+   images), validated by ``fg_to_fg``; it writes the best model, the start included.
+3. **CCL + IV training** (``cycle+identical``) from the model IV wrote (weights only, fresh
+   optimizer) with the paper's loss settings (q = 0.35, variance scaling 1/(1+X), tau = 0.03).
+4. **Evaluation** (``cyclecorr.eval``) on the test set's cross-scene pairs: the ImageNet features,
+   the untrained start (PCA head), and each run's written model and last step.
+5. **Report**: ``report.md`` (table, paired intervals, what each run selected and why, plot,
+   heatmaps, timings), ``pck.png``, ``heatmap-*.png``, ``configs/*.yaml``, ``eval/results.*``,
+   ``demo.json``.
 
 Output folder layout (``conf["out"]``)::
 
     report.md  pck.png  heatmap-<model>-<k>.png  demo.json
     configs/demo.yaml  configs/identical.yaml  configs/ccl.yaml
     eval/results.{json,csv,md} eval/pck.png
-    models/identical/  models/ccl/          training runs (model.safetensors, logs, checkpoints)
+    models/identical/  models/ccl/          training runs (model.safetensors, last.safetensors, validation/, logs)
 """
 
 from cyclecorr.demo.conf import TINY, DemoError, build_conf, default_conf, tiny_conf

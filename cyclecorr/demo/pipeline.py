@@ -163,13 +163,13 @@ def simulate(conf: dict[str, Any], console: Console) -> dict[str, Any]:
     from cyclecorr.sim import generate_paper
     from cyclecorr.sim.writers import paper_assets
 
+    s, seed = conf["sim"], conf["seed"]
+    cache = Path(conf["cache"]) if conf["cache"] else default_cache()
+    _writable(cache, "cache folder")
     try:
         assets = paper_assets(_require_simulator())
     except ValueError as err:  # fewer than the paper mode's 12 objects: the message says what to install
         raise DemoError(str(err)) from None
-    s, seed = conf["sim"], conf["seed"]
-    cache = Path(conf["cache"]) if conf["cache"] else default_cache()
-    _writable(cache, "cache folder")
     names = [a.name for a in assets]
     settings = {"frames": s["train_frames"], "test": s["bench_scenes"], "size": list(s["size"]),
                 "keypoints": s["keypoints"], "seed": seed, "objects": names}
