@@ -88,5 +88,8 @@ def decide(candidate: PointScores | None, kept: PointScores | None, confidence: 
     level = f"{confidence:.0%}"
     if low > 0:
         return Decision(True, gain, low, high, f"gain {gain:+.4f} clears its {level} interval [{low:+.4f}, {high:+.4f}]")
+    if high < 0:
+        return Decision(False, gain, low, high,
+                        f"worse: gain {gain:+.4f}, {level} interval [{low:+.4f}, {high:+.4f}] below zero")
     return Decision(False, gain, low, high,
                     f"gain {gain:+.4f} within the noise ({level} interval [{low:+.4f}, {high:+.4f}])")

@@ -48,6 +48,10 @@ def test_a_gain_within_its_noise_does_not_replace():
     big[:150] = 1.0
     decision = decide(PointScores(big, kept.clusters), kept, 0.95)
     assert decision.replace and decision.low > 0 and "clears" in decision.reason
+    worse = kept.values.copy()
+    worse[np.flatnonzero(worse == 1)[:150]] = 0.0
+    decision = decide(PointScores(worse, kept.clusters), kept, 0.95)
+    assert not decision.replace and decision.high < 0 and decision.reason.startswith("worse")
     # confidence 0: any gain replaces
     assert decide(PointScores(small, kept.clusters), kept, 0.0).replace == bool(small.sum() > kept.values.sum())
 
