@@ -83,6 +83,13 @@ FLAGS = {
 }
 
 
+def scan_training_images(conf: dict):
+    """The one scan of ``data.root`` (``cyclecorr.data.folder.scan_images``)."""
+    from cyclecorr.data.folder import scan_images
+
+    return scan_images(conf["data"]["root"], pattern=conf["data"]["pattern"])
+
+
 def run(args: argparse.Namespace) -> int:
     if args.list:
         from cyclecorr.registry import format_listing
@@ -154,11 +161,20 @@ def run(args: argparse.Namespace) -> int:
         check_run_start(conf, resolve_resume(Path(conf["out"]), resume)[0])
     except ConfigValueError as err:
         raise named(err) from None
-    if args.recipe == "auto" and conf["data"]["kind"] == "unordered" and conf["data"]["root"]:
+    data = conf["data"]
+    scan = None
+    # one scan of the image folder: the camera test, the masks and the dataset use its readable images
+    plain = data["kind"] == "unordered" and data["root"] and data["verify"] and not data["pairs"]
+    if plain and Path(data["root"]).exists():
+        from cyclecorr.train.recipe import is_prepared
+
+        if not (args.recipe == "auto" and is_prepared(data["root"])):  # a prepare output: after the recipe
+            scan = scan_training_images(conf)
+    if args.recipe == "auto" and data["kind"] == "unordered" and data["root"]:
         from cyclecorr.train.recipe import detect_recipe
 
-        recipe = detect_recipe(conf["data"]["root"], conf["out"], conf["data"]["masks"],
-                               long_side=max(conf["data"]["size"]))
+        recipe = detect_recipe(data["root"], conf["out"], data["masks"], long_side=max(data["size"]),
+                               paths=scan.paths if scan is not None else None)
         if recipe is not None:
             # the data's preset goes under the user's own settings: flags and --set still win
             presets += [p for p in recipe.presets if p not in presets]
@@ -166,9 +182,11 @@ def run(args: argparse.Namespace) -> int:
             conf = build()
             if recipe.message:
                 logging.getLogger("cyclecorr.train").info(recipe.message)
+    if plain and scan is None:
+        scan = scan_training_images(conf)
     from cyclecorr.train.run import train
 
-    path = train(conf, resume=resume)
+    path = train(conf, resume=resume, images=scan)
     summary = json.loads((path.parent / "summary.json").read_text())
     print(f"{summary['sentence']}\nmodel written to {path}")
     return 0

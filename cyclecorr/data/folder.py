@@ -10,6 +10,7 @@ import logging
 import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -48,26 +49,45 @@ def read_pair_list(path: str | os.PathLike) -> list[tuple[Path, Path]]:
     return out
 
 
-# PIL modes of single-channel 16-bit PNGs: depth maps, not photos
+# PIL modes of single-channel 16-bit PNGs: depth maps, or 16-bit grayscale photos
 _DEPTH_MODES = ("I;16", "I;16B", "I;16L", "I;16N", "I")
 
 
+def _looks_like_depth(path: Path, source: Path, colour_stems: set[str]) -> bool:
+    """A single-channel 16-bit PNG is taken for an RGB-D depth image when its path says ``depth``
+    or a colour image shares its frame name (``frame-000000.depth.png`` next to
+    ``frame-000000.color.jpg``)."""
+    try:
+        rel = path.relative_to(source) if source.is_dir() else Path(path.name)
+    except ValueError:
+        rel = Path(path.name)
+    return "depth" in str(rel).lower() or path.name.split(".")[0] in colour_stems
+
+
 def _refuse_depth_images(source: Path, paths: Sequence[Path], pattern: str | None) -> None:
-    """``ValueError`` when ``paths`` hold single-channel 16-bit PNGs (the depth images of an
-    RGB-D folder): decoded as photos they would train the network on depth noise. Reads only
-    the PNG headers."""
+    """``ValueError`` when ``paths`` hold the depth images of an RGB-D folder (single-channel 16-bit
+    PNGs named as depth, next to colour frames of the same name, or half the set): decoded as
+    photos they would train the network on depth noise. Other 16-bit grayscale PNGs are photos:
+    read, scaled to 8 bit and repeated to three channels (:func:`cyclecorr.data.images.load_image`).
+    Reads only the PNG headers."""
     from PIL import Image
 
-    depth = []
+    sixteen = []
     for path in paths:
         if path.suffix.lower() != ".png":
             continue
         try:
             with Image.open(path) as img:
                 if img.mode in _DEPTH_MODES:
-                    depth.append(path)
+                    sixteen.append(path)
         except (OSError, ValueError, SyntaxError, Image.DecompressionBombError):
             continue  # unreadable files are the scan's business (skipped and counted)
+    if not sixteen:
+        return
+    others = {p.name.split(".")[0] for p in set(paths) - set(sixteen)}
+    depth = [p for p in sixteen if _looks_like_depth(p, source, others)]
+    if not depth and 2 * len(sixteen) >= len(paths) and len(sixteen) > 1:
+        depth = sixteen
     if depth:
         hint = (f"the pattern {pattern!r} lets them through: narrow it" if pattern else
                 "pass --pattern GLOB for the colour images only (e.g. --pattern '*.color.jpg')")
@@ -76,6 +96,60 @@ def _refuse_depth_images(source: Path, paths: Sequence[Path], pattern: str | Non
             f"e.g. {depth[0].name}): this looks like an RGB-D folder; {hint}, or use --kind rgbd for "
             "supervised RGB-D training"
         )
+    logger.info("%s: %d of %d images are 16-bit grayscale PNGs (e.g. %s): read as 8-bit grey in three channels",
+                source, len(sixteen), len(paths), sixteen[0].name)
+
+
+def _short(path: Path, source: Path) -> str:
+    try:
+        return str(path.relative_to(source)) if source.is_dir() else str(path)
+    except ValueError:
+        return str(path)
+
+
+def report_unreadable(source: Path, total: int, problems: dict[str, str]) -> None:
+    """One warning line: how many of ``total`` images are unreadable, each named with its reason
+    (the first 20; then how many more)."""
+    if not problems:
+        return
+    named = [f"{_short(Path(p), source)} ({reason})" for p, reason in list(problems.items())[:20]]
+    more = f"; and {len(problems) - 20} more" if len(problems) > 20 else ""
+    logger.warning("%d of %d images unreadable in %s, skipped: %s%s", len(problems), total, source,
+                   "; ".join(named), more)
+
+
+@dataclass
+class ImageScan:
+    """The one scan of a training folder (:func:`scan_images`): ``paths`` the readable images,
+    ``skipped`` the unreadable ones (path -> reason), ``total`` how many files were found.
+    The fixed-camera test, the mask computation and the dataset all take ``paths`` from it."""
+
+    source: Path
+    pattern: str | None
+    paths: list[Path]
+    skipped: dict[str, str] = field(default_factory=dict)
+    total: int = 0
+
+
+def scan_images(source: str | os.PathLike, pattern: str | None = None, num_threads: int = 4) -> ImageScan:
+    """Find the images of ``source`` (:func:`~cyclecorr.data.images.find_images`) and decode each
+    once: unreadable files (empty, truncated, not an image, too large to decode safely) are left
+    out and named in one warning line with their count."""
+    source = Path(source)
+    paths = find_images(source, pattern=pattern)
+
+    def check(path: Path) -> str | None:
+        try:
+            load_image(path)
+        except ImageReadError as err:
+            return err.reason
+        return None
+
+    with ThreadPoolExecutor(max_workers=max(1, num_threads)) as pool:
+        problems = list(pool.map(check, paths))
+    skipped = {str(p): why for p, why in zip(paths, problems) if why is not None}
+    report_unreadable(source, len(paths), skipped)
+    return ImageScan(source, pattern, [p for p, why in zip(paths, problems) if why is None], skipped, len(paths))
 
 
 def _prepare_masks_hint(folder: Path) -> str:
@@ -142,6 +216,8 @@ class UnorderedImageDataset(Dataset):
         verify: decode every file up front (:meth:`scan`), dropping unreadable ones.
         max_retries: how many replacement images to try after unreadable files before giving up.
         pattern: only files whose name matches this shell pattern (folders only), e.g. ``"*.color.jpg"``.
+        scanned: the :func:`scan_images` of ``source`` (same pattern): its readable images are the
+            dataset's, its skipped ones count as skipped, and ``verify`` decodes only the masks.
 
     Unreadable files met while loading are skipped: logged as a warning naming the file, added to
     ``dataset.skipped`` (per process; each DataLoader worker keeps its own), and another image
@@ -163,6 +239,7 @@ class UnorderedImageDataset(Dataset):
         verify: bool = False,
         max_retries: int = 10,
         pattern: str | None = None,
+        scanned: ImageScan | None = None,
     ) -> None:
         self.source = Path(source)
         self.size = (int(size[0]), int(size[1]))
@@ -171,7 +248,13 @@ class UnorderedImageDataset(Dataset):
         self.random_crop = random_crop
         self.max_retries = int(max_retries)
         self.skipped: set[str] = set()
-        self.paths: list[Path] = find_images(self.source, pattern=pattern)
+        self._images_checked = False
+        if scanned is not None and Path(scanned.source) == self.source and scanned.pattern == pattern:
+            self.paths: list[Path] = list(scanned.paths)
+            self.skipped.update(scanned.skipped)
+            self._images_checked = True
+        else:
+            self.paths = find_images(self.source, pattern=pattern)
         _refuse_depth_images(self.source, self.paths, pattern)
         self.pairs: list[tuple[int, int]] | None = None
         self.candidates: list[list[int]] | None = None  # per image, the images B may be (set_candidates)
@@ -254,21 +337,20 @@ class UnorderedImageDataset(Dataset):
 
         def check(i: int) -> str | None:
             try:
-                load_image(self.paths[i])
+                if not self._images_checked:  # a scan_images result has decoded them already
+                    load_image(self.paths[i])
                 if self.mask_paths is not None:
                     load_mask(self.mask_paths[i])
             except ImageReadError as err:
-                return str(err)
+                return err.reason if err.path == Path(self.paths[i]) else str(err)
             return None
 
         with ThreadPoolExecutor(max_workers=max(1, num_threads)) as pool:
             problems = list(pool.map(check, range(len(self.paths))))
         bad = [i for i, p in enumerate(problems) if p is not None]
         for i in bad:
-            logger.warning("skipping unreadable image: %s", problems[i])
             self.skipped.add(str(self.paths[i]))
-        if bad:
-            logger.warning("%d of %d images unreadable in %s", len(bad), len(problems), self.source)
+        report_unreadable(self.source, len(problems), {str(self.paths[i]): problems[i] for i in bad})
         self.keep_images([i for i in range(len(self.paths)) if problems[i] is None])
         return len(bad)
 

@@ -62,7 +62,9 @@ def _open(path: Path) -> Image.Image:
             return ImageOps.exif_transpose(img)
     except UnidentifiedImageError:
         raise ImageReadError(path, "not a recognised image format (corrupt or not an image)") from None
-    except (OSError, SyntaxError, ValueError, Image.DecompressionBombError) as err:
+    except Image.DecompressionBombError as err:
+        raise ImageReadError(path, f"too large to decode safely ({err})".split(", could be")[0] + ")") from err
+    except (OSError, SyntaxError, ValueError) as err:
         raise ImageReadError(path, f"corrupt or truncated file ({err})") from err
 
 

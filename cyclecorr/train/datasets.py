@@ -39,13 +39,13 @@ def data_kind_names() -> list[str]:
     return DATA_KINDS.list()
 
 
-def _unordered(conf: dict[str, Any], size: tuple[int, int], length: int):
+def _unordered(conf: dict[str, Any], size: tuple[int, int], length: int, scanned=None):
     from cyclecorr.data.folder import UnorderedImageDataset
 
     d, t = conf["data"], conf["trainer"]
     return UnorderedImageDataset(
         d["root"], size=size, pairs=d["pairs"], length=length, seed=t["seed"], masks=d["masks"], verify=d["verify"],
-        pattern=d["pattern"],
+        pattern=d["pattern"], scanned=scanned,
     )
 
 
@@ -86,10 +86,17 @@ register_data_kind("collage", _collage, True,
                    "object crops with masks pasted into pairs of synthetic scenes (docs/collage.md)")
 
 
-def build_dataset(conf: dict[str, Any]):
-    """The training dataset ``conf["data"]`` describes (``data.kind`` from ``DATA_KINDS``)."""
+def build_dataset(conf: dict[str, Any], images=None):
+    """The training dataset ``conf["data"]`` describes (``data.kind`` from ``DATA_KINDS``).
+
+    ``images``: the :func:`cyclecorr.data.folder.scan_images` of ``data.root`` already made
+    (``cyclecorr train`` scans once, before the fixed-camera test): the unordered dataset takes
+    its readable images instead of scanning again."""
     d, t = conf["data"], conf["trainer"]
     if d["root"] is None:
         raise ValueError("no training data: set data.root (cyclecorr train --data DIR)")
     kind = DATA_KINDS.get(d["kind"])  # an unknown name lists the registered ones
-    return kind.build(conf, tuple(d["size"]), t["batches_per_epoch"] * t["batch_size"])
+    size, length = tuple(d["size"]), t["batches_per_epoch"] * t["batch_size"]
+    if images is not None and d["kind"] == "unordered" and kind.build is _unordered:
+        return _unordered(conf, size, length, scanned=images)
+    return kind.build(conf, size, length)

@@ -56,14 +56,25 @@ def _fixed_camera_line(camera: dict[str, Any], mask_dir: str, why: str) -> str:
             "(--recipe none turns this off)")
 
 
+def is_prepared(root: str | Path) -> bool:
+    """Whether ``root`` is a ``cyclecorr prepare`` output (or its ``images`` folder): its recipe
+    comes from ``prepare.json``, and it trains on the ``images`` folder."""
+    root = Path(root)
+    return root.is_dir() and _prepared(root) is not None
+
+
 def detect_recipe(root: str | Path, out: str | Path, masks: str | None = None,
-                  long_side: int | None = None) -> Recipe | None:
+                  long_side: int | None = None, paths: list[Path] | None = None) -> Recipe | None:
     """The recipe for the unordered images at ``root`` (None: the configured settings are right).
 
     ``masks``: the user's mask folder, if any (kept; the fixed-camera test still decides the preset).
     Masks computed for a plain fixed-camera folder go to ``out/masks`` (reused when present).
     ``long_side``: the training resolution's long side; the camera's motion limit is in descriptor
     cells of it (default: the camera test's own default).
+
+    ``paths``: the readable images of ``root`` (:func:`cyclecorr.data.folder.scan_images`): the
+    camera test and the masks use these; without them every file found is read (an unreadable
+    one is an error).
 
     A folder written by ``cyclecorr prepare --masks always`` gets the fixed-camera recipe with the
     masks it wrote whatever the camera test said: the user overrode the test there.
@@ -100,7 +111,7 @@ def detect_recipe(root: str | Path, out: str | Path, masks: str | None = None,
     from cyclecorr.data.images import find_images
     from cyclecorr.foreground import camera_report
 
-    paths = find_images(root)
+    paths = list(paths) if paths is not None else find_images(root)
     if len(paths) < 3:
         return None
     report = camera_report(paths, **({"long_side": long_side} if long_side else {}))

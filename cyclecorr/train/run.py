@@ -259,6 +259,7 @@ def train(
     resume: str | None = "auto",
     extra_callbacks: list[Callback] | None = None,
     dataset: torch.utils.data.Dataset | None = None,
+    images=None,
 ) -> Path:
     """Train as configured; returns the path of the exported ``model.safetensors``.
 
@@ -271,6 +272,9 @@ def train(
     ends with the weights it would have had; a finished run started with a larger
     ``trainer.max_steps`` continues to the new length), a path resumes from that training
     checkpoint, ``None`` starts anew.
+
+    ``images``: the :func:`cyclecorr.data.folder.scan_images` of ``data.root`` made before (by
+    ``cyclecorr train``): the dataset takes its readable images, no second scan.
     """
     if dataset is None:
         check_loss_matches_data(conf)
@@ -292,7 +296,7 @@ def train(
         )
 
     if dataset is None:
-        dataset = build_dataset(conf)
+        dataset = build_dataset(conf, images=images)
     camera = report_camera(dataset, conf)
     validation = build_validation(conf, dataset, out)  # holds its images out of the dataset
     per_epoch = min(int(t["batches_per_epoch"]), len(dataset) // int(t["batch_size"]))

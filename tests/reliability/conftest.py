@@ -146,6 +146,17 @@ def hostile(tmp_path_factory) -> dict[str, Path]:
     return files
 
 
+@pytest.fixture(scope="session")
+def bomb(tmp_path_factory):
+    """A PNG whose header declares more pixels than PIL decodes (a decompression bomb), 1-bit so
+    that writing it costs little."""
+    folder = tmp_path_factory.mktemp("bomb")
+    path = folder / "bomb.png"
+    side = int((2 * Image.MAX_IMAGE_PIXELS) ** 0.5) + 16
+    Image.new("1", (side, side)).save(path)
+    return path
+
+
 @pytest.fixture
 def cli(capsys):
     """``cli(*argv) -> (exit code, stdout, stderr)``, in-process; fails on any traceback."""

@@ -16,17 +16,6 @@ from PIL import Image
 from test_hostile_inputs import one_error
 
 
-@pytest.fixture(scope="module")
-def bomb(tmp_path_factory):
-    """A PNG whose header declares more pixels than PIL decodes (a decompression bomb), 1-bit so
-    that writing it costs little."""
-    folder = tmp_path_factory.mktemp("bomb")
-    path = folder / "bomb.png"
-    side = int((2 * Image.MAX_IMAGE_PIXELS) ** 0.5) + 16
-    Image.new("1", (side, side)).save(path)
-    return path
-
-
 # ------------------------------------------------------------------------------- OSError
 @pytest.mark.parametrize("error, names", [
     (OSError("could not write the training checkpoint runs/x/checkpoints/last.ckpt"), ["last.ckpt"]),
