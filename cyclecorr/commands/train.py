@@ -158,7 +158,7 @@ def run(args: argparse.Namespace) -> int:
 
     resume = None if args.resume in ("none", "no", "") else args.resume
     try:  # the hardware settings, the run folder and the checkpoint to resume: before the data scan
-        check_run_start(conf, resolve_resume(Path(conf["out"]), resume)[0])
+        check_run_start(conf, resolve_resume(Path(conf["out"]), resume)[0], fresh=resume is None)
     except ConfigValueError as err:
         raise named(err) from None
     data = conf["data"]

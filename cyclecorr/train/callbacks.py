@@ -5,10 +5,14 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 from pathlib import Path
+from typing import Any
 
 import lightning.pytorch as pl
+import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint, TQDMProgressBar
+from lightning.pytorch.plugins.io.torch_plugin import TorchCheckpointIO
 
 from cyclecorr.models import save_model
 
@@ -41,6 +45,28 @@ class CheckedCheckpoint(ModelCheckpoint):
         super()._save_checkpoint(trainer, filepath)
         if trainer.is_global_zero and not Path(filepath).is_file():
             raise OSError(f"could not write the training checkpoint {filepath} (is the folder writable, the disk full?)")
+
+
+class RunFolderCheckpointIO(TorchCheckpointIO):
+    """Training checkpoints written atomically *inside the run folder*: through a hidden
+    ``.NAME.tmp`` beside the file, then renamed. Lightning's own atomic save stages each checkpoint
+    in the system's temporary folder, where a killed run leaves a full-size file nobody removes;
+    here a kill leaves at most ``checkpoints/.NAME.tmp``, which the next start of the run deletes
+    (:func:`cyclecorr.train.resume.remove_partial_files`)."""
+
+    def save_checkpoint(self, checkpoint: dict[str, Any], path, storage_options: Any | None = None) -> None:
+        if storage_options is not None:
+            raise TypeError("storage_options are not supported by cyclecorr's checkpoint writer")
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        try:
+            with open(tmp, "wb") as f:
+                torch.save(checkpoint, f)
+            os.replace(tmp, path)
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
 
 
 class CountSkippedImages(Callback):

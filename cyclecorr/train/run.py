@@ -33,7 +33,13 @@ from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from cyclecorr.losses import LOSSES, needs_correspondences
 from cyclecorr.models.checkpoint import read_training_checkpoint
 from cyclecorr.models.head_init import pca_init_head
-from cyclecorr.train.callbacks import CheckedCheckpoint, CountSkippedImages, ExportModel, StepsProgressBar
+from cyclecorr.train.callbacks import (
+    CheckedCheckpoint,
+    CountSkippedImages,
+    ExportModel,
+    RunFolderCheckpointIO,
+    StepsProgressBar,
+)
 from cyclecorr.train.config import check_option_combinations
 from cyclecorr.train.datasets import DATA_KINDS, build_dataset
 from cyclecorr.train.module import DescriptorTrainer
@@ -220,11 +226,47 @@ def resolve_resume(out: Path, resume: str | None) -> tuple[Path | None, int]:
     return None, 0
 
 
-def check_run_start(conf: dict[str, Any], ckpt_path: Path | None) -> bool:
+def check_validation_folder(conf: dict[str, Any]) -> None:
+    """:class:`~cyclecorr.utils.ConfigValueError` (key ``validation.root``) when the validation
+    folder is the training folder, lies inside it or holds it: its images would be trained on and
+    then scored as held out."""
+    val, data = conf["validation"]["root"], conf["data"]["root"]
+    if not val or not data:
+        return
+    v, d = Path(val).resolve(), Path(data).resolve()
+    if v == d or d in v.parents or v in d.parents:
+        how = "is the training folder (data.root)" if v == d else (
+            "lies inside the training folder (data.root)" if d in v.parents else "holds the training folder (data.root)")
+        raise ConfigValueError(
+            f"config validation.root: {val} {how}: its images would be trained on and scored as held out; "
+            "give a folder of other images, or leave it out to hold out a share of the data (--val-fraction)",
+            "validation.root")
+
+
+def check_fresh_run_folder(out: Path) -> None:
+    """``ValueError`` naming the run folder when a run that starts anew (``--resume none``) would
+    write into the checkpoints of an earlier run there (its ``step=N.ckpt`` would be mixed with the
+    new ones, and ``--resume auto`` would later pick whichever has the highest step)."""
+    ckpt_dir = out / "checkpoints"
+    old = sorted(ckpt_dir.glob("*.ckpt")) if ckpt_dir.is_dir() else []
+    if old:
+        shown = ", ".join(p.name for p in old[:3]) + (", ..." if len(old) > 3 else "")
+        raise ConfigValueError(
+            f"{out} holds the checkpoints of an earlier run ({len(old)} in {ckpt_dir}: {shown}); "
+            "starting anew there (--resume none) would mix them with this run's: give another --out, delete "
+            f"{ckpt_dir} to start anew in this folder, or --resume auto to continue that run", "out")
+
+
+def check_run_start(conf: dict[str, Any], ckpt_path: Path | None, fresh: bool = False) -> bool:
     """The checks that need no data, before the data scan: Lightning's hardware settings, the
-    run folder's ``split.json``, and that the resumed checkpoint or the start model fits. ``False``
-    when that file stores no configuration to compare (its tensors are compared on loading)."""
+    validation folder, the run folder's ``split.json`` (and with ``fresh``, a run started anew on
+    purpose, that it holds no earlier checkpoints), and that the resumed checkpoint or the start
+    model fits. ``False`` when that file stores no configuration to compare (its tensors are
+    compared on loading)."""
     check_trainer_settings(conf)
+    check_validation_folder(conf)
+    if fresh:
+        check_fresh_run_folder(Path(conf["out"]))
     check_split_file(Path(conf["out"]) / "split.json")
     if ckpt_path is not None:
         return check_model_fits(conf, ckpt_path, "resume")
@@ -283,10 +325,10 @@ def train(
     out = Path(conf["out"])
     ckpt_dir = out / "checkpoints"
     pl.seed_everything(t["seed"], workers=True, verbose=False)
-    remove_partial_files(out, ckpt_dir)
+    remove_partial_files(out, ckpt_dir, out / "validation")
 
     ckpt_path, start_step = resolve_resume(out, resume)
-    compared = check_run_start(conf, ckpt_path)
+    compared = check_run_start(conf, ckpt_path, fresh=not resume)
     max_steps = int(t["max_steps"])
     if ckpt_path is not None and max_steps >= 0 and start_step >= max_steps:
         raise ValueError(
@@ -370,6 +412,7 @@ def train(
         callbacks=callbacks,
         enable_progress_bar=bool(t["progress_bar"]),
         enable_model_summary=False,
+        plugins=[RunFolderCheckpointIO()],
     )
     if ckpt_path is not None:
         log.info("resuming from %s (step %d)", ckpt_path, start_step)
@@ -394,7 +437,41 @@ def train(
         if trainer.is_global_zero:
             write_atomic(out / "summary.json", json.dumps(summary, indent=2))
         log.info(summary["sentence"])
+    if trainer.is_global_zero and not (out / "model.safetensors").is_file():
+        restore_missing_model(out)
     return out / "model.safetensors"
+
+
+def restore_missing_model(out: Path) -> Path:
+    """Write ``out/model.safetensors`` again when it went missing (deleted after an earlier start
+    of the run wrote it, and the resumed run found no better model to write): from the copy of the
+    best step that ``validation.save_models`` kept, or from ``last.safetensors`` when the best
+    step is the last. ``FileNotFoundError`` naming the file when neither holds it."""
+    import shutil
+
+    model = out / "model.safetensors"
+    try:
+        summary = json.loads((out / "summary.json").read_text())
+        best, last = int(summary["best"]["step"]), int(summary["last"]["step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        best, last = None, None
+    sources = [out / "validation" / f"step={best}.safetensors"] if best is not None else []
+    if best is not None and best == last:
+        sources.append(out / "last.safetensors")
+    for source in sources:
+        if source.is_file():
+            for suffix in (".safetensors", ".json"):
+                if source.with_suffix(suffix).is_file():
+                    tmp = out / f".model{suffix}.tmp"
+                    shutil.copyfile(source.with_suffix(suffix), tmp)
+                    os.replace(tmp, model.with_suffix(suffix))
+            log.warning("%s was missing (removed after the run wrote it?): written again from %s", model, source)
+            return model
+    step = f" (step {best})" if best is not None else ""
+    raise FileNotFoundError(
+        f"{model} is missing (removed after the run wrote it?) and the best model{step} is stored nowhere else, so "
+        f"it was not written again; the network of the last step is in {out / 'last.safetensors'}; train anew into "
+        "another --out for a best model (--set validation.save_models=true keeps every scored model)")
 
 
 def write_atomic(path: Path, text: str) -> None:

@@ -72,7 +72,7 @@ def split_holdout(count: int, fraction: float, minimum: int, seed: int) -> tuple
 def write_split(path: Path, train: Sequence[str], held_out: Sequence[str], seed: int, source: str) -> None:
     """The split as JSON (``source``, ``seed``, ``train``, ``validation`` file lists)."""
     record = {"source": source, "seed": seed, "train": [str(p) for p in train], "validation": [str(p) for p in held_out]}
-    tmp = path.with_suffix(".tmp")
+    tmp = path.with_name(f".{path.name}.tmp")  # hidden: a new start removes it after a kill
     tmp.write_text(json.dumps(record, indent=1))
     tmp.replace(path)
 
@@ -444,7 +444,7 @@ class Validation(Callback):
         self.validate(trainer, module)
         self.summary = self.make_summary()
         if trainer.is_global_zero:
-            tmp = self.out / "summary.json.tmp"
+            tmp = self.out / ".summary.json.tmp"
             tmp.write_text(json.dumps(self.summary, indent=2))
             tmp.replace(self.out / "summary.json")
         log.info(self.summary["sentence"])
@@ -554,7 +554,18 @@ def _split(dataset, conf: dict[str, Any], out: Path) -> tuple[list[Path], list[P
     paths = [Path(p) for p in dataset.paths]
     split_file = out / "split.json"
     if split_file.is_file():
-        held = {str(p) for p in json.loads(split_file.read_text())["validation"]}
+        try:
+            held = {str(p) for p in json.loads(split_file.read_text())["validation"]}
+        except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as err:
+            raise ValueError(f"{split_file}: cannot read the run's validation split ({err!r:.100}); delete it to "
+                             "split anew") from None
+        known = {str(p) for p in paths} | {str(p) for p in getattr(dataset, "skipped", ())}
+        absent = sorted(held - known)
+        if absent:
+            raise ValueError(
+                f"{split_file}: {len(absent)} of {len(held)} held-out images it names are not in the training data "
+                f"{conf['data']['root']} (e.g. {absent[0]}): the split belongs to other data; delete the file to "
+                "split anew, or give another --out for a new run")
         held_idx = [i for i, p in enumerate(paths) if str(p) in held]
         train_idx = [i for i, p in enumerate(paths) if str(p) not in held]
     else:

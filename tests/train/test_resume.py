@@ -70,9 +70,9 @@ def test_a_finished_run_continues_to_a_larger_length_and_refuses_a_smaller(photo
 
 def test_a_checkpoint_that_is_not_written_is_an_error(photo_set, tmp_path, monkeypatch):
     """Lightning reports a failed checkpoint write only as a log line; the run must stop instead."""
-    from lightning.pytorch.plugins.io.torch_plugin import TorchCheckpointIO
+    from cyclecorr.train.callbacks import RunFolderCheckpointIO
 
-    monkeypatch.setattr(TorchCheckpointIO, "save_checkpoint", lambda self, *a, **k: None)  # the write "fails"
+    monkeypatch.setattr(RunFolderCheckpointIO, "save_checkpoint", lambda self, *a, **k: None)  # the write "fails"
     with pytest.raises(OSError, match="could not write the training checkpoint"):
         train(conf_for(photo_set, tmp_path, "trainer.max_steps=4"), resume=None)
 
