@@ -92,8 +92,10 @@ def _is_video(path: Path) -> bool:
     return path.is_file() and path.suffix.lower() not in IMAGE_EXTENSIONS + (".txt", ".lst")
 
 
-def _video_frames(path: Path, stride: int, decode: Callable[[int], bool]) -> Iterator[_Frame]:
-    """Every ``stride``-th frame of a video; pixels only where ``decode(index)`` (others are only grabbed)."""
+def _video_frames(path: Path, stride: int, decode: Callable[[int], bool],
+                  seen: dict[str, int] | None = None) -> Iterator[_Frame]:
+    """Every ``stride``-th frame of a video; pixels only where ``decode(index)`` (others are only
+    grabbed). ``seen["frames"]``: how many frames the video really held, once read to its end."""
     cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         raise ValueError(f"{path}: cannot open video ({VIDEO_HINT})")
@@ -111,6 +113,8 @@ def _video_frames(path: Path, stride: int, decode: Callable[[int], bool]) -> Ite
                     image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
                 yield _Frame(index, f"frame {index}", image)
             index += 1
+        if seen is not None:
+            seen["frames"] = index
     finally:
         cap.release()
 
@@ -281,8 +285,10 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
         if not opened:
             raise ValueError(f"{source}: cannot open video ({VIDEO_HINT})")
 
+        seen: dict[str, int] = {}
+
         def frames(decode):
-            return _video_frames(source, stride, decode)
+            return _video_frames(source, stride, decode, seen)
     else:
         kind, fps = "folder", 0.0
         paths = find_images(source)
@@ -310,6 +316,11 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
     if not np.isfinite(values).any():
         raise ValueError(f"{source}: none of the {len(indices)} images could be read "
                          f"(first: {sources[0]}: {errors[indices[0]]})")
+    frames_read = seen.get("frames", reported) if kind == "video" else reported
+    if kind == "video" and 0 < frames_read < reported:
+        say(f"warning: {source}: the video ends after {frames_read} of the {reported} frames its header "
+            f"announces (truncated or damaged?); {reported - frames_read} frames are missing, prepared from the "
+            f"{frames_read} read")
     size_counts = Counter(d for d in dims if d is not None)
     main = main_size(size_counts) if size_counts else None
     labels = np.array([d if d is not None else main for d in dims], dtype=object)
@@ -334,7 +345,7 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
         summary = _select_and_write(source, kind, frames, indices, sources, values, thresholds, blurry,
                                     errors, conf, tmp, say, labels)
         summary.update({
-            "input": str(source), "kind": kind, "fps": fps, "frames_reported": reported,
+            "input": str(source), "kind": kind, "fps": fps, "frames_reported": reported, "frames_read": frames_read,
             "settings": {k: v for k, v in conf.items() if k != "overwrite"},
             "sizes": dict(sorted(size_counts.items(), key=lambda kv: -kv[1])),
             "sharpness": {q: round(float(np.nanpercentile(values, p)), 2)
@@ -502,7 +513,9 @@ def _select_and_write(source, kind, frames, indices, sources, values, thresholds
         # the same file size
         camera = camera_report(written, groups=written_labels)
     elif conf["masks"] == "always":
-        raise ValueError(f"{source}: masks need at least 3 kept frames, got {len(written)}")
+        raise ValueError(f"{source}: masks need at least 3 kept frames (the camera test and the background "
+                         f"model), got {len(written)}; keep more frames (lower --blur-threshold or "
+                         "--duplicate-threshold)")
     decision = _masks_decision(conf["masks"], camera, len(written))
     if decision["written"]:
         say(f"computing foreground masks for {len(written)} frames")

@@ -150,6 +150,10 @@ def run(args: argparse.Namespace) -> int:
         from cyclecorr.models.checkpoint import check_weights_file
 
         check_weights_file(conf["init"])
+    if conf["model"].get("weights"):  # the backbone's own weights file: read now, named when broken
+        from cyclecorr.models.weights import load_state_dict_file
+
+        load_state_dict_file(conf["model"]["weights"])
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from cyclecorr.train.callbacks import quiet_lightning
 

@@ -25,7 +25,7 @@ def run(args: argparse.Namespace) -> int:
     check_port(args.port)  # before the model load and the descriptors
     check_device(args.device)
     model = DescriptorModel.load(args.model, device=check_device(args.device))
-    state = ViewerState(model, load_viewer_images(args.images, args.max_side))
+    state = ViewerState(model, load_viewer_images(args.images, args.max_side, min_side=model.stride))
     server = make_server(state, args.port)
     host, port = server.server_address[:2]
     print(f"cyclecorr viewer on http://{host}:{port}/  (Ctrl-C to stop)", flush=True)

@@ -50,29 +50,45 @@ def run(args: argparse.Namespace) -> int:
     from cyclecorr.commands import check_device
     from cyclecorr.data.images import load_image
     from cyclecorr.utils import check_output_dir, check_output_file
+    from cyclecorr.viz.heatmap import figure_path
 
     check_device(args.device)
     # the output first: a bad --out should not cost a model load and a forward pass
     if args.what == "pca":
         check_output_dir(args.out, "output folder (--out)")
     else:
+        args.out = str(figure_path(args.out))  # the file matplotlib really writes (.png added when none)
         check_output_file(args.out, "output file (--out)")
     model = DescriptorModel.load(args.model, device=check_device(args.device))
+
+    def read(path: str):
+        """The image at ``path``, refused with its name when it is smaller than a descriptor cell."""
+        image = load_image(path)
+        if min(image.shape[:2]) < model.stride:
+            raise ValueError(f"{path}: {image.shape[1]}x{image.shape[0]} pixels is smaller than one descriptor cell "
+                             f"({model.stride}x{model.stride} pixels); give a larger image")
+        return image
+
     if args.what == "heatmap":
         from cyclecorr.viz.heatmap import plot_matching_heatmaps
 
-        path = plot_matching_heatmaps(model, load_image(args.reference), args.points, [load_image(t) for t in args.targets], args.out)
+        path = plot_matching_heatmaps(model, read(args.reference), args.points, [read(t) for t in args.targets], args.out)
         print(f"wrote {path}")
     elif args.what == "pca":
+        from collections import Counter
+
         from cyclecorr.viz.pca import fit_pca
 
-        images = [load_image(p) for p in args.images]
+        images = [read(p) for p in args.images]
         descs = [model.describe(img)[0].cpu() for img in images]
         pca = fit_pca(descs)
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        for src, desc in zip(args.images, descs):
-            target = out / f"{Path(src).stem}_pca.png"
+        stems = Counter(Path(src).stem for src in args.images)
+        for k, (src, desc) in enumerate(zip(args.images, descs)):
+            # images of the same name (from different folders) each get their own file
+            name = Path(src).stem + (f"_{k}" if stems[Path(src).stem] > 1 else "")
+            target = out / f"{name}_pca.png"
             Image.fromarray(pca.to_rgb(desc)).save(target)
             print(f"wrote {target}")
     else:
@@ -83,9 +99,10 @@ def run(args: argparse.Namespace) -> int:
 
         from cyclecorr.viz.heatmap import confidence_map
 
-        var = confidence_map(model, load_image(args.image), load_image(args.reference))
+        image = read(args.image)
+        var = confidence_map(model, image, read(args.reference))
         fig, ax = plt.subplots(1, 2, figsize=(9, 3.6))
-        ax[0].imshow(load_image(args.image))
+        ax[0].imshow(image)
         im = ax[1].imshow(var.numpy(), cmap="magma_r")
         fig.colorbar(im, ax=ax[1], label="matching variance (px²), low = confident")
         for a in ax:

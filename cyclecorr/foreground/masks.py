@@ -222,8 +222,10 @@ def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path
         Masks are written whether or not the camera looks fixed; check ``fixed_camera``.
     """
     paths = list_images(images) if isinstance(images, (str, Path)) else [Path(p) for p in images]
-    if not paths:
-        raise ValueError("compute_masks: no images given")
+    if len(paths) < 3:  # as prepare and train say it: the camera test and the median background need 3
+        where = f"{images}: " if isinstance(images, (str, Path)) else ""
+        raise ValueError(f"{where}masks need at least 3 images (the camera test and the background model), "
+                         f"got {len(paths)}" + (f": {', '.join(p.name for p in paths)}" if paths else ""))
     _check_stems(paths)
     clash = next((p for p in paths if re.fullmatch(r"background(_\d+x\d+)?", p.stem)), None)
     if clash is not None:

@@ -303,6 +303,10 @@ def timm_backbone(
     indices = _feature_indices(name, fuse, **timm_kwargs)
     kwargs = dict(features_only=True, out_indices=indices, **timm_kwargs)
     source = None
+    if weights is not None:
+        # read by cyclecorr first: a broken file or a pickle of code is named in cyclecorr's words
+        # (timm's loader would pass on torch's advice to unpickle it with weights_only=False)
+        load_state_dict_file(weights)
     try:
         if weights is not None:
             weights = Path(weights)

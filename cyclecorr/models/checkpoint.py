@@ -56,23 +56,19 @@ def check_finite(path: str | Path, tensors: Mapping[str, Any]) -> None:
                               "(a diverged training run?); use an earlier checkpoint")
 
 
-def read_training_checkpoint(path: str | Path) -> dict[str, Any]:
-    """Load a Lightning training checkpoint (``.ckpt``) safely and check it holds model weights.
-
-    Loads with ``torch.load(weights_only=True)``: tensors and plain containers only, never code.
-    Returns the checkpoint dict. Raises ``FileNotFoundError`` for a missing file and
-    :class:`CheckpointError` (a ``ValueError``) naming the file for an empty, truncated or
-    corrupted file, a pickle holding other objects or code, or one without ``state_dict`` /
-    ``model.*`` tensors.
-    """
+def load_torch_file(path: str | Path, what: str = "torch file") -> Any:
+    """``torch.load(path, weights_only=True)`` on CPU, torch's pickle-protocol warnings silenced,
+    and every failure a :class:`CheckpointError` naming the file in cyclecorr's words (missing:
+    ``FileNotFoundError``): empty, truncated, not a torch file, or a pickle of Python objects or
+    code (never unpickled; torch's own advice to retry with ``weights_only=False`` is not passed on)."""
     path = Path(path)
-    _check_file(path, "training checkpoint")
+    _check_file(path, what)
     try:
         with warnings.catch_warnings():  # torch warns about pickle protocols of foreign files
             warnings.simplefilter("ignore")
             ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except EOFError:
-        raise CheckpointError(path, "ends too early (truncated): not a complete training checkpoint") from None
+        raise CheckpointError(path, f"ends too early (truncated): not a complete {what}") from None
     except RuntimeError as err:  # torch's zip reader: truncated or not a torch file
         first = (str(err).splitlines() or [type(err).__name__])[0].split(". ")[0]
         raise CheckpointError(path, f"is truncated or not a torch checkpoint ({first[:160]})") from None
@@ -91,6 +87,20 @@ def read_training_checkpoint(path: str | Path) -> dict[str, Any]:
             path, f"a weights-only load refuses it ({detail[:120]}): the file is corrupted, not a torch "
             "checkpoint, or a pickle of Python objects (which cyclecorr never unpickles)",
         ) from None
+    return ckpt
+
+
+def read_training_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load a Lightning training checkpoint (``.ckpt``) safely and check it holds model weights.
+
+    Loads with ``torch.load(weights_only=True)``: tensors and plain containers only, never code.
+    Returns the checkpoint dict. Raises ``FileNotFoundError`` for a missing file and
+    :class:`CheckpointError` (a ``ValueError``) naming the file for an empty, truncated or
+    corrupted file, a pickle holding other objects or code, or one without ``state_dict`` /
+    ``model.*`` tensors.
+    """
+    path = Path(path)
+    ckpt = load_torch_file(path, "training checkpoint")
     if not isinstance(ckpt, Mapping) or not isinstance(ckpt.get("state_dict"), Mapping):
         kind = f"keys {sorted(map(str, ckpt))[:8]}" if isinstance(ckpt, Mapping) else type(ckpt).__name__
         raise CheckpointError(path, f"has no 'state_dict' ({kind}): not a cyclecorr training checkpoint")

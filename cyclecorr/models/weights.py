@@ -17,15 +17,17 @@ def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: weights file not found")
-    try:
-        if path.suffix == ".safetensors":
+    if path.suffix != ".safetensors":
+        from cyclecorr.models.checkpoint import load_torch_file
+
+        sd = load_torch_file(path, "weights file")  # a pickle of code: cyclecorr's line, not torch's advice
+    else:
+        try:
             from safetensors.torch import load_file
 
             sd = load_file(str(path), device="cpu")
-        else:
-            sd = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - re-raised with the file name
-        raise ValueError(f"{path}: cannot read weights ({type(e).__name__}: {e})") from e
+        except Exception as e:  # noqa: BLE001 - re-raised with the file name
+            raise ValueError(f"{path}: cannot read weights ({type(e).__name__}: {e})") from e
     for key in ("state_dict", "model"):
         if isinstance(sd, dict) and isinstance(sd.get(key), dict):
             sd = sd[key]

@@ -73,7 +73,7 @@ def plot_matching_heatmaps(
     for ax in axes.flat:
         ax.axis("off")
     fig.tight_layout()
-    path = Path(path)
+    path = figure_path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=100)
     plt.close(fig)
@@ -92,3 +92,10 @@ def confidence_map(model: DescriptorModel, image: Any, reference_image: Any, tem
     dist = match_distribution(queries, ref_coarse, stride=model.stride, temperature=temperature)
     var = dist.var.sum(-1).reshape(1, 1, hh, ww)
     return F.interpolate(var, scale_factor=model.stride, mode="bilinear", align_corners=False)[0, 0, :h, :w].cpu()
+
+
+def figure_path(path: str | Path) -> Path:
+    """The file a figure saved to ``path`` lands in: matplotlib adds ``.png`` to a name without a
+    suffix, so callers name that file, not the one they were given."""
+    path = Path(path)
+    return path if path.suffix else path.with_name(path.name + ".png")

@@ -224,8 +224,9 @@ def make_server(state: ViewerState, port: int = 0, host: str = "127.0.0.1") -> T
         raise ValueError(_bind_message(err, host, port)) from None
 
 
-def load_viewer_images(paths: list[str], max_side: int | None = 640) -> list[np.ndarray]:
-    """Load images for the viewer, downscaled so the longer side is at most ``max_side``."""
+def load_viewer_images(paths: list[str], max_side: int | None = 640, min_side: int = 8) -> list[np.ndarray]:
+    """Load images for the viewer, downscaled so the longer side is at most ``max_side``; an image
+    whose shorter side is then below ``min_side`` (one descriptor cell) is a ``ValueError`` naming it."""
     from cyclecorr.data.images import load_image
 
     out = []
@@ -233,7 +234,12 @@ def load_viewer_images(paths: list[str], max_side: int | None = 640) -> list[np.
         img = load_image(p)
         if max_side and max(img.shape[:2]) > max_side:
             s = max_side / max(img.shape[:2])
-            img = np.asarray(Image.fromarray(img).resize((round(img.shape[1] * s), round(img.shape[0] * s)), Image.BILINEAR))
+            img = np.asarray(Image.fromarray(img).resize((max(1, round(img.shape[1] * s)), max(1, round(img.shape[0] * s))),
+                                                         Image.BILINEAR))
+        if min(img.shape[:2]) < min_side:
+            scaled = f" after scaling to --max-side {max_side}" if max_side and img.shape[:2] != load_image(p).shape[:2] else ""
+            raise ValueError(f"{p}: {img.shape[1]}x{img.shape[0]} pixels{scaled} is smaller than one descriptor cell "
+                             f"({min_side}x{min_side} pixels); give a larger image")
         out.append(img)
     return out
 
