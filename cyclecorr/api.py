@@ -59,6 +59,23 @@ def _checked_float(t: torch.Tensor, name: str) -> torch.Tensor:
     return t.clamp(0.0, 1.0)
 
 
+def _pil_array(image: Any, name: str) -> np.ndarray:
+    """A PIL image as a numpy array: 16-bit grayscale (``I;16*``, and ``I`` within 0-65535) as
+    ``uint16`` and ``F`` as float32, so they are scaled like arrays of those types (PIL's own
+    conversion to RGB clips them at 255, a white image); every other mode through RGB."""
+    if image.mode.startswith("I;16"):
+        return np.asarray(image).astype(np.uint16)
+    if image.mode == "I":
+        arr = np.asarray(image)
+        if arr.size and (int(arr.min()) < 0 or int(arr.max()) > 65535):
+            raise ValueError(f"{name}: a 32-bit integer PIL image (mode 'I') with values in [{int(arr.min())}, "
+                             f"{int(arr.max())}], outside 0-65535; scale it to uint8 or a float array in [0, 1]")
+        return arr.astype(np.uint16)
+    if image.mode == "F":
+        return np.asarray(image, dtype=np.float32)
+    return np.asarray(image.convert("RGB"))
+
+
 def as_image_tensor(image: Any, name: str = "image") -> torch.Tensor:
     """Convert a numpy array, PIL image or tensor to a ``(1, 3, H, W)`` float32 tensor in ``[0, 1]``
     (the rules are in the module docstring)."""
@@ -77,7 +94,7 @@ def as_image_tensor(image: Any, name: str = "image") -> torch.Tensor:
         from PIL import Image
 
         if isinstance(image, Image.Image):
-            image = np.asarray(image.convert("RGB"))
+            image = _pil_array(image, name)
     except ImportError:  # pragma: no cover - PIL is a dependency
         pass
     if not isinstance(image, np.ndarray):
@@ -103,7 +120,9 @@ def check_points(points: Any, size: tuple[int, int], name: str = "reference_poin
     """``points`` as an ``(N, 2)`` float32 tensor of finite (x, y) pixels inside an image of
     ``size`` ``(H, W)``; ``ValueError`` naming ``name`` otherwise."""
     try:
-        pts = torch.as_tensor(np.asarray(points.cpu() if isinstance(points, torch.Tensor) else points, dtype=np.float32))
+        # detached: points that carry gradients (an upstream network's output) are only read here
+        pts = torch.as_tensor(np.asarray(points.detach().cpu() if isinstance(points, torch.Tensor) else points,
+                                         dtype=np.float32))
     except (TypeError, ValueError) as err:
         raise ValueError(f"{name}: expected (N, 2) numbers (x, y), got {type(points).__name__} ({err})") from None
     if pts.ndim != 2 or pts.shape[1] != 2:
@@ -133,6 +152,23 @@ def check_image_list(images: Any, name: str = "target_images") -> list[Any]:
     if single or not hasattr(images, "__iter__"):
         raise TypeError(f"{name}: expected a list of images, got one {type(images).__name__}; wrap it: [image]")
     return list(images)
+
+
+def _positive_number(value: Any, name: str, allow_zero: bool = False) -> float:
+    """``value`` as a float when it is a finite number above 0 (or at least 0); ``ValueError``
+    naming ``name`` otherwise (NaN compares false with everything and would pass a plain test)."""
+    import numbers
+
+    from cyclecorr.utils import check_range
+
+    if isinstance(value, torch.Tensor) and value.numel() == 1:
+        value = value.item()
+    elif isinstance(value, np.ndarray) and value.size == 1:
+        value = value.item()
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise ValueError(f"{name}: expected a number, got {type(value).__name__}")
+    value = float(value)
+    return float(check_range(value, name, low=0.0, low_open=not allow_zero))
 
 
 def _check_size(x: torch.Tensor, stride: int, name: str = "image") -> None:
@@ -221,6 +257,8 @@ class DescriptorModel:
 
         ``images``: one image (any supported type) or a ``(B, 3, H, W)`` tensor."""
         if isinstance(images, torch.Tensor) and images.ndim == 4 and images.shape[0] != 1:
+            if images.shape[0] == 0:
+                raise ValueError(f"images: the batch is empty (shape {tuple(images.shape)}); pass at least one image")
             if images.shape[1] != 3:
                 raise ValueError(f"images: expected a (B, 3, H, W) batch, got {tuple(images.shape)}")
             x = torch.cat([as_image_tensor(img, f"images[{i}]") for i, img in enumerate(images)])
@@ -268,6 +306,9 @@ def track(
         temperature: softmax temperature for the confidence.
         max_variance: points with a larger variance are flagged ``found=False``.
     """
+    temperature = _positive_number(temperature, "temperature")
+    if max_variance is not None:
+        max_variance = _positive_number(max_variance, "max_variance", allow_zero=True)
     ref = as_image_tensor(reference_image, "reference_image")
     _check_size(ref, model.stride, "reference_image")
     target_images = check_image_list(target_images, "target_images")
