@@ -190,9 +190,16 @@ def main(argv=None) -> int:
                         "best_step": best_step, "best_truth": checkpoints[best_step]["truth"],
                         "start_truth": checkpoints.get(0, {}).get("truth"), "checkpoints": checkpoints,
                         "sentence": summary["sentence"]}
-        results[name] = row
-        (a.work / "summary.json").write_text(json.dumps(results, indent=1))
+        # another process may be running other sets into the same folder: keep its rows
+        summary_path = a.work / "summary.json"
+        on_disk = json.loads(summary_path.read_text()) if summary_path.is_file() else {}
+        results = {**on_disk, **results, name: row}
+        tmp = summary_path.with_name(".summary.json.tmp")
+        tmp.write_text(json.dumps(results, indent=1))
+        tmp.replace(summary_path)
         print(f"{name}: done", flush=True)
+    if (a.work / "summary.json").is_file():
+        results = {**json.loads((a.work / "summary.json").read_text()), **results}
     print(report(results))
     (a.work / "table.md").write_text(report(results))
     return 0
