@@ -261,7 +261,7 @@ def test_lite0_weights_argument_and_bad_file(tmp_path):
     with pytest.raises(RuntimeError, match="missing tensors .*: blocks.3.0.conv_dw.weight"):
         create_backbone("efficientnet_lite0", weights=tmp_path / "lite0_broken.pth")
     (tmp_path / "junk.pth").write_bytes(b"not a checkpoint")
-    with pytest.raises(ValueError, match="junk.pth: cannot read weights"):
+    with pytest.raises(ValueError, match=r"junk.pth: .*corrupted, not a torch checkpoint"):
         create_backbone("efficientnet_lite0", weights=tmp_path / "junk.pth")
     backbone = create_backbone("efficientnet_lite0", pretrained=False)
     assert backbone.pretrained_source is None
