@@ -91,6 +91,7 @@ def test_tiny_demo_applies_the_recipe_of_cyclecorr_train(tiny_run):
         assert run["background"]["randomize"] == 0.5 and run["augment"]["affine"]["degrees"] == 180
         assert run["sampling"]["num_points"] == conf["train"]["num_points"]
         assert run["validation"]["save_models"] is True and run["validation"]["confidence"] == 0.95
+        assert run["validation"]["keypoints"] == demo["data"]["val"]  # as train --val-keypoints
     # the true masks are there for tests, never for training
     assert Path(demo["data"]["true_masks"]).is_dir() and "train-masks" not in recipe["masks"]
     assert "fixed camera" in report.read_text()
@@ -100,6 +101,7 @@ def test_tiny_demo_reports_start_written_and_last_with_the_selection(tiny_run):
     conf, report, _ = tiny_run
     text = report.read_text()
     assert "## Validation: what each run kept" in text and "What each run selected and why" in text
+    assert f"{conf['sim']['val_scenes']} labelled validation scenes" in text
     demo = json.loads((report.parent / "demo.json").read_text())
     roles = demo["roles"]
     assert set(roles) == {"baseline", "start", "IV written", "IV last", "CCL + IV written", "CCL + IV last"}
@@ -107,7 +109,8 @@ def test_tiny_demo_reports_start_written_and_last_with_the_selection(tiny_run):
         assert label in demo["metrics"], role
     for name in ("IV", "CCL + IV"):
         summary = demo["validation"][name]
-        assert summary["score"] == "fg_to_fg"  # the recipe's masks: the label-free score that tracks accuracy
+        # the labelled validation scenes (the stand-in for annotated frames) select by PCK@10
+        assert summary["score"] == "pck@10"
         assert [h["step"] for h in summary["history"]][0] == 0
         assert all("decision" in h and "reason" in h["decision"] for h in summary["history"])
         assert summary["sentence"] in text
@@ -166,7 +169,7 @@ def test_second_run_reuses_the_cached_data(tiny_run):
     marker_times = {p: p.stat().st_mtime_ns for p in Path(conf["cache"]).glob("*/" + MARKER)}
     assert len(marker_times) == 1  # the paper-mode folder: training frames and test set
     (folder,) = (p.parent for p in marker_times)
-    assert folder.name.startswith("paper-") and {"train", "train-masks", "test"} <= {p.name for p in folder.iterdir()}
+    assert folder.name.startswith("paper-") and {"train", "train-masks", "test", "val"} <= {p.name for p in folder.iterdir()}
     console, buffer = _console()
     data = simulate(conf, console)
     assert data["reused"] and data["bench"] == folder / "test"
@@ -174,10 +177,31 @@ def test_second_run_reuses_the_cached_data(tiny_run):
     assert {p: p.stat().st_mtime_ns for p in marker_times} == marker_times  # nothing rewritten
 
 
+def test_labelled_validation_scenes_are_never_test_scenes(tiny_run):
+    """The selection sees its own labelled scenes; the test set stays unseen."""
+    import numpy as np
+
+    from cyclecorr.data.images import load_image
+
+    conf, report, _ = tiny_run
+    demo = json.loads((report.parent / "demo.json").read_text())
+    val = Path(demo["data"]["val"])
+    coco = json.loads(val.read_text())
+    assert len(coco["images"]) == conf["sim"]["val_scenes"] and coco["annotations"]
+    test = Path(demo["data"]["bench"])
+
+    def pixels(folder: Path) -> set[bytes]:
+        return {np.ascontiguousarray(load_image(p)).tobytes() for p in sorted((folder / "images").glob("*.png"))}
+
+    assert not pixels(val.parent) & pixels(test)
+    with pytest.raises(DemoError, match="sim.val_scenes must be 0"):
+        simulate({**conf, "sim": {**conf["sim"], "val_scenes": 1}}, _console()[0])
+
+
 def test_changed_setting_gets_its_own_cache_folder():
-    base = {"frames": 6, "test": 4, "size": [96, 128], "keypoints": 10, "seed": 0, "objects": ["a", "b"]}
+    base = {"frames": 6, "test": 4, "size": [96, 128], "keypoints": 10, "seed": 0, "objects": ["a", "b"], "val": 3}
     assert cache_key("paper", base) == cache_key("paper", dict(base))
-    for change in ({"frames": 7}, {"test": 5}, {"size": [96, 96]}, {"keypoints": 5}, {"seed": 1}, {"objects": ["a"]}):
+    for change in ({"frames": 7}, {"test": 5}, {"size": [96, 96]}, {"keypoints": 5}, {"seed": 1}, {"objects": ["a"]}, {"val": 0}):
         assert cache_key("paper", {**base, **change}) != cache_key("paper", base)
 
 

@@ -17,6 +17,10 @@ default_conf: dict[str, Any] = {
         "bench_scenes": 40,  # test scenes, one image each (every pair is a cross-scene pair)
         "size": [240, 320],  # rendered size (H, W) of both; the loader scales to train.size
         "keypoints": 10,  # per object in the test set
+        # labelled validation scenes, rendered like the test set but never in it: the simulator's
+        # stand-in for a few frames annotated with `cyclecorr annotate` (train --val-keypoints);
+        # each run keeps its best model by their PCK@10. 0: label-free validation only.
+        "val_scenes": 8,
     },
     "train": {
         "preset": "cpu",  # under the recipe's presets (fixed-camera for these frames), under the settings below
@@ -48,7 +52,7 @@ default_conf: dict[str, Any] = {
 
 # Tiny: the whole pipeline in well under a minute of CPU (tests, a quick smoke run).
 TINY: dict[str, Any] = {
-    "sim": {"train_frames": 10, "bench_scenes": 4, "size": [96, 128]},
+    "sim": {"train_frames": 10, "bench_scenes": 4, "size": [96, 128], "val_scenes": 3},
     "train": {"size": [64, 96], "steps_identical": 2, "steps_cycle": 2, "batch_size": 2, "num_points": 64,
               "num_workers": 0, "validations": 1},
     "eval": {"max_pairs": 4},

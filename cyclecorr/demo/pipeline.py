@@ -35,6 +35,8 @@ if TYPE_CHECKING:
 
 CACHE_VERSION = 1  # bump when the simulator's output for the same settings changes
 MARKER = "complete.json"  # written last into a finished cache folder
+VAL_DIR = "val"  # the labelled validation scenes inside a cache folder
+VAL_STREAM = 3  # their random stream (the paper mode's test scenes use 2)
 OUT_MARKER = ".cyclecorr-demo"  # identifies a demo report folder (safe to overwrite)
 
 # The paper's CCL settings; the demo checks that the resolved configuration keeps them.
@@ -160,8 +162,9 @@ def simulate(conf: dict[str, Any], console: Console) -> dict[str, Any]:
     foreground masks: for tests, never for training), ``bench`` (the test set: other scenes, one
     image each, COCO keypoints), ``reused`` and the object names.
     """
-    from cyclecorr.sim import generate_paper
-    from cyclecorr.sim.writers import paper_assets
+    from cyclecorr.data import sim_layout
+    from cyclecorr.sim import generate_benchmark, generate_paper
+    from cyclecorr.sim.writers import PAPER_TEST_CONF, paper_assets
 
     s, seed = conf["sim"], conf["seed"]
     cache = Path(conf["cache"]) if conf["cache"] else default_cache()
@@ -171,22 +174,35 @@ def simulate(conf: dict[str, Any], console: Console) -> dict[str, Any]:
     except ValueError as err:  # fewer than the paper mode's 12 objects: the message says what to install
         raise DemoError(str(err)) from None
     names = [a.name for a in assets]
+    val_scenes = int(s["val_scenes"])
+    if val_scenes == 1 or val_scenes < 0:
+        raise DemoError(f"sim.val_scenes must be 0 (label-free validation) or at least 2 (labelled pairs), got {val_scenes}")
     settings = {"frames": s["train_frames"], "test": s["bench_scenes"], "size": list(s["size"]),
-                "keypoints": s["keypoints"], "seed": seed, "objects": names}
+                "keypoints": s["keypoints"], "seed": seed, "objects": names, "val": val_scenes}
 
     def build(folder: Path) -> dict:
         h, w = s["size"]
-        return generate_paper(folder, num=s["train_frames"], test=s["bench_scenes"], seed=seed, assets=assets,
-                              scene_conf={"height": h, "width": w}, num_keypoints=s["keypoints"],
-                              progress=conf["progress"])
+        summary = generate_paper(folder, num=s["train_frames"], test=s["bench_scenes"], seed=seed, assets=assets,
+                                 scene_conf={"height": h, "width": w}, num_keypoints=s["keypoints"],
+                                 progress=conf["progress"])
+        if val_scenes:
+            # the labelled validation scenes: drawn like the test scenes from a stream of their own,
+            # so none of them is a test scene
+            generate_benchmark(folder / VAL_DIR, val_scenes, views=1, seed=seed, assets=paper_assets(assets),
+                               scene_conf={**PAPER_TEST_CONF, "height": h, "width": w},
+                               num_keypoints=s["keypoints"], progress=conf["progress"], stream=VAL_STREAM)
+        return summary
 
     root, reused = cached(cache, "paper", settings, build, console)
     frames = root / "train"
     num = len(list(frames.glob("*.png")))
     if num != s["train_frames"]:  # a marker with missing files: do not train on a damaged set silently
         raise DemoError(f"{frames}: {num} frames but {s['train_frames']} expected; delete {root} to render it again")
+    val = root / VAL_DIR / sim_layout.ANNOTATIONS if val_scenes else None
+    if val is not None and not val.is_file():
+        raise DemoError(f"{val}: the labelled validation scenes are missing; delete {root} to render it again")
     return {"root": root, "train": frames, "true_masks": root / "train-masks", "bench": root / "test",
-            "reused": reused, "objects": names}
+            "val": val, "reused": reused, "objects": names}
 
 
 def choose_recipe(conf: dict[str, Any], data: dict[str, Any], console: Console) -> Recipe | None:
@@ -231,12 +247,14 @@ def recipe_record(conf: dict[str, Any], recipe: Recipe | None) -> dict[str, Any]
 
 
 def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init: Path | None,
-                  recipe: Recipe | None = None) -> dict[str, Any]:
+                  recipe: Recipe | None = None, keypoints: Path | None = None) -> dict[str, Any]:
     """The ``cyclecorr.train`` configuration of one demo run.
 
     As ``cyclecorr train`` layers them: the demo's preset, then the recipe's presets (e.g.
     ``fixed-camera``), then the demo's own settings and ``train.overrides``; the recipe sets
-    ``data.root`` and ``data.masks``.
+    ``data.root`` and ``data.masks``. ``keypoints``: a COCO file of labelled validation scenes
+    (``validation.keypoints``, as ``cyclecorr train --val-keypoints``): the run keeps its best model
+    by their PCK@10.
     """
     from cyclecorr.train.config import build_config
     from cyclecorr.utils import nested, parse_override
@@ -256,6 +274,7 @@ def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init
         "model.head_init": t["head_init"], "model.freeze_batchnorm": t["freeze_batchnorm"],
         "validation.every": every,
         "validation.save_models": True,  # the report evaluates the start too (validation/step=0.safetensors)
+        "validation.keypoints": str(keypoints) if keypoints else None,
     }
     presets = run_presets(conf, recipe)
     if recipe is not None:

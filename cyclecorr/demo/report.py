@@ -21,6 +21,8 @@ if TYPE_CHECKING:
     from cyclecorr.eval.datasets import EvalDataset
     from cyclecorr.eval.matching import EvalResult
 
+LABELLED = ("pck@10", "auc")  # validation scores computed on labelled keypoints (--val-keypoints)
+
 
 # -- heatmaps -----------------------------------------------------------------------------------
 def pick_queries(dataset: EvalDataset, coco: dict[str, Any], count: int, seed: int) -> list[dict[str, Any]]:
@@ -236,7 +238,8 @@ def findings(results: list[EvalResult], heat: list[dict[str, Any]], conf: dict[s
         s = (runs or {}).get(run, {}).get("summary", {})
         seen = ""
         if s.get("score") and s.get("start") is not None and s.get("last"):
-            seen = (f": its label-free {s['score']} score went from {f(s['start'])} at the start to "
+            kind = "" if s["score"] in LABELLED else "label-free "
+            seen = (f": its {kind}{s['score']} score went from {f(s['start'])} at the start to "
                     f"{f(s['last']['value'])} at step {s['last']['step']}, while the test AUC went from "
                     f"{f(key[roles['start']]['auc']['mean'])} (untrained start) to {f(key[roles[a]]['auc']['mean'])}")
         lines.append(f"Training did give a measured gain, {roles[a]} over the untrained start, but {run}'s validation "
@@ -282,7 +285,8 @@ def selection_lines(runs: dict[str, dict[str, Any]]) -> list[str]:
     lines = []
     for name, run in runs.items():
         s = run["summary"]
-        how = (f" by {s['score']} (95% paired interval over the held-out points)" if s.get("confidence")
+        over = "labelled validation keypoints" if s.get("score") in LABELLED else "held-out points"
+        how = (f" by {s['score']} (95% paired interval over the {over})" if s.get("confidence")
                else f" by {s.get('score')}")
         lines.append(f"- **{name}** wrote {s.get('written', 'start')}{how}: {s['sentence']}.")
         if s.get("history"):
@@ -290,10 +294,12 @@ def selection_lines(runs: dict[str, dict[str, Any]]) -> list[str]:
     return lines
 
 
-def validation_lines(runs: dict[str, dict[str, Any]], results: list[EvalResult], roles: dict[str, str]) -> list[str]:
-    """The report's validation section: each run's label-free scores (start, best, last) beside the
+def validation_lines(runs: dict[str, dict[str, Any]], results: list[EvalResult], roles: dict[str, str],
+                     labelled_scenes: int = 0) -> list[str]:
+    """The report's validation section: each run's validation scores (start, best, last) beside the
     true test-set AUC of its start, the model it wrote and its last step, then what each run
-    selected and why."""
+    selected and why. ``labelled_scenes``: how many labelled validation scenes the runs had (0:
+    label-free validation)."""
     from cyclecorr.eval.report import format_number as f
 
     auc = {r.method: r.metrics["keypoints"]["auc"]["mean"] for r in results}
@@ -302,16 +308,24 @@ def validation_lines(runs: dict[str, dict[str, Any]], results: list[EvalResult],
         label = roles.get(role)
         return f(auc[label]) if label in auc else "n/a"
 
+    if labelled_scenes:
+        how = (f"Each training run scored the network at the start and during training on {labelled_scenes} labelled "
+               "validation scenes, rendered like the test set but none of them in it: the simulator's stand-in for "
+               "the few frames a user labels with `cyclecorr annotate` and passes as `--val-keypoints` "
+               "(docs/validation.md). The score is PCK@10 over their cross-scene keypoint pairs; a later model "
+               "replaces the kept one only when its paired gain clears a 95% interval over those keypoints. The "
+               "label-free scores of held-out frames are logged beside it (summary.json).")
+    else:
+        how = ("Each training run held out a share of its frames and scored the network without labels at the start "
+               "and during training (docs/validation.md). With the recipe's foreground masks the score is fg_to_fg "
+               "(the share of foreground points whose nearest match lands on the other image's foreground); a later "
+               "model replaces the kept one only when its paired gain clears a 95% interval.")
     lines = ["## Validation: what each run kept", "",
-             "Each training run held out a share of its frames and scored the network without labels at the start "
-             "and during training (docs/validation.md). With the recipe's foreground masks the score is fg_to_fg "
-             "(the share of foreground points whose nearest match lands on the other image's foreground); a later "
-             "model replaces the kept one only when its paired gain clears a 95% interval. The run writes the kept "
-             "model (model.safetensors), the start included, and its last step (last.safetensors). The test set's "
-             "true AUC, which the runs never saw, shows whether the choice was right. The start of the second run "
-             "is the model the first run wrote.", "",
-             "| run | label-free score | start | best (step) | last (step) | model written | test AUC: start | "
-             "written | last |", "|---|---|---|---|---|---|---|---|---|"]
+             how + " The run writes the kept model (model.safetensors), the start included, and its last step "
+             "(last.safetensors). The test set's true AUC, which the runs never saw, shows whether the choice was "
+             "right. The start of the second run is the model the first run wrote.", "",
+             f"| run | {'validation' if labelled_scenes else 'label-free'} score | start | best (step) | last (step) | "
+             "model written | test AUC: start | written | last |", "|---|---|---|---|---|---|---|---|---|"]
     names = list(runs)
     for k, (name, run) in enumerate(runs.items()):
         s = run["summary"]
@@ -373,6 +387,9 @@ def write_report(conf: dict[str, Any], out: Path, data: dict[str, Any], dataset:
         f"{len(dataset.pairs)} cross-scene pairs, {dataset.num_points} keypoints ({len(dataset.images)} images)",
         f"- objects: {', '.join(data['objects'])}",
     ]
+    if data.get("val"):
+        lines.append(f"- validation: {s['val_scenes']} labelled scenes drawn like the test set, none of them in it, "
+                     f"{reused}: `{data['val']}` (the runs select by their PCK@10; the test set stays unseen)")
     if recipe is not None:
         lines.append(f"- recipe: {recipe['message'] or 'none'}; presets {' + '.join(recipe['presets'])} (under the "
                      f"demo's own settings); masks: `{recipe['masks']}`")

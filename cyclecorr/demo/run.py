@@ -59,14 +59,15 @@ def run_demo(conf: dict[str, Any] | None = None, console: Console | None = None)
         recipe = choose_recipe(conf, data, console)
 
     console.rule(f"[bold]2/5 identical-view training ({t['steps_identical']} steps)")
-    iv_conf = training_conf(conf, "identical", data["train"], out / "models" / "identical", None, recipe)
+    iv_conf = training_conf(conf, "identical", data["train"], out / "models" / "identical", None, recipe,
+                            data["val"])
     with timer.stage("identical-view training"):
         iv = train_model(conf, iv_conf, "identical view", console)
     runs = {"IV": run_record(iv.parent, t["steps_identical"])}
     console.print(f"  IV: {runs['IV']['summary']['sentence']}")
 
     console.rule(f"[bold]3/5 {ccl} training from IV's written model ({t['steps_cycle']} steps)")
-    ccl_conf = training_conf(conf, t["ccl_loss"], data["train"], out / "models" / "ccl", iv, recipe)
+    ccl_conf = training_conf(conf, t["ccl_loss"], data["train"], out / "models" / "ccl", iv, recipe, data["val"])
     with timer.stage("CCL training"):
         ccl_path = train_model(conf, ccl_conf, ccl, console)
     runs[ccl] = run_record(ccl_path.parent, t["steps_cycle"])
@@ -94,7 +95,7 @@ def run_demo(conf: dict[str, Any] | None = None, console: Console | None = None)
     roles = {"baseline": conf["eval"]["baseline"], **{role: label for label, (role, _) in rows.items()}}
     recipe_info = recipe_record(conf, recipe)
     report = write_report(conf, out, data, dataset, results, heat, timer, configs,
-                          validation_lines(runs, results, roles), roles=roles, recipe=recipe_info, runs=runs)
+                          validation_lines(runs, results, roles, conf["sim"]["val_scenes"]), roles=roles, recipe=recipe_info, runs=runs)
     write_summary(out, report, conf, timer, data, results, heat, runs, recipe=recipe_info, roles=roles)
     from cyclecorr.eval.report import rich_table
 
