@@ -56,6 +56,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenes", type=int, default=2, help="multiview: number of scene folders (2)")
     parser.add_argument("--views", type=int, default=3, help="benchmark: views per scene (3)")
     parser.add_argument("--test", type=int, default=80, help="paper: test images, one scene each (80)")
+    parser.add_argument("--val", type=int, default=0,
+                        help="paper: also write this many labelled validation scenes, drawn like the test scenes but "
+                        "never one of them (val/annotations.json, for train --val-keypoints; 0)")
     parser.add_argument(
         "--pairs", type=int, default=0,
         help="paper: also write this many training-frame pairs with ground-truth correspondences from the object "
@@ -137,8 +140,10 @@ def run(args: argparse.Namespace) -> int:
         ]
         if wrong:
             raise ValueError(f"{', '.join(wrong)} only apply to the unordered mode")
-    if args.mode != "paper" and args.pairs:
-        raise ValueError("--pairs only applies to the paper mode")
+    if args.mode != "paper" and (args.pairs or args.val):
+        raise ValueError(f"{'--pairs' if args.pairs else '--val'} only applies to the paper mode")
+    if args.val == 1 or args.val < 0:
+        raise ValueError(f"--val must be 0 or at least 2 (labelled pairs), got {args.val}")
     if args.pairs < 0 or args.pair_points < 1:
         raise ValueError(f"--pairs must be at least 0 and --pair-points at least 1, got {args.pairs}, {args.pair_points}")
     if args.mode == "paper":
@@ -194,8 +199,8 @@ def run(args: argparse.Namespace) -> int:
         frames = num * args.scenes
     elif args.mode == "paper":
         summary = writers.generate_paper(args.out, num, test=args.test, num_keypoints=args.keypoints, pairs=args.pairs,
-                                          pair_points=args.pair_points, **common)
-        frames = num + args.test
+                                          pair_points=args.pair_points, val=args.val, **common)
+        frames = num + args.test + args.val
     else:
         summary = writers.generate_benchmark(
             args.out, num, views=args.views, num_keypoints=args.keypoints, write_masks=not args.no_masks, **common

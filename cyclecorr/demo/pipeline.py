@@ -35,8 +35,6 @@ if TYPE_CHECKING:
 
 CACHE_VERSION = 1  # bump when the simulator's output for the same settings changes
 MARKER = "complete.json"  # written last into a finished cache folder
-VAL_DIR = "val"  # the labelled validation scenes inside a cache folder
-VAL_STREAM = 3  # their random stream (the paper mode's test scenes use 2)
 OUT_MARKER = ".cyclecorr-demo"  # identifies a demo report folder (safe to overwrite)
 
 # The paper's CCL settings; the demo checks that the resolved configuration keeps them.
@@ -163,8 +161,8 @@ def simulate(conf: dict[str, Any], console: Console) -> dict[str, Any]:
     image each, COCO keypoints), ``reused`` and the object names.
     """
     from cyclecorr.data import sim_layout
-    from cyclecorr.sim import generate_benchmark, generate_paper
-    from cyclecorr.sim.writers import PAPER_TEST_CONF, paper_assets
+    from cyclecorr.sim import generate_paper
+    from cyclecorr.sim.writers import PAPER_VAL, paper_assets
 
     s, seed = conf["sim"], conf["seed"]
     cache = Path(conf["cache"]) if conf["cache"] else default_cache()
@@ -182,23 +180,17 @@ def simulate(conf: dict[str, Any], console: Console) -> dict[str, Any]:
 
     def build(folder: Path) -> dict:
         h, w = s["size"]
-        summary = generate_paper(folder, num=s["train_frames"], test=s["bench_scenes"], seed=seed, assets=assets,
-                                 scene_conf={"height": h, "width": w}, num_keypoints=s["keypoints"],
-                                 progress=conf["progress"])
-        if val_scenes:
-            # the labelled validation scenes: drawn like the test scenes from a stream of their own,
-            # so none of them is a test scene
-            generate_benchmark(folder / VAL_DIR, val_scenes, views=1, seed=seed, assets=paper_assets(assets),
-                               scene_conf={**PAPER_TEST_CONF, "height": h, "width": w},
-                               num_keypoints=s["keypoints"], progress=conf["progress"], stream=VAL_STREAM)
-        return summary
+        # val/: the labelled validation scenes, drawn like the test scenes but never one of them
+        return generate_paper(folder, num=s["train_frames"], test=s["bench_scenes"], seed=seed, assets=assets,
+                              scene_conf={"height": h, "width": w}, num_keypoints=s["keypoints"],
+                              progress=conf["progress"], val=val_scenes)
 
     root, reused = cached(cache, "paper", settings, build, console)
     frames = root / "train"
     num = len(list(frames.glob("*.png")))
     if num != s["train_frames"]:  # a marker with missing files: do not train on a damaged set silently
         raise DemoError(f"{frames}: {num} frames but {s['train_frames']} expected; delete {root} to render it again")
-    val = root / VAL_DIR / sim_layout.ANNOTATIONS if val_scenes else None
+    val = root / PAPER_VAL / sim_layout.ANNOTATIONS if val_scenes else None
     if val is not None and not val.is_file():
         raise DemoError(f"{val}: the labelled validation scenes are missing; delete {root} to render it again")
     return {"root": root, "train": frames, "true_masks": root / "train-masks", "bench": root / "test",

@@ -43,6 +43,8 @@ PAPER_NUM_OBJECTS = 12
 PAPER_HEIGHT = 0.55
 PAPER_BOX = (0.30, 0.225)  # m, placement rectangle: the visible table area, a little inside the borders
 PAPER_TRAIN_CONF = {**TOP_DOWN_CONF, "all_objects": True, "object_scale": 1.3, "min_gap": 0.0, "place_box": PAPER_BOX}
+PAPER_VAL = "val"  # generate_paper(val=N): labelled validation scenes, drawn like the test scenes
+PAPER_VAL_STREAM = 3  # their random stream (the test scenes use 2): never a test scene
 # Its test scenes differ in everything but the objects: table and wall textures, light, random subsets
 # of the objects, distractors, overlapping placements (occlusion) and the camera (near top-down,
 # other heights, any rotation about the vertical).
@@ -510,6 +512,7 @@ def generate_paper(
     progress: bool = True,
     pairs: int = 0,
     pair_points: int = 500,
+    val: int = 0,
 ) -> dict:
     """The paper's data regime: an unordered training set from one fixed top-down camera and a
     keypoint test set of other scenes.
@@ -521,9 +524,14 @@ def generate_paper(
     cross-scene pair), each a new scene (``PAPER_TEST_CONF``) with COCO keypoints, half near the
     object boundaries and half inside. ``out/paper.json`` records the counts. ``pairs > 0`` also
     writes ground-truth correspondences between training frames (:func:`write_paper_pairs`).
+    ``val > 0`` also writes ``out/val/``: that many labelled validation scenes drawn like the test
+    scenes from a random stream of their own (none of them is a test scene), for ``train
+    --val-keypoints out/val/annotations.json``: a stand-in for a few annotated frames.
     """
     if num < 2 or test < 2:
         raise ValueError(f"need at least 2 training frames and 2 test images, got num={num}, test={test}")
+    if val == 1 or val < 0:
+        raise ValueError(f"val must be 0 (no validation scenes) or at least 2 (labelled pairs), got {val}")
     out = Path(out)
     objects = paper_assets(assets)
     size = {k: v for k, v in (scene_conf or {}).items() if k in ("width", "height", "hfov")}
@@ -535,6 +543,11 @@ def generate_paper(
         out / "test", test, views=1, seed=seed, assets=objects, scene_conf={**PAPER_TEST_CONF, **size},
         num_keypoints=num_keypoints, progress=progress, stream=2,
     )
+    if val:
+        labelled = generate_benchmark(
+            out / PAPER_VAL, val, views=1, seed=seed, assets=objects, scene_conf={**PAPER_TEST_CONF, **size},
+            num_keypoints=num_keypoints, progress=progress, stream=PAPER_VAL_STREAM,
+        )
     summary = {
         "mode": "paper",
         "objects": [a.name for a in objects],
@@ -548,6 +561,8 @@ def generate_paper(
         "test_annotations": bench["annotations"],
         "test_keypoints_visible": bench["keypoints_visible"],
         "test_contact_sheet": bench["contact_sheet"],
+        **({"val": str(out / PAPER_VAL), "val_images": labelled["images"], "val_annotations": labelled["annotations"]}
+           if val else {}),
         "seed": seed,
         "train_scene": {k: v for k, v in {**PAPER_TRAIN_CONF, **(scene_conf or {})}.items()
                         if k in ("width", "height", "hfov")},

@@ -30,7 +30,7 @@ def _twelve():
 def paper(tmp_path_factory) -> tuple[Path, dict]:
     out = tmp_path_factory.mktemp("paper")
     summary = generate_paper(out, num=4, test=4, seed=3, assets=_twelve(), scene_conf=SMALL, progress=False, pairs=3,
-                             pair_points=200)
+                             pair_points=200, val=3)
     return out, summary
 
 
@@ -94,6 +94,23 @@ def test_paper_test_set_is_other_scenes_with_keypoints(paper):
     assert pairs > 0 and len(dataset.cross_scene().pairs) == pairs  # one view per scene: all cross-scene
 
 
+def test_paper_validation_scenes_are_labelled_and_never_test_scenes(paper):
+    from cyclecorr.eval.datasets.coco import COCOKeypoints
+
+    out, summary = paper
+    val = out / "val" / "annotations.json"
+    coco = json.loads(val.read_text())
+    assert summary["val"] == str(out / "val") and summary["val_annotations"] == len(coco["annotations"]) > 0
+    assert len(coco["images"]) == 3 and len({im["scene_id"] for im in coco["images"]}) == 3
+    assert len(COCOKeypoints(val).pairs) > 0  # what train --val-keypoints reads
+    test = [np.asarray(Image.open(p)) for p in sorted((out / "test" / "images").glob("*.png"))]
+    for path in sorted((out / "val" / "images").glob("*.png")):
+        image = np.asarray(Image.open(path))
+        assert all(image.shape != t.shape or np.abs(image.astype(int) - t).mean() > 5 for t in test)
+    with pytest.raises(ValueError, match="val must be 0"):
+        generate_paper(out / "x", num=2, test=2, val=1, assets=_twelve(), progress=False)
+
+
 def test_cli_paper_mode_refuses_scene_flags(tmp_path):
     from cyclecorr.cli import main
 
@@ -101,6 +118,8 @@ def test_cli_paper_mode_refuses_scene_flags(tmp_path):
     assert main(["sim", "paper", "--out", str(tmp_path / "p"), "--top-down"]) == 1
     assert main(["sim", "unordered", "--out", str(tmp_path / "u"), "--pairs", "3"]) == 1  # paper mode only
     assert main(["sim", "paper", "--out", str(tmp_path / "p"), "--pairs", "-1"]) == 1
+    assert main(["sim", "paper", "--out", str(tmp_path / "p"), "--val", "1"]) == 1
+    assert main(["sim", "unordered", "--out", str(tmp_path / "u"), "--val", "4"]) == 1
     assert not (tmp_path / "u").exists() and not (tmp_path / "p").exists()
 
 
