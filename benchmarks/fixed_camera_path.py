@@ -14,6 +14,9 @@ set with a dark arm-like occluder entering from a side in 80% of the frames and 
 replaced by crops of another size (the camera test must still say fixed; the crops are left out
 of the camera test and get their own masks).
 
+The same two runs are repeated with ``--val-keypoints`` on the set's 8 labelled validation scenes
+(``generate_paper(val=8)``, never test scenes): the path with a few annotated frames.
+
 Reported: whether the recipe ran (the line ``train`` printed), the written checkpoint's true
 PCK@10 beside the best checkpoint's and the start's, per run; and, over all runs and checkpoints,
 the Spearman correlation of each label-free validation score with the true PCK@10 (within runs,
@@ -42,6 +45,8 @@ sys.path.insert(0, str(ROOT))
 
 RESULTS = ROOT / "benchmarks" / "results" / "fixed_camera_path"
 LABEL_FREE = ("cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg", "identical_fg")
+# the README path (label-free selection), then the same with --val-keypoints (labelled selection)
+RUNS = {"iv": "IV", "ccl": "CCL + IV", "iv-l": "IV, --val-keypoints", "ccl-l": "CCL + IV, --val-keypoints"}
 
 
 def occlude(folder: Path, seed: int) -> None:
@@ -69,16 +74,21 @@ def occlude(folder: Path, seed: int) -> None:
 
 
 def make_set(name: str, seed: int, a: argparse.Namespace) -> Path:
-    from cyclecorr.sim import generate_paper
+    from cyclecorr.sim import generate_paper, write_paper_val
 
     folder = a.work / "data" / name
-    if (folder / "done.json").is_file():
-        return folder
-    generate_paper(folder, a.frames, test=a.test, seed=seed, scene_conf={"height": a.render[0], "width": a.render[1]},
-                   progress=False)
-    if name.startswith("occluder"):
-        occlude(folder / "train", seed)
-    (folder / "done.json").write_text(json.dumps({"seed": seed, "frames": a.frames}))
+    settings = {"seed": seed, "frames": a.frames, "test": a.test, "render": list(a.render)}
+    done = folder / "done.json"
+    if not (done.is_file() and {k: v for k, v in json.loads(done.read_text()).items() if k != "val"} == settings):
+        generate_paper(folder, a.frames, test=a.test, seed=seed, scene_conf={"height": a.render[0], "width": a.render[1]},
+                       progress=False)
+        if name.startswith("occluder"):
+            occlude(folder / "train", seed)
+        done.write_text(json.dumps(settings))
+    if json.loads(done.read_text()).get("val") != a.val:  # the labelled validation scenes (also for older sets)
+        write_paper_val(folder, a.val, seed=seed, scene_conf={"height": a.render[0], "width": a.render[1]},
+                        progress=False)
+        done.write_text(json.dumps({**settings, "val": a.val}))
     return folder
 
 
@@ -104,9 +114,15 @@ def train_runs(folder: Path, a: argparse.Namespace, log_lines: list[str]) -> dic
             cli("train", *common, "--loss", "identical", "--set", "model.head_init=pca", "--out", runs / "iv")
         if not (runs / "ccl" / "summary.json").is_file():
             cli("train", *common, "--loss", "cycle+identical", "--init", runs / "iv", "--out", runs / "ccl")
+        # the same path with a few labelled frames: --val-keypoints (the set's validation scenes)
+        labelled = ["--val-keypoints", folder / "val" / "annotations.json"]
+        if not (runs / "iv-l" / "summary.json").is_file():
+            cli("train", *common, *labelled, "--loss", "identical", "--set", "model.head_init=pca", "--out", runs / "iv-l")
+        if not (runs / "ccl-l" / "summary.json").is_file():
+            cli("train", *common, *labelled, "--loss", "cycle+identical", "--init", runs / "iv-l", "--out", runs / "ccl-l")
     finally:
         logging.getLogger("cyclecorr.train").removeHandler(handler)
-    return {"iv": runs / "iv", "ccl": runs / "ccl"}
+    return {key: runs / key for key in RUNS}
 
 
 class _Capture(logging.Handler):
@@ -160,22 +176,25 @@ def main(argv=None) -> int:
     p.add_argument("--size", type=int, nargs=2, default=[120, 160])
     p.add_argument("--steps", type=int, default=80)
     p.add_argument("--every", type=int, default=20)
+    p.add_argument("--val", type=int, default=8, help="labelled validation scenes per set (for --val-keypoints)")
     p.add_argument("--work", type=Path, default=RESULTS)
     a = p.parse_args(argv)
     a.work.mkdir(parents=True, exist_ok=True)
     results = json.loads((a.work / "summary.json").read_text()) if (a.work / "summary.json").is_file() else {}
     for name in a.sets:
-        if name in results:
+        if name in results and all(key in results[name] for key in RUNS):
             continue
         seed = int(name.rsplit("-", 1)[1])
         folder = make_set(name, seed, a)
         lines: list[str] = []
         runs = train_runs(folder, a, lines)
         test_json = folder / "test" / "annotations.json"
-        row: dict[str, Any] = {"recipe": recipe_ran(runs["ccl"]), "recipe_line": next(
+        row: dict[str, Any] = results.get(name) or {"recipe": recipe_ran(runs["ccl"]), "recipe_line": next(
             (m for m in lines if "fixed-camera" in m and "training with" in m), None),
             "prepare": json.loads((a.work / "prep" / name / "prepare.json").read_text())["camera"]}
         for key, run in runs.items():
+            if key in row:
+                continue
             summary = json.loads((run / "summary.json").read_text())
             checkpoints = {}
             for h in summary["history"]:
@@ -211,11 +230,13 @@ def report(results: dict[str, Any]) -> str:
     per_score: dict[str, list[float]] = {s: [] for s in LABEL_FREE}
     pooled: dict[str, tuple[list[float], list[float]]] = {s: ([], []) for s in LABEL_FREE}
     for name, row in results.items():
-        for key in ("iv", "ccl"):
+        for key in RUNS:
+            if key not in row:
+                continue
             r = row[key]
             start = r["start_truth"]["pck@10"] if r["start_truth"] else float("nan")
             lines.append(f"| {name} | {'yes' if row['recipe'] else 'no'} | {row['prepare'].get('shift_cells', float('nan')):.3f} | "
-                         f"{'IV' if key == 'iv' else 'CCL + IV'} | {r['written']} | {r['written_truth']['pck@10']:.3f} | "
+                         f"{RUNS[key]} | {r['written']} | {r['written_truth']['pck@10']:.3f} | "
                          f"{r['best_truth']['pck@10']:.3f} ({r['best_step']}) | {start:.3f} | {r['last_truth']['pck@10']:.3f} |")
             steps = sorted(r["checkpoints"], key=int)
             truth = [r["checkpoints"][s]["truth"]["pck@10"] for s in steps]

@@ -16,6 +16,7 @@ from cyclecorr.sim.writers import (
     generate_unordered,
     object_correspondences,
     write_paper_pairs,
+    write_paper_val,
 )
 
 __all__ = [
@@ -39,6 +40,7 @@ __all__ = [
     "generate_benchmark",
     "generate_paper",
     "write_paper_pairs",
+    "write_paper_val",
     "object_correspondences",
     "contact_sheet",
 ]

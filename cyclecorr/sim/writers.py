@@ -544,10 +544,8 @@ def generate_paper(
         num_keypoints=num_keypoints, progress=progress, stream=2,
     )
     if val:
-        labelled = generate_benchmark(
-            out / PAPER_VAL, val, views=1, seed=seed, assets=objects, scene_conf={**PAPER_TEST_CONF, **size},
-            num_keypoints=num_keypoints, progress=progress, stream=PAPER_VAL_STREAM,
-        )
+        labelled = write_paper_val(out, val, seed=seed, assets=objects, scene_conf=size, num_keypoints=num_keypoints,
+                                   progress=progress)
     summary = {
         "mode": "paper",
         "objects": [a.name for a in objects],
@@ -572,6 +570,28 @@ def generate_paper(
         summary["train_pairs"] = write_paper_pairs(out, pairs, pair_points, seed=seed, assets=assets,
                                                    progress=progress)["index"]
     return summary
+
+
+def write_paper_val(
+    out: str | Path,
+    val: int,
+    seed: int = 0,
+    assets: list[ObjectAsset] | None = None,
+    scene_conf: dict | None = None,
+    num_keypoints: int = 10,
+    progress: bool = True,
+) -> dict:
+    """``out/val/``: ``val`` labelled validation scenes for a paper-mode set (also on a set made
+    before): drawn like its test scenes (``PAPER_TEST_CONF``; ``scene_conf`` may set ``height``,
+    ``width`` and ``hfov``), one view each, with COCO keypoints, from the random stream
+    ``PAPER_VAL_STREAM`` of ``seed``, so that none of them is a test scene. Returns
+    :func:`generate_benchmark`'s summary."""
+    if val < 2:
+        raise ValueError(f"val must be at least 2 (labelled pairs), got {val}")
+    size = {k: v for k, v in (scene_conf or {}).items() if k in ("width", "height", "hfov")}
+    return generate_benchmark(Path(out) / PAPER_VAL, val, views=1, seed=seed, assets=paper_assets(assets),
+                              scene_conf={**PAPER_TEST_CONF, **size}, num_keypoints=num_keypoints,
+                              progress=progress, stream=PAPER_VAL_STREAM)
 
 
 # -- ground truth between the paper-mode training frames ------------------------------------------
