@@ -158,6 +158,39 @@ def true_score(model: Path, test_json: Path, cache: Path) -> dict[str, float]:
     return out
 
 
+def replay_labelled(run: Path, val_json: Path, steps: list[int], cache: Path, confidence: float = 0.95) -> dict[str, Any]:
+    """The run's selection replayed with labelled validation on its saved checkpoints: for each
+    labelled score (``pck@10``, ``auc`` of ``validation.labelled_points``), the step that
+    ``selection.decide`` keeps going through the checkpoints in order, as ``--val-keypoints
+    --set validation.score=NAME`` would have chosen (the selection does not change training)."""
+    import yaml
+
+    from cyclecorr.eval.datasets import load_dataset
+    from cyclecorr.models import load_model
+    from cyclecorr.train.selection import decide
+    from cyclecorr.train.validation import LABELLED_SCORES, labelled_points
+
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    conf = yaml.safe_load((run / "config.yaml").read_text())
+    v = conf["validation"]
+    data = load_dataset("coco", val_json)
+    data.limit_pairs(int(v["max_pairs"]), seed=0)  # as build_validation does
+    resize = v["resize"] or max(conf["data"]["size"])
+    kept: dict[str, Any] = {name: (None, None) for name in LABELLED_SCORES}
+    means: dict[int, dict[str, float]] = {}
+    for step in steps:
+        points = labelled_points(load_model(run / "validation" / f"step={step}.safetensors"), data, resize)
+        means[step] = {name: points[name].mean for name in LABELLED_SCORES}
+        for name in LABELLED_SCORES:
+            if decide(points[name], kept[name][1], confidence).replace:
+                kept[name] = (step, points[name])
+    out = {"kept": {name: kept[name][0] for name in LABELLED_SCORES}, "scores": means}
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    cache.write_text(json.dumps(out))
+    return out
+
+
 def spearman(x: list[float], y: list[float]) -> float:
     from scipy.stats import spearmanr
 
@@ -182,7 +215,7 @@ def main(argv=None) -> int:
     a.work.mkdir(parents=True, exist_ok=True)
     results = json.loads((a.work / "summary.json").read_text()) if (a.work / "summary.json").is_file() else {}
     for name in a.sets:
-        if name in results and all(key in results[name] for key in RUNS):
+        if name in results and all("replay" in results[name].get(key, {}) for key in RUNS):
             continue
         seed = int(name.rsplit("-", 1)[1])
         folder = make_set(name, seed, a)
@@ -193,7 +226,7 @@ def main(argv=None) -> int:
             (m for m in lines if "fixed-camera" in m and "training with" in m), None),
             "prepare": json.loads((a.work / "prep" / name / "prepare.json").read_text())["camera"]}
         for key, run in runs.items():
-            if key in row:
+            if key in row and "replay" in row[key]:
                 continue
             summary = json.loads((run / "summary.json").read_text())
             checkpoints = {}
@@ -205,7 +238,11 @@ def main(argv=None) -> int:
             written = true_score(run / "model.safetensors", test_json, a.work / "eval" / name / key / "written.json")
             last = true_score(run / "last.safetensors", test_json, a.work / "eval" / name / key / "last.json")
             best_step = max(checkpoints, key=lambda s: checkpoints[s]["truth"]["pck@10"])
-            row[key] = {"written": summary["written"], "written_truth": written, "last_truth": last,
+            steps = sorted(int(h["step"]) for h in summary["history"]
+                           if (run / "validation" / f"step={h['step']}.safetensors").is_file())
+            replay = replay_labelled(run, folder / "val" / "annotations.json", steps,
+                                     a.work / "eval" / name / key / "replay.json")
+            row[key] = {"written": summary["written"], "written_truth": written, "last_truth": last, "replay": replay,
                         "best_step": best_step, "best_truth": checkpoints[best_step]["truth"],
                         "start_truth": checkpoints.get(0, {}).get("truth"), "checkpoints": checkpoints,
                         "sentence": summary["sentence"]}
@@ -246,6 +283,25 @@ def report(results: dict[str, Any]) -> str:
                     per_score[s].append(spearman(vals, truth))
                     pooled[s][0].extend(vals)
                     pooled[s][1].extend(truth)
+    lines += ["", "Labelled selection replayed on the same checkpoints (the set's 8 labelled validation scenes, 95% "
+              "paired interval): the step kept and its true test PCK@10 / AUC, beside the start and the best.", "",
+              "| set | run | kept by pck@10 | kept by auc | test PCK@10: start / pck@10-kept / auc-kept / best | "
+              "test AUC: start / pck@10-kept / auc-kept / best |", "|---|---|---|---|---|---|"]
+    for name, row in results.items():
+        for key in RUNS:
+            r = row.get(key)
+            if not r or "replay" not in r:
+                continue
+            truth = {int(k): v["truth"] for k, v in r["checkpoints"].items()}
+            kept = r["replay"]["kept"]
+            best_auc = max(truth.values(), key=lambda t: t["auc"])["auc"]
+
+            def at(metric: str, step, truth=truth) -> str:
+                return f"{truth[int(step)][metric]:.3f}" if step is not None and int(step) in truth else "n/a"
+
+            lines.append(f"| {name} | {RUNS[key]} | {kept['pck@10']} | {kept['auc']} | {at('pck@10', 0)} / "
+                         f"{at('pck@10', kept['pck@10'])} / {at('pck@10', kept['auc'])} / {r['best_truth']['pck@10']:.3f} | "
+                         f"{at('auc', 0)} / {at('auc', kept['pck@10'])} / {at('auc', kept['auc'])} / {best_auc:.3f} |")
     lines += ["", "| label-free score | mean within-run Spearman with true PCK@10 (runs) | pooled Spearman (checkpoints) |",
               "|---|---|---|"]
     for s in LABEL_FREE:
