@@ -116,13 +116,13 @@ def train_runs(folder: Path, a: argparse.Namespace, log_lines: list[str]) -> dic
             cli("train", *common, "--loss", "cycle+identical", "--init", runs / "iv", "--out", runs / "ccl")
         # the same path with a few labelled frames: --val-keypoints (the set's validation scenes)
         labelled = ["--val-keypoints", folder / "val" / "annotations.json"]
-        if not (runs / "iv-l" / "summary.json").is_file():
+        if "iv-l" in a.runs and not (runs / "iv-l" / "summary.json").is_file():
             cli("train", *common, *labelled, "--loss", "identical", "--set", "model.head_init=pca", "--out", runs / "iv-l")
-        if not (runs / "ccl-l" / "summary.json").is_file():
+        if "ccl-l" in a.runs and not (runs / "ccl-l" / "summary.json").is_file():
             cli("train", *common, *labelled, "--loss", "cycle+identical", "--init", runs / "iv-l", "--out", runs / "ccl-l")
     finally:
         logging.getLogger("cyclecorr.train").removeHandler(handler)
-    return {key: runs / key for key in RUNS}
+    return {key: runs / key for key in RUNS if key in a.runs}
 
 
 class _Capture(logging.Handler):
@@ -203,6 +203,7 @@ def spearman(x: list[float], y: list[float]) -> float:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sets", nargs="+", default=["paper-0", "paper-1", "paper-2", "occluder-3", "occluder-4", "paper-5"])
+    p.add_argument("--runs", nargs="+", default=list(RUNS), choices=list(RUNS), help="which runs per set (all)")
     p.add_argument("--frames", type=int, default=150)
     p.add_argument("--test", type=int, default=40)
     p.add_argument("--render", type=int, nargs=2, default=[240, 320])
@@ -215,7 +216,7 @@ def main(argv=None) -> int:
     a.work.mkdir(parents=True, exist_ok=True)
     results = json.loads((a.work / "summary.json").read_text()) if (a.work / "summary.json").is_file() else {}
     for name in a.sets:
-        if name in results and all("replay" in results[name].get(key, {}) for key in RUNS):
+        if name in results and all("replay" in results[name].get(key, {}) for key in a.runs):
             continue
         seed = int(name.rsplit("-", 1)[1])
         folder = make_set(name, seed, a)
