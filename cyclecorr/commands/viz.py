@@ -57,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     if args.what == "pca":
         check_output_dir(args.out, "output folder (--out)")
     else:
+        check_output_file(args.out, "output file (--out)")  # a folder given as the file is refused as given
         args.out = str(figure_path(args.out))  # the file matplotlib really writes (.png added when none)
         check_output_file(args.out, "output file (--out)")
     model = DescriptorModel.load(args.model, device=check_device(args.device))
