@@ -284,6 +284,24 @@ class TrackResult:
     found: torch.Tensor
 
 
+def reference_descriptors(coarse: torch.Tensor, points: torch.Tensor, stride: int) -> torch.Tensor:
+    """Unit descriptors ``(B, N, D)`` at ``points (B, N, 2)`` (pixels) of a stride-``stride`` map
+    ``coarse (B, D, h, w)``: bilinear sampling of the coarse map, equal to the upsampled map's value."""
+    return sample_descriptors(coarse, points.to(coarse.device), stride=stride)
+
+
+@torch.no_grad()
+def match_queries(queries: torch.Tensor, coarse: torch.Tensor, size: tuple[int, int], stride: int,
+                  temperature: float = 0.03) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """All ``queries (B, N, D)`` matched in one target at once: ``best (B, N, 2)`` the nearest
+    neighbour over the full-resolution descriptor image (exact, without building it), ``variance
+    (B, N)`` the summed variance of the softmax distribution on the stride-8 map (pixels^2, the
+    confidence) and ``score (B, N)`` the best match's cosine similarity. ``track`` is this per target."""
+    best, score = argmax_match_coarse_to_fine(queries, coarse, size, stride)
+    dist = match_distribution(queries, coarse, stride=stride, temperature=temperature)
+    return best, dist.var.sum(-1), score
+
+
 def track(
     model: DescriptorModel,
     reference_image: Any,
@@ -316,16 +334,14 @@ def track(
     pts = pts.to(model.device).unsqueeze(0)
     ref_coarse, _ = model.describe_coarse(ref)
     # Bilinear sampling of the stride-8 map equals the upsampled map's value at the point.
-    queries = sample_descriptors(ref_coarse, pts, stride=model.stride)
+    queries = reference_descriptors(ref_coarse, pts, model.stride)
     results = []
     for i, target in enumerate(target_images):  # one forward per target image, never per point
         tgt = as_image_tensor(target, f"target_images[{i}]")
         _check_size(tgt, model.stride, f"target_images[{i}]")
         coarse, size = model.describe_coarse(tgt)
-        # exact nearest neighbour over the full-resolution map without building it
-        best, score = argmax_match_coarse_to_fine(queries, coarse, size, model.stride)
-        dist = match_distribution(queries, coarse, stride=model.stride, temperature=temperature)
-        results.append((best[0], dist.var[0].sum(-1), score[0]))
+        best, variance, score = match_queries(queries, coarse, size, model.stride, temperature)
+        results.append((best[0], variance[0], score[0]))
     if not results:
         empty = torch.zeros(0, pts.shape[1])
         return TrackResult(torch.zeros(0, pts.shape[1], 2), empty, empty, empty.bool())

@@ -173,17 +173,58 @@ def _bind_message(err: OSError, host: str, port: int) -> str:
     return f"cannot serve on {host}:{port}: {err.strerror or err}"
 
 
-def make_server(state: ViewerState, port: int = 0, host: str = "127.0.0.1") -> ThreadingHTTPServer:
-    """An HTTP server for ``state`` bound to localhost (``port=0`` picks a free port).
+class ViewerApp:
+    """The viewer's routes over a :class:`ViewerState` (``/``, ``/image/<i>.png``, ``/match``).
 
-    Requests whose ``Host`` header is not localhost get 403. A port out of range or in use is a
-    ``ValueError``.
+    An app for :func:`make_server` is any object with ``respond(method, path, query, body) ->
+    (status, body, content type)``; ``cyclecorr annotate`` serves its own app through the same server."""
+
+    def __init__(self, state: ViewerState):
+        self.state = state
+        self.page = PAGE.replace("__COUNT__", str(len(state.images))).encode()
+
+    def respond(self, method: str, path: str, query: dict[str, list[str]], body: bytes) -> tuple[int, bytes, str]:
+        if method != "GET":
+            return 405, b"method not allowed", "text/plain"
+        if path == "/":
+            return 200, self.page, "text/html; charset=utf-8"
+        if path.startswith("/image/") and path.endswith(".png"):
+            return image_response(self.state.pngs, path)
+        if path == "/match":
+            result = self.state.match(int(query["src"][0]), float(query["x"][0]), float(query["y"][0]))
+            return 200, json.dumps(result).encode(), "application/json"
+        return 404, b"not found", "text/plain"
+
+
+def image_response(pngs: list[bytes], path: str) -> tuple[int, bytes, str]:
+    """``/image/<i>.png`` from a list of PNG files: digits only (``-1`` would index from the end)."""
+    index = path[len("/image/") : -len(".png")]
+    if not index.isdigit() or int(index) >= len(pngs):
+        return 404, b"no such image", "text/plain"
+    return 200, pngs[int(index)], "image/png"
+
+
+def is_local_origin(value: str | None) -> bool:
+    """Whether an ``Origin`` header is absent or a page of localhost (any port)."""
+    if value is None:
+        return True
+    url = urlparse(value.strip())
+    return url.scheme in ("http", "https") and is_local_host_header(url.netloc)
+
+
+def make_server(state: Any, port: int = 0, host: str = "127.0.0.1") -> ThreadingHTTPServer:
+    """An HTTP server for ``state`` (a :class:`ViewerState`, or an app with ``respond``, see
+    :class:`ViewerApp`) bound to localhost (``port=0`` picks a free port).
+
+    Requests whose ``Host`` header is not localhost get 403. A ``POST`` must come from a page of
+    localhost (``Origin``) with ``Content-Type: application/json`` (a cross-site form or ``fetch``
+    without CORS cannot send that), else 403. A port out of range or in use is a ``ValueError``.
     """
     if host not in ("127.0.0.1", "localhost", "::1"):
         raise ValueError("the viewer serves on localhost only")
     if not 0 <= int(port) <= 65535:
         raise ValueError(f"port {port} is out of range: choose 1-65535, or 0 for any free port")
-    page = PAGE.replace("__COUNT__", str(len(state.images))).encode()
+    app = state if hasattr(state, "respond") else ViewerApp(state)
 
     class Handler(BaseHTTPRequestHandler):
         def log_message(self, *args):  # keep the terminal quiet
@@ -197,26 +238,30 @@ def make_server(state: ViewerState, port: int = 0, host: str = "127.0.0.1") -> T
             self.end_headers()
             self.wfile.write(body)
 
-        def do_GET(self):  # noqa: N802 (http.server's name)
+        def _serve(self, method: str, body: bytes = b"") -> None:
             if not is_local_host_header(self.headers.get("Host")):
                 return self._send(403, b"forbidden: the viewer answers requests for localhost only", "text/plain")
             url = urlparse(self.path)
             try:
-                if url.path == "/":
-                    return self._send(200, page, "text/html; charset=utf-8")
-                if url.path.startswith("/image/") and url.path.endswith(".png"):
-                    index = url.path[len("/image/") : -len(".png")]
-                    # digits only: "-1" would otherwise index from the end
-                    if not index.isdigit() or int(index) >= len(state.pngs):
-                        return self._send(404, b"no such image", "text/plain")
-                    return self._send(200, state.pngs[int(index)], "image/png")
-                if url.path == "/match":
-                    q = parse_qs(url.query)
-                    result = state.match(int(q["src"][0]), float(q["x"][0]), float(q["y"][0]))
-                    return self._send(200, json.dumps(result).encode(), "application/json")
-                return self._send(404, b"not found", "text/plain")
+                return self._send(*app.respond(method, url.path, parse_qs(url.query), body))
             except (KeyError, ValueError, IndexError) as err:
                 return self._send(400, json.dumps({"error": str(err)}).encode(), "application/json")
+
+        def do_GET(self):  # noqa: N802 (http.server's name)
+            self._serve("GET")
+
+        def do_POST(self):  # noqa: N802
+            if not is_local_host_header(self.headers.get("Host")) or not is_local_origin(self.headers.get("Origin")):
+                return self._send(403, b"forbidden: the viewer answers requests for localhost only", "text/plain")
+            if (self.headers.get("Content-Type") or "").split(";")[0].strip().lower() != "application/json":
+                return self._send(403, b"forbidden: POST needs Content-Type: application/json", "text/plain")
+            try:
+                length = int(self.headers.get("Content-Length") or 0)
+            except ValueError:
+                length = -1
+            if not 0 <= length <= 1 << 20:
+                return self._send(400, b"bad Content-Length", "text/plain")
+            self._serve("POST", self.rfile.read(length))
 
     try:
         return ThreadingHTTPServer((host, port), Handler)
@@ -244,4 +289,5 @@ def load_viewer_images(paths: list[str], max_side: int | None = 640, min_side: i
     return out
 
 
-__all__ = ["ViewerState", "check_port", "is_local_host_header", "load_viewer_images", "make_server"]
+__all__ = ["ViewerApp", "ViewerState", "check_port", "image_response", "is_local_host_header", "is_local_origin",
+           "load_viewer_images", "make_server"]
