@@ -20,6 +20,7 @@ COMMANDS = {
     "viz": "cyclecorr.commands.viz",
     "grasp": "cyclecorr.commands.grasp",
     "view": "cyclecorr.commands.view",
+    "annotate": "cyclecorr.commands.annotate",
     "evaluate": "cyclecorr.commands.evaluate",
     "sim": "cyclecorr.commands.sim",
     "demo": "cyclecorr.commands.demo",

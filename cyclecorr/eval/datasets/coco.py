@@ -108,16 +108,7 @@ class COCOKeypoints(EvalDataset):
 
     # -- images --------------------------------------------------------------------------------
     def _resolve(self, file_name: str) -> Path:
-        candidate = Path(file_name)
-        if candidate.is_absolute():
-            return candidate
-        for root in self._roots:
-            if (root / candidate).is_file():
-                return root / candidate
-        for root in self._roots:  # exports often flatten folders: try the bare name as well
-            if (root / candidate.name).is_file():
-                return root / candidate.name
-        return self._roots[0] / candidate
+        return _resolve_in(self._roots, file_name)
 
     def _read_images(self, entries: list) -> dict:
         records = {}
@@ -267,6 +258,32 @@ class COCOKeypoints(EvalDataset):
                     )
                     used.update((source, target))
         self.images = [r for r in self.images if r.id in used]
+
+
+def _resolve_in(roots: list[Path], file_name: str) -> Path:
+    """Where ``file_name`` is: absolute as it is, else below the first root holding it, else the
+    bare name below a root (exports often flatten folders), else below the first root (missing)."""
+    candidate = Path(file_name)
+    if candidate.is_absolute():
+        return candidate
+    for root in roots:
+        if (root / candidate).is_file():
+            return root / candidate
+    for root in roots:
+        if (root / candidate.name).is_file():
+            return root / candidate.name
+    return roots[0] / candidate
+
+
+def labelled_images(path: str | Path, image_root: str | Path | None = None) -> list[tuple[str, Path]]:
+    """``(file_name, path)`` of every image entry of a COCO keypoints file, each ``file_name``
+    resolved as :class:`COCOKeypoints` resolves it (the path may not exist). ``COCOFormatError``
+    for a file that is not COCO keypoints JSON."""
+    json_path = _find_json(Path(path))
+    data = _read_json(json_path)
+    roots = [Path(image_root)] if image_root else _image_roots(json_path)
+    return [(str(e["file_name"]), _resolve_in(roots, str(e["file_name"])))
+            for e in data["images"] if isinstance(e, dict) and "file_name" in e]
 
 
 def _image_roots(path: Path) -> list[Path]:
