@@ -574,7 +574,7 @@ function show(data) {
   const src = '/image/' + S.current + '.png';
   if (img.getAttribute('src') !== src) { img.onload = draw; img.setAttribute('src', src); } else draw();
   document.getElementById('progress').textContent = S.progress + '  (' + S.frames[S.current].name + ')';
-  document.getElementById('saved').textContent = 'saved to ' + S.out;
+  document.getElementById('saved').textContent = 'saved to ' + S.out.split('/').pop();
   const list = document.getElementById('list'); list.innerHTML = '';
   S.points.forEach((p, i) => {
     const d = document.createElement('div'); d.id = 'item' + i; d.className = p.status + (i === selected ? ' selected' : '');
