@@ -18,7 +18,9 @@ image. Matching is hard (argmax over the stride-8 cells), not the training's sof
 * ``*_fg``: ``cycle``, ``mutual``, ``identical`` over A's foreground points only (with masks).
 
 Labelled validation (``validation.keypoints``, COCO keypoints as ``cyclecorr evaluate`` reads them):
-PCK@10 and AUC of :func:`cyclecorr.eval.evaluate` with the network being trained.
+PCK@10 and AUC of :func:`cyclecorr.eval.evaluate` with the network being trained. The labelled
+images are taken out of the training images first (:func:`annotated_images`: by resolved path, and
+by file name for entries that hold only a name) and named in ``split.json`` (``annotated``).
 """
 
 from __future__ import annotations
@@ -69,12 +71,31 @@ def split_holdout(count: int, fraction: float, minimum: int, seed: int) -> tuple
     return [i for i in range(count) if i not in chosen], held
 
 
-def write_split(path: Path, train: Sequence[str], held_out: Sequence[str], seed: int, source: str) -> None:
-    """The split as JSON (``source``, ``seed``, ``train``, ``validation`` file lists)."""
-    record = {"source": source, "seed": seed, "train": [str(p) for p in train], "validation": [str(p) for p in held_out]}
+def write_split(path: Path, train: Sequence[str], held_out: Sequence[str], seed: int, source: str,
+                annotated: Sequence[str] = ()) -> None:
+    """The split as JSON (``source``, ``seed``, ``train``, ``validation`` file lists, and
+    ``annotated``: the training folder's images that the labelled keypoints use, never trained on)."""
+    record = {"source": source, "seed": seed, "train": [str(p) for p in train], "validation": [str(p) for p in held_out],
+              "annotated": [str(p) for p in annotated]}
     tmp = path.with_name(f".{path.name}.tmp")  # hidden: a new start removes it after a kill
     tmp.write_text(json.dumps(record, indent=1))
     tmp.replace(path)
+
+
+def annotated_images(paths: Sequence[str | Path], labels: str | Path) -> list[int]:
+    """Indices of ``paths`` (training images) that the COCO keypoints file ``labels`` labels.
+
+    An image entry matches a training image when its ``file_name``, resolved as the COCO reader
+    resolves it (relative to the file's folder, its ``images/``, ...), is the same file (resolved
+    path, links followed); an entry that holds only a name (``frame-000012.png``, no folder: CVAT
+    and Label Studio exports) also matches every training image of that name, wherever it lies.
+    """
+    from cyclecorr.eval.datasets.coco import labelled_images
+
+    entries = labelled_images(labels)
+    files = {p.resolve() for _, p in entries if p.exists()}
+    names = {Path(name).name for name, _ in entries if len(Path(name).parts) == 1}
+    return [i for i, p in enumerate(paths) if Path(p).name in names or Path(p).resolve() in files]
 
 
 # -- label-free scores -------------------------------------------------------------------------
@@ -523,6 +544,9 @@ def build_validation(conf: dict[str, Any], dataset, out: Path) -> Validation | N
         keypoints.limit_pairs(v["max_pairs"], seed=0)
     held_paths: list[Path] = []
     held_masks: list[Path] | None = None
+    annotated: list[Path] = []
+    if keypoints is not None and conf["data"]["kind"] == "unordered" and hasattr(dataset, "keep_images"):
+        annotated = _take_out_annotated(dataset, v["keypoints"])
     if v["root"]:
         from cyclecorr.data.images import find_images
 
@@ -530,7 +554,11 @@ def build_validation(conf: dict[str, Any], dataset, out: Path) -> Validation | N
         if len(held_paths) < 2:
             raise ValueError(f"validation folder {v['root']}: needs at least 2 images, found {len(held_paths)}")
     elif conf["data"]["kind"] == "unordered" and hasattr(dataset, "keep_images") and v["fraction"] > 0:
-        held_paths, held_masks = _split(dataset, conf, out)
+        held_paths, held_masks = _split(dataset, conf, out, annotated)
+    if annotated and not (out / "split.json").is_file():  # no held-out split: still name them
+        out.mkdir(parents=True, exist_ok=True)
+        write_split(out / "split.json", [str(p) for p in dataset.paths], [], int(conf["trainer"]["seed"]),
+                    str(conf["data"]["root"]), annotated)
     if not held_paths and keypoints is None:
         return None
     triplets = None
@@ -549,7 +577,24 @@ def build_validation(conf: dict[str, Any], dataset, out: Path) -> Validation | N
                       bool(v["save_models"]), held_out=len(held_paths), confidence=float(v["confidence"]))
 
 
-def _split(dataset, conf: dict[str, Any], out: Path) -> tuple[list[Path], list[Path] | None]:
+def _take_out_annotated(dataset, labels: str | Path) -> list[Path]:
+    """Remove the images ``labels`` labels from ``dataset`` (never trained on); their paths."""
+    paths = [Path(p) for p in dataset.paths]
+    taken = set(annotated_images(paths, labels))
+    if not taken:
+        log.info("--val-keypoints %s: none of its images is among the training images", labels)
+        return []
+    if len(paths) - len(taken) < 2:
+        raise ValueError(f"--val-keypoints {labels}: labels {len(taken)} of the {len(paths)} training images; "
+                         "they are never trained on, and fewer than 2 would be left: add images to the training data")
+    dataset.keep_images([i for i in range(len(paths)) if i not in taken])
+    log.info("took the %d labelled images of %s out of the training images (never trained on; named in split.json)",
+             len(taken), labels)
+    return [paths[i] for i in sorted(taken)]
+
+
+def _split(dataset, conf: dict[str, Any], out: Path,
+           annotated: Sequence[Path] = ()) -> tuple[list[Path], list[Path] | None]:
     v = conf["validation"]
     paths = [Path(p) for p in dataset.paths]
     split_file = out / "split.json"
@@ -559,7 +604,8 @@ def _split(dataset, conf: dict[str, Any], out: Path) -> tuple[list[Path], list[P
         except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as err:
             raise ValueError(f"{split_file}: cannot read the run's validation split ({err!r:.100}); delete it to "
                              "split anew") from None
-        known = {str(p) for p in paths} | {str(p) for p in getattr(dataset, "skipped", ())}
+        known = ({str(p) for p in paths} | {str(p) for p in getattr(dataset, "skipped", ())}
+                 | {str(p) for p in annotated})
         absent = sorted(held - known)
         if absent:
             raise ValueError(
@@ -582,6 +628,6 @@ def _split(dataset, conf: dict[str, Any], out: Path) -> tuple[list[Path], list[P
     out.mkdir(parents=True, exist_ok=True)
     if not split_file.is_file():
         write_split(split_file, [paths[i] for i in train_idx], held_paths, int(conf["trainer"]["seed"]),
-                    str(conf["data"]["root"]))
+                    str(conf["data"]["root"]), annotated)
     log.info("held out %d of %d images for validation (never trained on; %s)", len(held_paths), len(paths), split_file)
     return held_paths, held_masks

@@ -352,3 +352,42 @@ def test_a_changed_score_on_resume_rescores_the_kept_model(photo_set, tmp_path, 
     step, value = re.search(r"\(step (\d+)\) by cycle: ([0-9.]+)", line).groups()
     before = next(h for h in summary["history"] if h["step"] == int(step))
     assert float(value) == pytest.approx(before["cycle"], abs=1e-4)
+
+
+def test_labelled_images_are_never_trained_on(photo_set, tmp_path):
+    """A labels file elsewhere names three training images: by a bare name (its copy lies beside
+    the file, as a CVAT export's does), by a relative and by an absolute path. All three are taken
+    out of training and named in split.json; the held-out split comes from the rest."""
+    import os
+    import shutil
+
+    from cyclecorr.train.validation import annotated_images
+
+    class Seen(pl.Callback):
+        paths: set[str] = set()
+
+        def on_train_batch_start(self, trainer, module, batch, batch_idx):
+            self.paths.update(batch["path_a"])
+            self.paths.update(batch["path_b"])
+
+    labels = tmp_path / "labels"
+    (labels / "images").mkdir(parents=True)
+    shutil.copy(photo_set / "astronaut-0.png", labels / "images" / "astronaut-0.png")
+    names = ["astronaut-0.png", os.path.relpath(photo_set / "coffee-1.png", labels), str(photo_set / "chelsea-2.png")]
+    coco = {"images": [{"id": i, "file_name": n} for i, n in enumerate(names)],
+            "annotations": [{"id": i, "image_id": i, "category_id": 1, "keypoints": [20.5, 30.5, 2, 60.5, 40.5, 2]}
+                            for i in range(3)],
+            "categories": [{"id": 1, "name": "object", "keypoints": ["a", "b"]}]}
+    (labels / "labels.json").write_text(json.dumps(coco))
+    expected = {str(photo_set / n) for n in ("astronaut-0.png", "coffee-1.png", "chelsea-2.png")}
+    paths = sorted(photo_set.glob("*.png"))
+    assert {str(paths[i]) for i in annotated_images(paths, labels / "labels.json")} == expected
+
+    seen = Seen()
+    conf = conf_for(photo_set, tmp_path / "run", "trainer.max_steps=2", f"validation.keypoints={labels / 'labels.json'}")
+    train(conf, resume=None, extra_callbacks=[seen])
+    split = json.loads((tmp_path / "run" / "split.json").read_text())
+    assert set(split["annotated"]) == expected
+    assert not set(split["train"]) & expected and not set(split["validation"]) & expected
+    assert len(split["train"]) + len(split["validation"]) == 9
+    assert seen.paths and not seen.paths & expected
