@@ -10,6 +10,9 @@ Reference file (JSON)::
     {"image": "reference.png",                 # relative to the JSON file
      "objects": [{"name": "mug", "points": [[x1, y1], [x2, y2]]}, ...]}
 
+or COCO keypoints (``cyclecorr annotate``'s file): keypoints 1-2, 3-4, ... of each category are
+the axes, on the first image where both points are visible (or the one named; ``axes_from_coco``).
+
 Gripper frame (camera coordinates, OpenCV convention: x right, y down, z forward):
 ``z`` is the approach direction (top-down by default: along the camera's optical axis, i.e.
 the camera looks down on the table), ``y`` the closing direction (the grasp axis, made
@@ -60,8 +63,11 @@ class GraspAxis:
         return out
 
 
-def read_reference(path: str | Path) -> tuple[Path, list[dict[str, Any]]]:
-    """Read a grasp reference JSON: returns the reference image path and its objects."""
+def read_reference(path: str | Path, frame: str | None = None) -> tuple[Path, list[dict[str, Any]]]:
+    """Read a grasp reference JSON: returns the reference image path and its objects.
+
+    The file is the reference format above, or COCO keypoints (``cyclecorr annotate``, CVAT, Label
+    Studio; :func:`axes_from_coco`)."""
     path = Path(path)
     try:
         ref = json.loads(path.read_text())
@@ -69,6 +75,10 @@ def read_reference(path: str | Path) -> tuple[Path, list[dict[str, Any]]]:
         raise FileNotFoundError(f"grasp reference {path} does not exist") from None
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}: not valid JSON ({err})") from None
+    if isinstance(ref, dict) and {"images", "annotations", "categories"} <= set(ref):
+        return axes_from_coco(path, ref, frame)
+    if frame is not None:
+        raise ValueError(f"{path}: --reference-frame needs a COCO keypoints reference")
     if not isinstance(ref, dict) or "image" not in ref or not isinstance(ref.get("objects"), list):
         raise ValueError(f"{path}: expected {{'image': ..., 'objects': [{{'name', 'points'}}, ...]}}")
     for i, obj in enumerate(ref["objects"]):
@@ -77,6 +87,49 @@ def read_reference(path: str | Path) -> tuple[Path, list[dict[str, Any]]]:
             raise ValueError(f"{path}: object {i} ({obj.get('name', '?')}) needs exactly two points [[x1, y1], [x2, y2]]")
         obj.setdefault("name", f"object{i}")
     return (path.parent / ref["image"]), ref["objects"]
+
+
+def axes_from_coco(path: Path, data: dict, frame: str | None = None) -> tuple[Path, list[dict[str, Any]]]:
+    """Grasp axes from COCO keypoints: in each category the keypoints 1-2, 3-4, ... are axes (named
+    after the category when there are several categories and it has exactly two keypoints, else
+    ``first-second`` by keypoint names: ``--names left,right`` of annotate gives ``left-right``), taken
+    where both points are visible (``v = 2``) in the reference image: ``frame`` (a ``file_name``
+    or its bare name), else the first image with a visible axis. Coordinates: the COCO corner
+    origin, 0.5 subtracted (or the file's ``info.pixel_origin``)."""
+    from cyclecorr.eval.datasets.coco import labelled_images
+
+    info = data.get("info") if isinstance(data.get("info"), dict) else {}
+    shift = 0.0 if info.get("pixel_origin") == "center" else 0.5
+    files = dict(zip([e.get("id") for e in data["images"] if isinstance(e, dict) and "file_name" in e],
+                     labelled_images(path)))
+    categories = {c.get("id"): c for c in data["categories"] if isinstance(c, dict)}
+    by_image: dict[Any, list[dict[str, Any]]] = {}
+    for ann in data["annotations"]:
+        if not isinstance(ann, dict) or ann.get("image_id") not in files:
+            continue
+        names = categories.get(ann.get("category_id"), {}).get("keypoints") or []
+        try:
+            kps = np.asarray(ann.get("keypoints", []), dtype=np.float64).reshape(-1, 3)
+        except ValueError:
+            raise ValueError(f"{path}: annotation {ann.get('id')}: 'keypoints' is not x, y, v triples") from None
+        cat = categories.get(ann.get("category_id"), {})
+        for k in range(0, len(kps) - 1, 2):
+            if kps[k, 2] > 1 and kps[k + 1, 2] > 1:
+                label = cat.get("name") if len(kps) == 2 and cat.get("name") and len(categories) > 1 else (
+                    f"{names[k]}-{names[k + 1]}" if len(names) == len(kps) else f"axis{k // 2}")
+                by_image.setdefault(ann["image_id"], []).append(
+                    {"name": str(label), "points": (kps[k : k + 2, :2] - shift).tolist()})
+    chosen = None
+    for image_id, (file_name, _) in files.items():
+        if (frame is None and by_image.get(image_id)) or frame in (file_name, Path(file_name).name):
+            chosen = image_id
+            break
+    if chosen is None:
+        what = f"no image {frame!r}" if frame is not None else "no image with both points of an axis visible"
+        raise ValueError(f"{path}: {what} (COCO keypoints: keypoints 1-2, 3-4, ... of a category are grasp axes)")
+    if not by_image.get(chosen):
+        raise ValueError(f"{path}: {files[chosen][0]} has no axis with both points visible")
+    return files[chosen][1], by_image[chosen]
 
 
 def axis_from_points(points: np.ndarray) -> tuple[np.ndarray, float, float]:

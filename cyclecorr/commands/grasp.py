@@ -13,7 +13,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from cyclecorr.commands import number
 
     p.add_argument("--model", required=True, help=MODEL_PATH_HELP)
-    p.add_argument("--reference", required=True, help="JSON: {image, objects: [{name, points: [[x1,y1],[x2,y2]]}]}")
+    p.add_argument("--reference", required=True,
+                   help="JSON: {image, objects: [{name, points: [[x1,y1],[x2,y2]]}]}, or COCO keypoints "
+                        "(cyclecorr annotate: keypoints 1-2, 3-4, ... of a category are axes)")
+    p.add_argument("--reference-frame", metavar="NAME",
+                   help="with a COCO reference: the image to take the axes from (default: the first with one)")
     p.add_argument("--image", required=True)
     p.add_argument("--depth", help="depth of IMAGE: 16-bit PNG (millimetres) or .npy (metres)")
     p.add_argument("--depth-scale", type=number(float, 0, low_open=True), default=1000.0,
@@ -33,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     check_device(args.device)
     if args.out:  # before the model and the images: a bad --out costs nothing
         check_output_file(args.out, "output file (--out)")
-    ref_path, objects = read_reference(args.reference)
+    ref_path, objects = read_reference(args.reference, args.reference_frame)
     model = DescriptorModel.load(args.model, device=check_device(args.device))
     depth = read_depth(args.depth, args.depth_scale) if args.depth else None
     K = read_intrinsics(args.intrinsics) if args.intrinsics else None

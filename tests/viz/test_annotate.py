@@ -273,3 +273,20 @@ def test_bad_input_is_one_line_naming_the_option(shifted, tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith("cyclecorr annotate: error: ") and err.count("\n") == 1, err
         assert needle in err, err
+
+
+def test_grasp_reads_the_labels_as_axes(patch_model, shifted, tmp_path):
+    from cyclecorr.data.images import load_image
+    from cyclecorr.grasp import predict_grasps, read_reference
+
+    out = tmp_path / "grasp.json"
+    session = AnnotationSession(patch_model, shifted[:2], out, names=["left", "right"])
+    session.act({"op": "place", "frame": 0, "point": 0, "x": 30.0, "y": 20.0})
+    session.act({"op": "place", "frame": 0, "point": 1, "x": 70.0, "y": 50.0})
+    image, objects = read_reference(out)
+    assert image.resolve() == shifted[0].resolve()
+    assert objects == [{"name": "left-right", "points": [[30.0, 20.0], [70.0, 50.0]]}]
+    grasp = predict_grasps(patch_model, load_image(image), objects, load_image(shifted[1]))[0]
+    assert np.allclose(grasp.center, [50.0 + SHIFT[0], 35.0 + SHIFT[1]], atol=1.0)
+    with pytest.raises(ValueError, match="no image 'f9.png'"):
+        read_reference(out, "f9.png")
