@@ -3,7 +3,8 @@
 Data: ``cyclecorr sim benchmark`` scenes, each seen from ``--frames`` views (a recording: one
 scene, the camera moving), with mesh keypoints and their true visibility. Per scene the user
 labels ``--points`` keypoints that are visible in the first view (spread out: farthest-point
-order in the image), through the library the command serves (``AnnotationSession``):
+order in the image), through the library the command serves (``AnnotationSession``; a point's
+query the mean of its labelled descriptors, as the command does, or its first one only):
 
 * frame 1: one click on the true place of each point;
 * every further frame, **with proposals**: a point whose proposal lies within 3 px of the truth is
@@ -60,14 +61,14 @@ def spread(points: list[tuple[tuple[int, int], tuple[float, float]]], count: int
     return [keys[i] for i in chosen]
 
 
-def play(model, frames: list[Path], truth: dict, points: int, out: Path) -> dict:
+def play(model, frames: list[Path], truth: dict, points: int, out: Path, reference: str = "first") -> dict:
     """One scripted session; counts of actions, with and without proposals, and proposal errors."""
     from cyclecorr.viz.annotate import AnnotationSession
 
     first = truth[frames[0].name]
     visible = [(key, (x, y)) for key, (x, y, v) in first.items() if v == 2]
     keys = spread(visible, points)
-    session = AnnotationSession(model, frames, out, names=[f"{c}/{k}" for c, k in keys])
+    session = AnnotationSession(model, frames, out, names=[f"{c}/{k}" for c, k in keys], reference=reference)
     with_p = {"click": 0, "drag": 0, "key": 0, "check": 0}
     without = {"click": 0, "drag": 0, "key": 0, "check": 0}
     errors = []
@@ -127,6 +128,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--model", action="append", default=[], help="a trained model to measure as well")
     parser.add_argument("--out", default="runs/annotate_effort")
+    parser.add_argument("--reference", nargs="+", default=["mean", "first"], choices=["first", "mean"],
+                        help="a point's query: the mean of its labelled descriptors (the command's), or the first")
     args = parser.parse_args()
 
     import torch
@@ -148,9 +151,10 @@ def main() -> None:
     models = [("untrained start (PCA)", start_model(images))]
     models += [(m, DescriptorModel.load(m)) for m in args.model]
     rows = []
-    for label, model in models:
-        results = [play(model, frames, truth, args.points, out / f"labels-{label[:5]}-{scene}.json")
+    for (label, model), reference in [(m, r) for m in models for r in args.reference]:
+        results = [play(model, frames, truth, args.points, out / f"labels-{len(rows)}-{scene}.json", reference)
                    for scene, frames in sorted(scenes.items())]
+        label = f"{label}, query: {reference}"
         errors = np.concatenate([r["errors"] for r in results])
         per = len(results)
         w = {k: sum(r["with"][k] for r in results) / per for k in SECONDS}

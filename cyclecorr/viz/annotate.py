@@ -10,8 +10,10 @@ read):
 * **Proposals.** A point labelled visible on one frame is proposed on every other frame where its
   descriptor matches best (``cyclecorr.api.match_queries``: the argmax of the cosine heatmap over
   the full-resolution descriptor image, all points of a frame in one batched call), with the
-  match's cosine similarity and the spread of its matching distribution as confidence. The
-  reference of a point is the first frame (in annotation order) where it is labelled visible.
+  match's cosine similarity and the spread of its matching distribution as confidence. A point's
+  query is the mean (L2-normalised) of its descriptors on every other frame where it is labelled
+  visible, so each correction improves the next proposals (``reference="first"``: the descriptor
+  on the first such frame only).
   Every frame is described once, when the session starts.
 * **File.** COCO keypoints, corner pixel origin (``info.pixel_origin = "corner"``: the pixel centre
   of the top-left pixel is (0.5, 0.5)), visibility 2 (visible) or 0 (not visible or not labelled),
@@ -194,8 +196,10 @@ class AnnotationSession:
 
     def __init__(self, model: DescriptorModel, frames: Sequence[Path], out: str | Path,
                  names: Sequence[str] = (), data: dict | None = None, max_side: int | None = 640,
-                 temperature: float = 0.03):
-        self.model, self.out, self.temperature = model, Path(out), temperature
+                 temperature: float = 0.03, reference: str = "mean"):
+        if reference not in ("first", "mean"):
+            raise ValueError(f"reference must be 'first' or 'mean', got {reference!r}")
+        self.model, self.out, self.temperature, self.reference = model, Path(out), temperature, reference
         self.frames = [Path(p) for p in frames]
         from cyclecorr.data.images import load_image
 
@@ -313,12 +317,9 @@ class AnnotationSession:
         write_atomic(self.out, json.dumps(self.to_coco(), indent=1))
 
     # -- proposals -------------------------------------------------------------------------------
-    def reference_of(self, j: int, exclude: int | None = None) -> int | None:
-        """The first frame (not ``exclude``) where point ``j`` is labelled visible."""
-        for f, row in enumerate(self.labels):
-            if f != exclude and row[j] is not None and row[j][2] > 0:
-                return f
-        return None
+    def references_of(self, j: int, exclude: int | None = None) -> list[int]:
+        """The frames (not ``exclude``) where point ``j`` is labelled visible, in frame order."""
+        return [f for f, row in enumerate(self.labels) if f != exclude and row[j] is not None and row[j][2] > 0]
 
     def _to_model(self, f: int, xy: Sequence[float]) -> list[float]:
         s = self.scale[f][0]
@@ -334,14 +335,17 @@ class AnnotationSession:
     def proposals(self, f: int) -> dict[int, dict[str, float]]:
         """Point index -> ``{x, y, score, variance}`` for every point not labelled on frame ``f`` that
         is labelled visible on another frame: one batched match of all of them."""
-        todo = [(j, self.reference_of(j, exclude=f)) for j, lab in enumerate(self.labels[f]) if lab is None]
-        todo = [(j, r) for j, r in todo if r is not None]
+        todo = [(j, self.references_of(j, exclude=f)) for j, lab in enumerate(self.labels[f]) if lab is None]
+        todo = [(j, r) for j, r in todo if r]
         if not todo:
             return {}
         queries = []
-        for j, r in todo:
-            point = torch.tensor([[self._to_model(r, self.labels[r][j][:2])]], dtype=torch.float32)
-            queries.append(reference_descriptors(self.coarse[r], point, self.model.stride)[0, 0])
+        for j, refs in todo:
+            found = []
+            for r in refs:
+                point = torch.tensor([[self._to_model(r, self.labels[r][j][:2])]], dtype=torch.float32)
+                found.append(reference_descriptors(self.coarse[r], point, self.model.stride)[0, 0])
+            queries.append(F.normalize(torch.stack(found).mean(0), dim=0) if self.reference == "mean" else found[0])
         q = torch.stack(queries)[None]
         best, variance, score = match_queries(q, self.coarse[f], self.scale[f][1], self.model.stride,
                                               self.temperature)
