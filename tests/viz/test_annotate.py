@@ -290,3 +290,19 @@ def test_grasp_reads_the_labels_as_axes(patch_model, shifted, tmp_path):
     assert np.allclose(grasp.center, [50.0 + SHIFT[0], 35.0 + SHIFT[1]], atol=1.0)
     with pytest.raises(ValueError, match="no image 'f9.png'"):
         read_reference(out, "f9.png")
+
+
+def test_frames_named_in_a_text_file(patch_model, shifted, tmp_path):
+    from cyclecorr.commands.annotate import frames_option
+
+    listing = tmp_path / "frames.txt"
+    listing.write_text(f"# the frames to label\nf2.png\n{shifted[0]}\n")
+    names = frames_option(str(listing))
+    assert names == ["f2.png", str(shifted[0])] and frames_option("5") == 5
+    session = open_session(patch_model, shifted, tmp_path / "l.json", names, ["a"], log=lambda *_: None)
+    assert [p.name for p in session.frames] == ["f0.png", "f2.png"]  # recording order
+    for bad, message in [("0", "at least 1"), (str(tmp_path / "none.txt"), "neither a number")]:
+        with pytest.raises(ValueError, match=message):
+            frames_option(bad)
+    with pytest.raises(ValueError, match="'f9.png' is not one of the images"):
+        open_session(patch_model, shifted, tmp_path / "l2.json", ["f9.png"], ["a"], log=lambda *_: None)
