@@ -224,6 +224,7 @@ class AnnotationSession:
         self.top: dict[str, Any] = {}
         self.image_entries: list[dict] = []
         self.extras: dict[tuple[int, Any], dict] = {}
+        self.identity: dict[Any, dict] = {}  # category -> the track / instance id its annotations carry
         if data is None:
             self.categories = [{"id": 1, "name": DEFAULT_CATEGORY, "supercategory": DEFAULT_CATEGORY,
                                 "keypoints": list(names), "skeleton": []}]
@@ -247,7 +248,11 @@ class AnnotationSession:
         hidden = {tuple(h) for h in own.get("hidden", []) if isinstance(h, list) and len(h) == 2}
         for ann in data["annotations"]:
             f = row[ann["image_id"]]
+            if (f, ann["category_id"]) in self.extras:
+                raise ValueError(f"--out {self.out}: image {self.image_entries[f]['file_name']} has several annotations "
+                                 f"of category {ann['category_id']}; annotate labels one object per category")
             self.extras[(f, ann["category_id"])] = {k: v for k, v in ann.items() if k not in ("keypoints",)}
+            self.identity.setdefault(ann["category_id"], _identity_fields(ann))
             kps = np.asarray(ann["keypoints"], dtype=np.float64).reshape(-1, 3)
             for k, (x, y, v) in enumerate(kps):
                 j = column[(ann["category_id"], k)]
@@ -293,17 +298,21 @@ class AnnotationSession:
                 kps, visible = [], []
                 for lab in labs:
                     if lab is None or lab[2] == 0:
-                        kps += [0.0, 0.0, 0] if lab is None else [round(lab[0] + 0.5, 2), round(lab[1] + 0.5, 2), 0]
+                        kps += [0.0, 0.0, 0]
                     else:
                         kps += [round(lab[0] + 0.5, 2), round(lab[1] + 0.5, 2), 2]
                         visible.append(lab[:2])
                 ann = dict(self.extras.get((f, c["id"]), {}))
-                if "id" not in ann:
-                    ann["id"], next_id = next_id, next_id + 1
-                    self.extras[(f, c["id"])] = {"id": ann["id"]}
+                if "id" not in ann:  # new: the same track id as the category's other annotations
+                    ann = {"id": next_id, **copy.deepcopy(self.identity.get(c["id"], {}))}
+                    next_id += 1
+                    self.extras[(f, c["id"])] = dict(ann)
                 ann.update({"image_id": entry["id"], "category_id": c["id"], "keypoints": kps,
                             "num_keypoints": len(visible), "iscrowd": ann.get("iscrowd", 0)})
-                if visible:
+                if not visible:
+                    ann.pop("bbox", None)
+                    ann.pop("area", None)
+                else:
                     v = np.asarray(visible) + 0.5
                     x0, y0 = v.min(0)
                     bw, bh = v.max(0) - v.min(0)
@@ -472,6 +481,19 @@ class AnnotationSession:
                 raise ValueError("the action must be a JSON object")
             return 200, json.dumps(self.act(action)).encode(), "application/json"
         return 404, b"not found", "text/plain"
+
+
+def _identity_fields(ann: dict) -> dict:
+    """The object identity of a COCO annotation (``track_id`` / ``instance_id``, top level or in
+    ``attributes``, as the COCO reader takes it), for new annotations of the same object."""
+    from cyclecorr.eval.datasets.coco import IDENTITY_KEYS
+
+    out: dict[str, Any] = {k: ann[k] for k in IDENTITY_KEYS if ann.get(k) is not None}
+    attributes = ann.get("attributes") if isinstance(ann.get("attributes"), dict) else {}
+    kept = {k: attributes[k] for k in IDENTITY_KEYS if attributes.get(k) is not None}
+    if kept:
+        out["attributes"] = kept
+    return out
 
 
 def frames_from_labels(data: dict, labels_path: Path, images: Sequence[Path]) -> list[Path]:

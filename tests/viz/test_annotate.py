@@ -155,10 +155,11 @@ def test_a_session_continues_where_it_stopped(patch_model, shifted, tmp_path):
     for f in range(2):
         for j in range(4):
             a, b = first.labels[f][j], again.labels[f][j]
-            assert (a is None) == (b is None) and (a is None or (np.allclose(a[:2], b[:2], atol=0.01) and a[2] == b[2]))
+            assert (a is None) == (b is None) and (a is None or a[2] == b[2])
+            assert a is None or a[2] == 0 or np.allclose(a[:2], b[:2], atol=0.01)
     assert again.labels[1][2][2] == 0  # still marked not visible, not "not labelled"
     assert again.current == 0
-    assert json.loads(out.read_text()) == first.to_coco()  # reopening changes nothing
+    assert json.loads(out.read_text()) == json.loads(json.dumps(first.to_coco()))  # reopening changes nothing
     with pytest.raises(ValueError, match="leave --names out"):
         open_session(patch_model, shifted, out, 8, ["x"], data=read_labels(out), log=lambda *_: None)
 
@@ -306,3 +307,34 @@ def test_frames_named_in_a_text_file(patch_model, shifted, tmp_path):
             frames_option(bad)
     with pytest.raises(ValueError, match="'f9.png' is not one of the images"):
         open_session(patch_model, shifted, tmp_path / "l2.json", ["f9.png"], ["a"], log=lambda *_: None)
+
+
+def test_a_cvat_export_opens_for_correction(patch_model, tmp_path):
+    """CVAT "COCO Keypoints 1.0": annotations/person_keypoints_default.json beside images/default/,
+    a track id in the attributes; IMAGES is the export's image folder."""
+    root = tmp_path / "cvat"
+    (root / "images" / "default").mkdir(parents=True)
+    (root / "annotations").mkdir()
+    a = texture()
+    frames = [root / "images" / "default" / f"frame_{i:06d}.png" for i in range(2)]
+    Image.fromarray(a).save(frames[0])
+    Image.fromarray(np.roll(a, (SHIFT[1], SHIFT[0]), axis=(0, 1))).save(frames[1])
+    export = {
+        "licenses": [{"name": "", "id": 0, "url": ""}], "info": {"contributor": "", "version": ""},
+        "categories": [{"id": 1, "name": "mug", "supercategory": "", "keypoints": ["handle", "rim"], "skeleton": [[1, 2]]}],
+        "images": [{"id": i + 1, "width": 128, "height": 96, "file_name": f.name, "license": 0} for i, f in enumerate(frames)],
+        "annotations": [{"id": 1, "image_id": 1, "category_id": 1, "segmentation": [], "area": 0.0, "bbox": [0, 0, 1, 1],
+                         "iscrowd": 0, "attributes": {"occluded": False, "track_id": 0, "keyframe": True},
+                         "keypoints": [30.5, 20.5, 2, 50.8, 41.2, 2], "num_keypoints": 2}],
+    }
+    out = root / "annotations" / "person_keypoints_default.json"
+    out.write_text(json.dumps(export))
+    session = open_session(patch_model, frames, out, 8, data=read_labels(out), log=lambda *_: None)
+    assert session.frames == frames and session.names == ["handle", "rim"]
+    session.act({"op": "accept", "frame": 1})
+    saved = json.loads(out.read_text())
+    assert saved["licenses"] == export["licenses"] and [e["file_name"] for e in saved["images"]] == [f.name for f in frames]
+    second = next(a for a in saved["annotations"] if a["image_id"] == 2)
+    assert np.allclose(second["keypoints"], [30.5 + 16, 20.5 + 8, 2, 50.8 + 16, 41.2 + 8, 2], atol=1.0)
+    ds = load_dataset("coco", root)  # the export's folder, as evaluate takes it
+    assert [p.object_id for p in ds.pairs] == ["1/track_id=0"] * 2  # one track: the same object, both ways
