@@ -109,8 +109,8 @@ def test_tiny_demo_reports_start_written_and_last_with_the_selection(tiny_run):
         assert label in demo["metrics"], role
     for name in ("IV", "CCL + IV"):
         summary = demo["validation"][name]
-        # the labelled validation scenes (the stand-in for annotated frames) select by PCK@10
-        assert summary["score"] == "pck@10"
+        # the labelled validation scenes (the stand-in for annotated frames) select by AUC
+        assert summary["score"] == "auc"
         assert [h["step"] for h in summary["history"]][0] == 0
         assert all("decision" in h and "reason" in h["decision"] for h in summary["history"])
         assert summary["sentence"] in text

@@ -19,7 +19,7 @@ default_conf: dict[str, Any] = {
         "keypoints": 10,  # per object in the test set
         # labelled validation scenes, rendered like the test set but never in it: the simulator's
         # stand-in for a few frames annotated with `cyclecorr annotate` (train --val-keypoints);
-        # each run keeps its best model by their PCK@10. 0: label-free validation only.
+        # each run keeps its best model by their AUC. 0: label-free validation only.
         "val_scenes": 8,
     },
     "train": {

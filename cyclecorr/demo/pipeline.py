@@ -246,7 +246,7 @@ def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init
     ``fixed-camera``), then the demo's own settings and ``train.overrides``; the recipe sets
     ``data.root`` and ``data.masks``. ``keypoints``: a COCO file of labelled validation scenes
     (``validation.keypoints``, as ``cyclecorr train --val-keypoints``): the run keeps its best model
-    by their PCK@10.
+    by their AUC.
     """
     from cyclecorr.train.config import build_config
     from cyclecorr.utils import nested, parse_override

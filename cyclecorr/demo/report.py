@@ -312,7 +312,7 @@ def validation_lines(runs: dict[str, dict[str, Any]], results: list[EvalResult],
         how = (f"Each training run scored the network at the start and during training on {labelled_scenes} labelled "
                "validation scenes, rendered like the test set but none of them in it: the simulator's stand-in for "
                "the few frames a user labels with `cyclecorr annotate` and passes as `--val-keypoints` "
-               "(docs/validation.md). The score is PCK@10 over their cross-scene keypoint pairs; a later model "
+               "(docs/validation.md). The score is the AUC (over PCK@1..50) of their cross-scene keypoint pairs; a later model "
                "replaces the kept one only when its paired gain clears a 95% interval over those keypoints. The "
                "label-free scores of held-out frames are logged beside it (summary.json).")
     else:
@@ -389,7 +389,7 @@ def write_report(conf: dict[str, Any], out: Path, data: dict[str, Any], dataset:
     ]
     if data.get("val"):
         lines.append(f"- validation: {s['val_scenes']} labelled scenes drawn like the test set, none of them in it, "
-                     f"{reused}: `{data['val']}` (the runs select by their PCK@10; the test set stays unseen)")
+                     f"{reused}: `{data['val']}` (the runs select by their AUC; the test set stays unseen)")
     if recipe is not None:
         lines.append(f"- recipe: {recipe['message'] or 'none'}; presets {' + '.join(recipe['presets'])} (under the "
                      f"demo's own settings); masks: `{recipe['masks']}`")

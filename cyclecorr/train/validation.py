@@ -513,10 +513,12 @@ def _load_held_out(paths: Sequence[Path], masks: Sequence[Path] | None, size: tu
 
 
 def choose_score(conf: dict[str, Any], has_masks: bool, labelled: bool) -> str:
-    """``validation.score``; ``auto``: PCK@10 with keypoints, else the measured label-free default."""
+    """``validation.score``; ``auto``: AUC with keypoints (over PCK@1..50: with a few labelled frames
+    PCK@10 alone is too coarse to see a gain through its interval), else the measured label-free
+    default."""
     name = conf["validation"]["score"]
     if name == "auto":
-        return "pck@10" if labelled else "fg_to_fg" if has_masks else "start"
+        return "auc" if labelled else "fg_to_fg" if has_masks else "start"
     known = LABEL_FREE_SCORES + LABELLED_SCORES + SELECTION_RULES
     if name not in known:
         raise ValueError(f"validation.score must be auto or one of {', '.join(known)}; got {name!r}")

@@ -239,7 +239,7 @@ def shifted_coco(photo_folder: Path, out: Path) -> Path:
     return path
 
 
-def test_val_keypoints_selects_by_pck_and_logs_it(photo_set, photo_folder, tmp_path):
+def test_val_keypoints_selects_by_auc_and_logs_it(photo_set, photo_folder, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     coco = shifted_coco(photo_folder, tmp_path / "coco")
@@ -247,8 +247,8 @@ def test_val_keypoints_selects_by_pck_and_logs_it(photo_set, photo_folder, tmp_p
                     "validation.fraction=0")
     train(conf, resume=None)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert summary["score"] == "pck@10"
-    assert all(0.0 <= h["pck@10"] <= 1.0 and "auc" in h for h in summary["history"])
+    assert summary["score"] == "auc"  # auto with labels: AUC over PCK@1..50
+    assert all(0.0 <= h["pck@10"] <= 1.0 and 0.0 <= h["auc"] <= 1.0 for h in summary["history"])
     assert summary["start"] > 0.5  # ImageNet features find a pure shift
     logged = [float(r["val/pck@10"]) for r in read_metrics(tmp_path / "run") if r.get("val/pck@10")]
     assert logged == pytest.approx([h["pck@10"] for h in summary["history"]])
