@@ -68,6 +68,8 @@ DEFAULT_CONF: dict[str, Any] = {
         "variance_scaling": True,
         "variance_unit": "cells",  # cells | pixels | normalized (docs/method.md, Pitfalls)
         "weight_identical": 0.1,  # lambda of cycle+identical
+        # mean: per point (cycle: per kept point); sum: the paper's sums. cycle+identical divides
+        # the paper's L_cycle + lambda L_identical by the valid points (cyclecorr/losses/combined.py).
         "reduction": "mean",
     },
     "data": {
@@ -220,6 +222,8 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = 
     "loss.quantile": _interval(0, 1, low_open=True),
     "loss.variance_unit": _one_of("cells", "pixels", "normalized"),
     "loss.weight_identical": _interval(0),
+    # per_term_mean: only cycle+identical, the former reduction (cyclecorr/losses/combined.py)
+    "loss.reduction": _one_of("mean", "sum", "per_term_mean"),
     "data.kind": _registered(DATA_KINDS),
     "data.size": ((lambda v: len(v) == 2 and all(in_range(x, MIN_TRAINING_SIDE) for x in v)),
                   f"two positive integers [H, W] of at least {MIN_TRAINING_SIDE} pixels: the losses match points "

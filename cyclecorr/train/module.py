@@ -63,7 +63,10 @@ def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
     if c["name"] in ("identical", "distributional"):
         return identical
     if c["name"] == "cycle+identical":
-        return {"weight_identical": c["weight_identical"], "cycle": cycle, "identical": identical}
+        # One reduction for both terms together, so lambda weighs them as in the paper (losses/combined.py).
+        return {"weight_identical": c["weight_identical"], "reduction": c["reduction"],
+                "cycle": {k: v for k, v in cycle.items() if k != "reduction"},
+                "identical": {k: v for k, v in identical.items() if k != "reduction"}}
     # Another registered loss: the loss settings its default_conf names (an unknown name lists the registered ones).
     defaults = getattr(LOSSES.get(c["name"]), "default_conf", {})
     return {k: c[k] for k in defaults if k in c and k != "name"}

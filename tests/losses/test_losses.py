@@ -150,18 +150,127 @@ def test_switches_turn_off_drop_and_scaling():
     assert math.isclose(dropped.diagnostics["kept_fraction"], 7 / 20, rel_tol=1e-6)
 
 
-def test_combined_is_cycle_plus_lambda_identical():
+def combined_data(n=20, offset=(3.0, 4.0)):
+    """Two images of ``n`` points whose cycle and identical-view errors are all ``|offset|`` (5 px):
+    the target in A^ is the true location moved by ``offset``, and the peaked distributions
+    (tau = 0.03, unique descriptors) predict the true location, with variances ~0 (weights ~1)."""
     a, ahat, b = views()
-    pa = points_in_overlap()
-    data = {"desc_a": a, "desc_b": b, "desc_ahat": ahat, "points_a": pa, "points_ahat": shift_px(pa, 0, 2),
-            "valid": torch.ones(pa.shape[:2], dtype=torch.bool)}
+    pa = points_in_overlap(n=n)
+    return {"desc_a": a, "desc_b": b, "desc_ahat": ahat, "points_a": pa,
+            "points_ahat": shift_px(pa, 2, 1) + torch.tensor(offset), "valid": torch.ones(pa.shape[:2], dtype=torch.bool)}
+
+
+def test_combined_weighs_the_paper_sums_with_lambda():
+    # 2 images x 20 points, every error 5 px: the cycle keeps ceil(0.35 * 20) = 7 points per image.
+    # Paper: L_cycle = 14 * 5 = 70, L_identical = 40 * 5 = 200; (70 + 0.1 * 200) / 40 = 2.25.
+    data = combined_data()
     comb = CombinedLoss()(data)
-    cyc, ident = CycleLoss()(data), IdenticalViewLoss()(data)
-    assert torch.allclose(comb.loss, cyc.loss + 0.1 * ident.loss)
+    assert math.isclose(float(comb.loss), 2.25, rel_tol=1e-5)
+    assert math.isclose(comb.diagnostics["cycle_term"], 70 / 40, rel_tol=1e-5)
+    assert math.isclose(comb.diagnostics["identical_term"], 0.1 * 200 / 40, rel_tol=1e-5)
     assert "cycle/kept_fraction" in comb.diagnostics and "identical/error" in comb.diagnostics
-    # Sub-loss options pass through.
-    half = CombinedLoss({"weight_identical": 0.5, "cycle": {"quantile": 1.0}, "identical": {"temperature": 0.1}})(data)
-    assert half.diagnostics["cycle/kept_fraction"] == 1.0
+    # Each term's own mean (the former reduction) gives 5 + 0.1 * 5: lambda acts like 0.1 * 0.35.
+    legacy = CombinedLoss({"reduction": "per_term_mean"})(data)
+    assert math.isclose(float(legacy.loss), 5.5, rel_tol=1e-5)
+    assert math.isclose(float(CombinedLoss({"reduction": "sum"})(data).loss), 70 + 0.1 * 200, rel_tol=1e-5)
+    # The paper's combination is the sum form divided by one count (N = 40), whatever lambda.
+    for lam in (0.0, 0.035, 0.1, 0.3, 1.0):
+        mean = CombinedLoss({"weight_identical": lam})(data).loss
+        total = CombinedLoss({"weight_identical": lam, "reduction": "sum"})(data).loss
+        assert math.isclose(float(mean), (70 + lam * 200) / 40, rel_tol=1e-5)
+        assert torch.allclose(total, mean * 40, rtol=1e-5)
+
+
+def test_changing_lambda_moves_the_loss_by_exactly_lambda_times_the_identical_mean():
+    data = combined_data()
+    ident = IdenticalViewLoss()(data).loss  # mean over the 40 valid points: 5 px
+    base = CombinedLoss({"weight_identical": 0.1})(data).loss
+    for lam in (0.0, 0.3, 1.0):
+        moved = CombinedLoss({"weight_identical": lam})(data).loss
+        assert torch.allclose(moved - base, (lam - 0.1) * ident, atol=1e-5)
+    assert math.isclose(float(CombinedLoss({"weight_identical": 0.0})(data).loss), 70 / 40, rel_tol=1e-5)
+
+
+def test_combined_gradient_is_the_paper_sums_over_n():
+    data = combined_data()
+    n = float(data["valid"].sum())
+
+    def grads(loss_fn):
+        leaves = {k: data[k].clone().requires_grad_(True) for k in ("desc_a", "desc_b", "desc_ahat")}
+        loss = loss_fn({**data, **leaves})
+        return torch.autograd.grad(loss, list(leaves.values()), allow_unused=True)
+
+    for lam in (0.1, 1.0):
+        got = grads(lambda d, lam=lam: CombinedLoss({"weight_identical": lam})(d).loss)
+        want = grads(lambda d, lam=lam: (CycleLoss({"reduction": "sum"})(d).loss
+                                         + lam * IdenticalViewLoss({"reduction": "sum"})(d).loss) / n)
+        for g, w in zip(got, want):
+            if w is None:
+                assert g is None or torch.count_nonzero(g) == 0
+            else:
+                assert g is not None and torch.allclose(g, w, atol=1e-6)
+        # The identical term's gradient carries lambda: its share scales with lambda exactly.
+        cyc_only = grads(lambda d: CycleLoss({"reduction": "sum"})(d).loss / n)
+        ident_only = grads(lambda d: IdenticalViewLoss({"reduction": "sum"})(d).loss / n)
+        g_ahat = got[2] - cyc_only[2]
+        assert torch.allclose(g_ahat, lam * ident_only[2], atol=1e-6)
+        assert float(ident_only[2].abs().sum()) > 0
+
+
+# Each sub-loss setting, on a softer temperature so that variance weights and units matter.
+SOFT = {"cycle": {"temperature": 0.1}, "identical": {"temperature": 0.1}}
+
+
+@pytest.mark.parametrize("part,setting", [
+    ("cycle", {"quantile": 0.6}),
+    ("cycle", {"quantile_drop": False}),
+    ("cycle", {"variance_scaling": False}),
+    ("cycle", {"variance_unit": "pixels"}),
+    ("cycle", {"temperature": 0.2}),
+    ("identical", {"temperature": 0.2}),
+])
+def test_combined_passes_each_sub_loss_setting_to_its_sub_loss(part, setting):
+    data = combined_data()
+    n = float(data["valid"].sum())
+    conf = {k: dict(v) for k, v in SOFT.items()}
+    conf[part].update(setting)
+    comb = CombinedLoss({"weight_identical": 0.5, **conf})
+    assert all(comb.cycle.conf[k] == v for k, v in conf["cycle"].items())
+    assert all(comb.identical.conf[k] == v for k, v in conf["identical"].items())
+    want = (CycleLoss({**conf["cycle"], "reduction": "sum"})(data).loss
+            + 0.5 * IdenticalViewLoss({**conf["identical"], "reduction": "sum"})(data).loss) / n
+    got = comb(data).loss
+    assert torch.allclose(got, want, rtol=1e-5)
+    # The setting changes the value on these inputs: a combined loss dropping it would fail above.
+    default = CombinedLoss({"weight_identical": 0.5, **SOFT})(data).loss
+    assert not torch.allclose(got, default, rtol=1e-3)
+
+
+def test_combined_owns_the_reduction():
+    with pytest.raises(ValueError, match="reduces both terms together"):
+        CombinedLoss({"cycle": {"reduction": "mean"}})
+    with pytest.raises(ValueError, match="reduces both terms together"):
+        CombinedLoss({"identical": {"reduction": "sum"}})
+    with pytest.raises(ValueError, match="unknown reduction"):
+        CombinedLoss({"reduction": "max"})
+    with pytest.raises(KeyError, match="unknown configuration key"):
+        CombinedLoss({"cycle": {"quantil": 0.3}})
+
+
+def test_training_config_reaches_the_combined_sub_losses():
+    from cyclecorr.train.config import build_config
+    from cyclecorr.train.module import loss_conf
+
+    conf = build_config("cpu", [{"loss": {"name": "cycle+identical", "quantile": 0.6, "temperature": 0.2,
+                                          "weight_identical": 0.3, "variance_unit": "pixels", "reduction": "sum"}}])
+    loss = create_loss("cycle+identical", loss_conf(conf))
+    assert loss.conf["weight_identical"] == 0.3 and loss.conf["reduction"] == "sum"
+    assert loss.cycle.conf["quantile"] == 0.6 and loss.cycle.conf["variance_unit"] == "pixels"
+    assert loss.cycle.conf["temperature"] == 0.2 and loss.identical.conf["temperature"] == 0.2
+    data = combined_data()
+    want = (CycleLoss({"quantile": 0.6, "temperature": 0.2, "variance_unit": "pixels", "reduction": "sum"})(data).loss
+            + 0.3 * IdenticalViewLoss({"temperature": 0.2, "reduction": "sum"})(data).loss)
+    assert torch.allclose(loss(data).loss, want, rtol=1e-5)
 
 
 def test_distributional_sum_and_mean_and_registry():
