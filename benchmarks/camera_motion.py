@@ -42,6 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT))
 
+from reuse import config_key, matching_record, set_aside  # noqa: E402  (benchmarks/reuse.py)
+
 import compare  # noqa: E402  (the static set, its test set, training and the failure-mode table)
 
 log = logging.getLogger("camera_motion")
@@ -52,15 +54,18 @@ START = ["model.head_init=pca", "model.freeze_batchnorm=true", "augment.affine.d
 
 def moved_set(src: Path, src_masks: Path, out: Path, cells: float, seed: int) -> tuple[Path, Path]:
     """``src``'s frames (and true masks) each translated by ``cells`` stride-8 cells in a random
-    direction (``default_rng([seed, 11, i])`` for frame ``i``); reused when complete."""
+    direction (``default_rng([seed, 11, i])`` for frame ``i``); reused when complete and made from
+    the same frames with the same settings (its ``done.json`` key)."""
     import cv2
 
     from cyclecorr.data.images import load_image, read_raw
 
     frames, masks = out / "train", out / "train-masks"
     files = sorted(src.glob("*.png"))
-    if (out / "done.json").is_file():
+    key = config_key({"src": f"{src.parent.name}/{src.name}", "frames": [p.name for p in files], "cells": cells, "seed": seed})
+    if matching_record(out / "done.json", key) is not None:
         return frames, masks
+    set_aside(out, "moved with other settings")  # (or unfinished)
     frames.mkdir(parents=True, exist_ok=True)
     masks.mkdir(parents=True, exist_ok=True)
     offsets = []
@@ -76,7 +81,7 @@ def moved_set(src: Path, src_masks: Path, out: Path, cells: float, seed: int) ->
         true = read_raw(src_masks / path.name)
         moved_mask = cv2.warpAffine(true, m, (w, h), flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REFLECT101)
         cv2.imwrite(str(masks / path.name), moved_mask)
-    (out / "done.json").write_text(json.dumps({"cells": cells, "frames": len(files), "offsets_px": offsets}))
+    (out / "done.json").write_text(json.dumps({"key": key, "cells": cells, "frames": len(files), "offsets_px": offsets}))
     return frames, masks
 
 

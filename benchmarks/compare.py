@@ -52,6 +52,10 @@ if TYPE_CHECKING:
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
+if str(ROOT / "benchmarks") not in sys.path:
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from reuse import with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
 
 DATA = Path(os.environ.get("CYCLECORR_DATA", ROOT.parent / "shared" / "data"))
 RESULTS = ROOT / "benchmarks" / "results"
@@ -322,11 +326,13 @@ def run_key(conf: dict[str, Any], section: Path) -> str:
     """What decides a training's result: its configuration without the output folder, with paths
     inside the results section written relative to it (a section's data are generated from its
     settings, so a copied run folder is reused in another section with equal settings), and the
-    initial weights named by the key of the run that made them."""
+    initial weights named by the key of the run that made them (and, for a loss whose meaning
+    changed in the code, ``reuse.LOSS_SEMANTICS``)."""
     c = {k: v for k, v in conf.items() if k != "out"}
     init = c.get("init")
     if init and (Path(init).parent / "done.json").exists():
         c["init"] = "run:" + json.loads((Path(init).parent / "done.json").read_text())["key"]
+    c = with_loss_semantics(c, (c.get("loss") or {}).get("name"))  # a loss whose meaning changed in the code
     text = json.dumps(c, sort_keys=True, default=str).replace(str(section), "<section>")
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 

@@ -24,8 +24,9 @@ then pooled).
 
     python benchmarks/fixed_camera_path.py --frames 150 --size 120 160 --steps 80 --every 20
 
-Results in ``benchmarks/results/fixed_camera_path/`` (resumable: finished runs and evaluations are
-reused).
+Results in ``benchmarks/results/fixed_camera_path/`` (resumable: finished sets, runs and evaluations
+are reused when they were made with the current settings, ``benchmarks/reuse.py``; work of other
+settings is set aside as ``<folder>.old-N``).
 """
 
 from __future__ import annotations
@@ -42,6 +43,9 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from reuse import config_key, matching_record, set_aside, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
 
 RESULTS = ROOT / "benchmarks" / "results" / "fixed_camera_path"
 LABEL_FREE = ("cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg", "identical_fg")
@@ -100,8 +104,24 @@ def cli(*args: str) -> None:
         raise RuntimeError(f"cyclecorr {' '.join(map(str, args))} exited with {code}")
 
 
+def work_key(name: str, set_settings: dict[str, Any], a: argparse.Namespace) -> str:
+    """The key of a set's preparation, runs and evaluations: the set (name and the settings its
+    ``done.json`` records) and the training settings; ``cycle+identical`` with its meaning."""
+    return config_key(with_loss_semantics({"set": name, "data": set_settings, "size": list(a.size), "steps": a.steps,
+                                           "every": a.every}, "cycle+identical"))
+
+
 def train_runs(folder: Path, a: argparse.Namespace, log_lines: list[str]) -> dict[str, Path]:
     prep, runs = a.work / "prep" / folder.name, a.work / "runs" / folder.name
+    # The set's preparation, runs and evaluations are reused only for this set and these settings:
+    # a sidecar <folder>.key.json records them; work of other settings is set aside (renamed).
+    key = work_key(folder.name, json.loads((folder / "done.json").read_text()), a)
+    for work in (prep, runs, a.work / "eval" / folder.name):
+        sidecar = work.with_name(work.name + ".key.json")
+        if matching_record(sidecar, key) is None:
+            set_aside(work, "made with other settings or before settings keys")
+            work.parent.mkdir(parents=True, exist_ok=True)
+            sidecar.write_text(json.dumps({"key": key}))
     if not (prep / "prepare.json").is_file():
         cli("prepare", folder / "train", prep, "--overwrite")
     common = ["--config", "cpu", "--data", prep, "--size", *a.size, "--steps", a.steps,
@@ -216,16 +236,21 @@ def main(argv=None) -> int:
     a.work.mkdir(parents=True, exist_ok=True)
     results = json.loads((a.work / "summary.json").read_text()) if (a.work / "summary.json").is_file() else {}
     for name in a.sets:
+        seed = int(name.rsplit("-", 1)[1])
+        # a row is reused only for the settings that made it (its key; rows from before keys are made again)
+        key_now = work_key(name, {"seed": seed, "frames": a.frames, "test": a.test, "render": list(a.render),
+                                  "val": a.val}, a)
+        if results.get(name, {}).get("key") != key_now:
+            results.pop(name, None)
         if name in results and all("replay" in results[name].get(key, {}) for key in a.runs):
             continue
-        seed = int(name.rsplit("-", 1)[1])
         folder = make_set(name, seed, a)
         lines: list[str] = []
         runs = train_runs(folder, a, lines)
         test_json = folder / "test" / "annotations.json"
         row: dict[str, Any] = results.get(name) or {"recipe": recipe_ran(runs["ccl"]), "recipe_line": next(
             (m for m in lines if "fixed-camera" in m and "training with" in m), None),
-            "prepare": json.loads((a.work / "prep" / name / "prepare.json").read_text())["camera"]}
+            "prepare": json.loads((a.work / "prep" / name / "prepare.json").read_text())["camera"], "key": key_now}
         for key, run in runs.items():
             if key in row and "replay" in row[key]:
                 continue

@@ -22,11 +22,24 @@ runs below at the training size, all evaluated on the test set's cross-scene pai
     python benchmarks/paper_regime.py --seeds 0 --steps 300 --supervised # + GT and collage rows
     python benchmarks/paper_regime.py --report-only                      # tables from what is done
 
-Everything resumes: rows already in the committed ``summary.json`` are kept (their runs are trained
-again only when a missing row starts from them), data, finished runs (``done.json``) and evaluations
-(``eval-*.json``) are reused, and a killed run continues from its newest checkpoint, so the study can
-span sittings (run the same command again). Results: ``benchmarks/results/<name>/``; the README section between
-``<!-- paper:begin -->`` and ``<!-- paper:end -->``.
+Test curves: ``--keep-steps 100 200 300`` writes each run's weights at those steps
+(``runs/<name>/kept/step=N.safetensors``) and evaluates them: a table of AUC and PCK@5/10/50 against
+steps (``curves`` in ``summary.json``). Checkpoints are kept: ``last.ckpt`` (and the newest
+``step=*.ckpt``) stay, so a longer ``--steps`` continues a run exactly where it ended.
+
+    python benchmarks/paper_regime.py --seeds 0 --steps 2000 --keep-steps 250 500 1000 2000
+    python benchmarks/paper_regime.py --quick --name paper_quick --no-readme  # the logic, in about a minute
+
+Everything resumes, but only with the same settings: each run's key (``benchmarks/reuse.py``: a hash
+of its training configuration without its length, of its data set's settings and of the run it
+starts from) is recorded in its folder (``key.json``), in ``done.json``, in its evaluations and in its
+row of ``summary.json``. A row, a finished run or an evaluation is reused when its key is the one the
+current settings give; a run folder made with other settings is set aside (``<name>.old-N``) and
+trained again; a run with the same settings and fewer steps continues from its ``last.ckpt``
+(``--steps`` made longer) and a killed one from its newest checkpoint, so the study can span
+sittings (run the same command again). Rows written before the keys existed are trained again.
+Results: ``benchmarks/results/<name>/``; the README section between ``<!-- paper:begin -->`` and
+``<!-- paper:end -->``.
 """
 
 from __future__ import annotations
@@ -36,6 +49,7 @@ import json
 import logging
 import re
 import shutil
+import sys
 import warnings
 from pathlib import Path
 from typing import Any
@@ -43,6 +57,10 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from reuse import claim, config_key, matching_record, set_aside, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
+
 RESULTS = ROOT / "benchmarks" / "results"
 BEGIN, END = "<!-- paper:begin -->", "<!-- paper:end -->"
 log = logging.getLogger("paper_regime")
@@ -64,6 +82,17 @@ GT_PAIRS, GT_POINTS = 1500, 500  # training-frame pairs with true correspondence
 CONTROL = "iv2"
 COMPARED = [("ccl", "iv2"), ("cclv", "iv2"), ("iv2", "iv"), ("iv", "start"), ("ccl", "start")]
 COLUMNS = ["pck@3", "pck@5", "pck@10", "pck@25", "pck@50", "auc", "norm_error"]
+CURVE_COLUMNS = ["auc", "pck@5", "pck@10", "pck@50"]
+# --quick: tiny sizes and counts, to check the logic (tests/benchmarks/test_paper_regime.py).
+QUICK = {"steps": 2, "size": (64, 80), "frames": 6, "test": 4, "max_pairs": 6, "every": 1, "epoch": 2,
+         "workers": 0, "threads": 1, "keep_steps": [1, 2]}
+
+
+def data_folder(out: Path, seed: int, a: argparse.Namespace) -> Path:
+    """The data set of this seed and settings (every setting that changes it is in the name)."""
+    h, w = a.size
+    counts = "" if (a.frames, a.test) == (500, 80) else f"-{a.frames}f-{a.test}t"
+    return out / "data" / f"seed{seed}-{h}x{w}{counts}"
 
 
 def make_data(folder: Path, seed: int, a: argparse.Namespace, pairs: bool = False) -> dict[str, Any]:
@@ -92,7 +121,7 @@ def make_data(folder: Path, seed: int, a: argparse.Namespace, pairs: bool = Fals
     if pairs and not (folder / "train-pairs" / "pairs.json").exists():
         write_paper_pairs(folder, GT_PAIRS, GT_POINTS, seed=seed, progress=False)
     return {"train": folder / "train", "masks": masks, "test": folder / "test" / "annotations.json",
-            "pairs": index if index.exists() else None,
+            "pairs": index,
             "masks_info": json.loads(info.read_text()), "paper": json.loads((folder / "paper.json").read_text())}
 
 
@@ -125,20 +154,17 @@ def run_specs(a: argparse.Namespace, seed: int) -> dict[str, tuple[str, str, str
     return specs
 
 
-def train_run(run_dir: Path, spec, data: dict[str, Any], seed: int, a: argparse.Namespace) -> Path:
-    """Train (or resume) one run; returns its folder. ``last.safetensors``: the final weights."""
+def run_conf(run_dir: Path, spec, data: dict[str, Any], seed: int, a: argparse.Namespace) -> dict[str, Any]:
+    """The training configuration of one run (nothing is trained)."""
     from cyclecorr.train.config import build_config, parse_override
-    from cyclecorr.train.run import train
 
     label, loss, init, steps, sets, presets = spec
-    if (run_dir / "done.json").exists():
-        return run_dir
     h, w = a.size
     overrides = [
         f"data.size=[{h}, {w}]", f"data.num_workers={a.workers}", f"loss.name={loss}",
         f"trainer.max_steps={steps}", f"trainer.batches_per_epoch={a.epoch}", "trainer.epochs=1",
         f"trainer.checkpoint_every={a.every}", "trainer.log_every=10", "trainer.progress_bar=false",
-        f"trainer.seed={seed}", *sets,
+        f"trainer.seed={seed}", *getattr(a, "base_sets", []), *sets,
     ]
     conf = build_config(presets, [parse_override(o) for o in overrides])
     conf["out"] = str(run_dir)
@@ -156,29 +182,76 @@ def train_run(run_dir: Path, spec, data: dict[str, Any], seed: int, a: argparse.
         conf["sampling"]["foreground_fraction"] = 0.0  # plain: masks only serve the validation scores
     if init is not None:
         conf["init"] = str(run_dir.parent / init / "last.safetensors")
-    train(conf, resume="auto")
+    return conf
+
+
+def run_keys(specs, confs: dict[str, dict[str, Any]], root: Path) -> dict[str, str]:
+    """name -> key of the run's settings without its length: the configuration (paths inside
+    ``root`` written relative to it, the data folder's name holding the data settings), the loss's
+    meaning (``reuse.LOSS_SEMANTICS``) and, for a run started from another, that run's key and length."""
+    keys: dict[str, str] = {}
+
+    def key(name: str) -> str:
+        if name not in keys:
+            c = json.loads(json.dumps(confs[name], default=str).replace(str(root), "<root>"))
+            c.pop("out", None)
+            c["trainer"].pop("max_steps", None)
+            init = specs[name][2]
+            if init is not None:
+                c["init"] = f"run:{key(init)}:{specs[init][3]}"
+            keys[name] = config_key(with_loss_semantics(c, c["loss"]["name"]))
+        return keys[name]
+
+    for name in specs:
+        key(name)
+    return keys
+
+
+def train_run(run_dir: Path, spec, conf: dict[str, Any], key: str, keep_steps=()) -> Path:
+    """Train (or resume, or reuse) one run of settings ``key``; returns its folder.
+    ``last.safetensors``: the final weights; ``kept/step=N.safetensors``: those of ``keep_steps``."""
+    from cyclecorr.train.callbacks import KeepModelsAt
+    from cyclecorr.train.run import resolve_resume, train
+
+    label, _, _, steps, _, _ = spec
+    done = matching_record(run_dir / "done.json", key)
+    if done is not None and done["steps"] == steps:
+        return run_dir
+    if done is not None and done["steps"] > steps:  # same settings, longer: its kept checkpoints hold no state
+        set_aside(run_dir, f"trained for {done['steps']} steps, {steps} asked")
+    claim(run_dir, key)  # another key (or none): set aside; then this key, before training
+    if resolve_resume(run_dir, "auto")[1] > steps:  # killed in a longer run of the same settings
+        set_aside(run_dir, f"has checkpoints past the {steps} steps asked")
+        claim(run_dir, key)
+    (run_dir / "done.json").unlink(missing_ok=True)
+    if steps == 0 or resolve_resume(run_dir, "auto")[1] < steps:  # else: killed after its last checkpoint
+        keep = KeepModelsAt([s for s in keep_steps if 0 < s <= steps], run_dir / "kept")
+        train(conf, resume="auto", extra_callbacks=[keep])  # continues from last.ckpt: a longer --steps, a killed run
     if steps == 0:  # the start: validation writes only model.safetensors
         shutil.copyfile(run_dir / "model.safetensors", run_dir / "last.safetensors")
-    summary = json.loads((run_dir / "summary.json").read_text())
-    (run_dir / "done.json").write_text(json.dumps({"label": label, "steps": steps, "summary": summary}, indent=1))
-    for ckpt in (run_dir / "checkpoints").glob("step=*.ckpt"):
-        ckpt.unlink()  # last.ckpt stays: a longer --steps continues from it
+    summary_file = run_dir / "summary.json"
+    summary = json.loads(summary_file.read_text()) if summary_file.exists() else {}
+    (run_dir / "done.json").write_text(json.dumps({"key": key, "label": label, "steps": steps, "summary": summary},
+                                                  indent=1))
+    # Checkpoints stay: last.ckpt (and the newest step=*.ckpt) let a longer --steps continue exactly.
     return run_dir
 
 
-def evaluate(method, name: str, cache: Path, test) -> dict[str, Any]:
-    """Metrics and per-keypoint pixel errors (for paired intervals) of one model, cached in ``cache``."""
+def evaluate(method, name: str, cache: Path, test, key: str) -> dict[str, Any]:
+    """Metrics and per-keypoint pixel errors (for paired intervals) of one model, cached in ``cache``
+    (reused only for the same ``key``: the model's run and length, the test set and its sample)."""
     from cyclecorr.eval import run_benchmark
 
-    if cache.exists():
-        return json.loads(cache.read_text())
+    cached = matching_record(cache, key)
+    if cached is not None:
+        return cached
     (r,) = run_benchmark([method], test, {"resize": None}, names=[name], progress=False, strict=True)
     diagonals = [float(np.hypot(*test.image(p["target"]).size)) for p in r.pairs]
     out = {"metrics": {c: r.metrics["keypoints"][c]["mean"] for c in COLUMNS},
            "pairs": r.metrics["num_pairs"], "keypoints": r.metrics["num_keypoints"],
            # per keypoint, in the order of the (seeded) pairs: enough to recompute every metric
            "errors": [round(float(e), 2) for e in np.concatenate(r.errors)],
-           "diagonals": [d for d, e in zip(diagonals, r.errors, strict=True) for _ in range(len(e))]}
+           "diagonals": [d for d, e in zip(diagonals, r.errors, strict=True) for _ in range(len(e))], "key": key}
     cache.write_text(json.dumps(out))
     return out
 
@@ -249,6 +322,17 @@ def report(results: dict[int, dict[str, dict[str, Any]]], labels: dict[str, str]
             cols = np.asarray(diffs).T
             lines.append(f"| {labels[x]} − {labels[y]} | all | " + " | ".join(verdict(*seed_interval(list(c)))
                                                                             for c in cols) + " |")
+    curves = [n for n in names if any(results[s].get(n, {}).get("curve") for s in seeds)]
+    if curves:
+        lines += ["", "Test curves (`--keep-steps`): the run's weights at each step, mean over the seeds that have it.", "",
+                  "| row | step | seeds | " + " | ".join(c.upper() for c in CURVE_COLUMNS) + " |",
+                  "|---|---|---|" + "---|" * len(CURVE_COLUMNS)]
+        for n in curves:
+            steps = sorted({int(k) for s in seeds for k in results[s].get(n, {}).get("curve", {})})
+            for step in steps:
+                have = [results[s][n]["curve"][str(step)] for s in seeds if str(step) in results[s].get(n, {}).get("curve", {})]
+                cells = [f"{np.mean([h[c] for h in have]):.3f}" for c in CURVE_COLUMNS]
+                lines.append(f"| {labels[n]} | {step} | {len(have)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -294,9 +378,20 @@ def main(argv: list[str] | None = None) -> int:
                    help="also GT-supervised and collage-supervised rows from IV (S) (first seed)")
     p.add_argument("--extra", nargs="*", metavar="LABEL=LOSS:KEY=VALUE,...", help="more rows started from IV (S)")
     p.add_argument("--only", nargs="*", help="train only these runs (names as in the results folder)")
+    p.add_argument("--keep-steps", type=int, nargs="*", default=[],
+                   help="keep each run's weights at these steps and evaluate them (test curves)")
+    p.add_argument("--quick", action="store_true",
+                   help="tiny sizes and counts (2 steps, 6 frames of 64x80): checks the logic in about a minute")
     p.add_argument("--report-only", action="store_true")
     p.add_argument("--no-readme", action="store_true")
     a = p.parse_args(argv)
+    a.base_sets = []
+    if a.quick:
+        for k, v in QUICK.items():  # where the command line left the default
+            if getattr(a, k) == p.get_default(k):
+                setattr(a, k, v)
+        a.base_sets = ["sampling.num_points=50", "trainer.batch_size=2", "validation.fraction=0",
+                       "model.head_init_batches=1"]
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     from cyclecorr.train.callbacks import quiet_lightning
 
@@ -320,7 +415,7 @@ def main(argv: list[str] | None = None) -> int:
         merged = merge_rows({int(k): v for k, v in now.get("results", {}).items()}, results, a.seeds)
         results.update(merged)
         tmp = summary_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps({"args": {k: v for k, v in vars(a).items() if k != "report_only"},
+        tmp.write_text(json.dumps({"args": {k: v for k, v in vars(a).items() if k not in ("report_only", "base_sets")},
                                    "labels": {**now.get("labels", {}), **labels}, "results": merged}))
         tmp.replace(summary_path)
         (out / "table.md").write_text(report(results, labels, a) + "\n")
@@ -333,16 +428,21 @@ def main(argv: list[str] | None = None) -> int:
         labels.update({k: v[0] for k, v in specs.items()})
         if a.report_only:
             continue
-        data = make_data(out / "data" / f"seed{seed}-{a.size[0]}x{a.size[1]}", seed, a,
-                         pairs="gt" in specs and "gt" not in results[seed])
+        folder = data_folder(out, seed, a)
+        data = make_data(folder, seed, a, pairs="gt" in specs)
         (sdir / "data.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in data.items()},
                                                    indent=1))
         test = test_set(data["test"], a)
-        results[seed]["imagenet"] = evaluate("imagenet-efficientnet_lite0", "imagenet", sdir / "eval-imagenet.json", test)
+        where = {"data": folder.name, "max_pairs": a.max_pairs}
+        results[seed]["imagenet"] = evaluate("imagenet-efficientnet_lite0", "imagenet", sdir / "eval-imagenet.json", test,
+                                             config_key({"method": "imagenet-efficientnet_lite0", **where}))
         save()
-        # Rows already in summary.json (an earlier sitting) are kept; a run is trained only when its
-        # row is missing or a missing row starts from it.
-        needed = {n for n in specs if n not in results[seed]}
+        confs = {n: run_conf(sdir / "runs" / n, spec, data, seed, a) for n, spec in specs.items()}
+        keys = run_keys(specs, confs, out)
+        row_keys = {n: config_key({"run": keys[n], "steps": specs[n][3], **where}) for n in specs}
+        # Rows already in summary.json (an earlier sitting) are kept when their settings are these;
+        # a run is trained only when its row is missing or stale, or such a row starts from it.
+        needed = {n for n in specs if results[seed].get(n, {}).get("key") != row_keys[n]}
         for n in list(needed):
             while specs[n][2] is not None:
                 n = specs[n][2]
@@ -350,9 +450,17 @@ def main(argv: list[str] | None = None) -> int:
         for name, spec in specs.items():
             if name not in needed or (a.only and name not in a.only and spec[3] > 0):
                 continue
-            run_dir = train_run(sdir / "runs" / name, spec, data, seed, a)
-            results[seed][name] = evaluate(run_dir / "last.safetensors", name, sdir / f"eval-{name}.json", test)
-            m = results[seed][name]["metrics"]
+            run_dir = train_run(sdir / "runs" / name, spec, confs[name], keys[name], a.keep_steps)
+            row = evaluate(run_dir / "last.safetensors", name, run_dir / "eval.json", test, row_keys[name])
+            row["curve"] = {}
+            for step in sorted(s for s in a.keep_steps if 0 < s <= spec[3]):
+                kept = run_dir / "kept" / f"step={step}.safetensors"
+                if kept.exists():
+                    r = evaluate(kept, name, run_dir / "kept" / f"eval-step={step}.json", test,
+                                 config_key({"run": keys[name], "steps": step, **where}))
+                    row["curve"][str(step)] = {c: r["metrics"][c] for c in CURVE_COLUMNS}
+            results[seed][name] = row
+            m = row["metrics"]
             log.info("seed %d %s: PCK@10 %.3f AUC %.3f", seed, spec[0], m["pck@10"], m["auc"])
             save()
     save()

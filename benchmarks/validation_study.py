@@ -10,8 +10,9 @@ model each score selects, of the last and of the best checkpoint (the oracle).
     python benchmarks/validation_study.py                 # the whole matrix (about 1 h on 2 idle cores)
     python benchmarks/validation_study.py --only sim-moving --steps 40 --every 10   # a quick look
 
-Everything is resumable: a finished run (``done.json``) or evaluation (``eval.json``) is reused, so a
-killed study continues where it stopped. Results: ``benchmarks/results/<name>/``; the README
+Everything is resumable: a finished run (``done.json``) or evaluation (``eval.json``) is reused when
+its settings are the current ones (``benchmarks/reuse.py``: a key in ``done.json``; a folder of other
+settings is set aside as ``<run>.old-N``), so a killed study continues where it stopped. Results: ``benchmarks/results/<name>/``; the README
 section between ``<!-- validation:begin -->`` and ``<!-- validation:end -->``.
 """
 
@@ -30,6 +31,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT))
+
+from reuse import claim, config_key, matching_record, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
 
 import compare  # noqa: E402  (the data sets of the comparison: same generators, same test sets)
 
@@ -110,9 +113,6 @@ def train_run(run_dir: Path, data: dict[str, Any], loss: str, lr: float, seed: i
     from cyclecorr.train.config import build_config, parse_override
     from cyclecorr.train.run import train
 
-    done = run_dir / "done.json"
-    if done.exists():
-        return json.loads(done.read_text())
     overrides = PCA + sets + [
         f"data.size=[{data['size'][0]}, {data['size'][1]}]", "data.num_workers=0", f"sampling.num_points={a.points}",
         f"optim.lr={lr}", f"loss.name={loss}", f"trainer.batch_size={a.batch}", f"trainer.max_steps={a.steps}",
@@ -128,11 +128,22 @@ def train_run(run_dir: Path, data: dict[str, Any], loss: str, lr: float, seed: i
     if data["masks"] and not recipe:
         conf["sampling"]["foreground_fraction"] = 0.0
     conf["out"] = str(run_dir)
+    # Reused only with the same settings: the configuration (paths inside the study's folder relative
+    # to it) and the test set, whose evaluations (eval.json) the run folder keeps.
+    study = run_dir.parents[2]
+    settings = {"conf": {k: v for k, v in conf.items() if k != "out"}, "test": repr(data["test"]), "resize": data["resize"]}
+    settings = json.loads(json.dumps(settings, default=str).replace(str(study), "<study>"))
+    key = config_key(with_loss_semantics(settings, loss))
+    done = run_dir / "done.json"
+    record = matching_record(done, key)
+    if record is not None:
+        return record
+    claim(run_dir, key)  # a folder of other settings is set aside (renamed), not trained further
     train(conf, resume="auto")
     for ckpt in (run_dir / "checkpoints").glob("*.ckpt"):
         ckpt.unlink()  # the kept validation models are what the study needs
     summary = json.loads((run_dir / "summary.json").read_text())
-    record = {"summary": summary, "conf": {"loss": loss, "lr": lr, "seed": seed, "recipe": recipe}}
+    record = {"key": key, "summary": summary, "conf": {"loss": loss, "lr": lr, "seed": seed, "recipe": recipe}}
     done.write_text(json.dumps(record, indent=2))
     return record
 

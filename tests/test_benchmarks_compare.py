@@ -87,6 +87,20 @@ def test_run_key_is_independent_of_the_section_folder(tmp_path):
     assert compare.run_key(conf(one, init_one), one) != compare.run_key(conf(two, init_two), two)
     (two / "runs" / "iv" / "done.json").write_text(json.dumps({"key": "aaa"}))
     assert compare.run_key(conf(one, init_one), one) == compare.run_key(conf(two, init_two), two)
+    # cycle+identical changed meaning in the code (lambda on the paper's sums): its runs get new keys,
+    # the other losses keep theirs.
+
+    def with_loss(name):
+        return {**conf(one), "loss": {"name": name}}
+
+    import hashlib
+
+    plain = {k: v for k, v in with_loss("cycle").items() if k != "out"}
+    text = json.dumps(plain, sort_keys=True, default=str).replace(str(one), "<section>")
+    assert compare.run_key(with_loss("cycle"), one) == hashlib.sha1(text.encode()).hexdigest()[:12]
+    combined = {k: v for k, v in with_loss("cycle+identical").items() if k != "out"}
+    text = json.dumps(combined, sort_keys=True, default=str).replace(str(one), "<section>")
+    assert compare.run_key(with_loss("cycle+identical"), one) != hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
 def test_smoke_end_to_end(tmp_path):

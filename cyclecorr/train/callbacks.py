@@ -37,6 +37,23 @@ class ExportModel(Callback):
         self._export(trainer, module)
 
 
+class KeepModelsAt(Callback):
+    """Writes the network (``folder/step=N.safetensors``, weights only, for evaluation) when the
+    training reaches each of ``steps``: the models of a test curve. A resumed run that passes a step
+    again writes the same weights again (resuming is exact)."""
+
+    def __init__(self, steps, folder: Path):
+        self.steps, self.folder = {int(s) for s in steps}, Path(folder)
+
+    def path(self, step: int) -> Path:
+        return self.folder / f"step={int(step)}.safetensors"
+
+    def on_train_batch_end(self, trainer, module, outputs, batch, batch_idx) -> None:
+        step = int(trainer.global_step)
+        if step in self.steps and trainer.is_global_zero:
+            save_model(module.model, self.path(step), extra={"step": step})
+
+
 class CheckedCheckpoint(ModelCheckpoint):
     """``ModelCheckpoint`` that fails when its file did not appear: Lightning's save reports a
     write error (an unwritable folder, a full disk) only as a log line and goes on."""

@@ -83,3 +83,40 @@ def test_processes_merge_their_rows_into_the_file_row_by_row():
     merged = paper.merge_rows(saved, mine, seeds=[0])
     assert merged[0] == {"iv": "mine", "gt": "other process", "x-opt": "mine"}  # nothing of the other process is lost
     assert merged[1] == {"iv": "file"}  # seeds this process does not work on stay as the file has them
+
+
+def test_quick_run_keeps_curves_and_reuses_only_runs_of_the_same_settings(tmp_path):
+    """--quick end to end: kept models at --keep-steps evaluated into curves, checkpoints kept; run
+    again, nothing is trained; with a longer IV, IV continues from its last checkpoint and every run
+    started from it is trained again (its start changed), its old folder set aside."""
+    import json
+
+    out = tmp_path / "q"
+    base = ["--quick", "--name", str(out), "--seeds", "0", "--no-readme", "--steps", "1", "--keep-steps", "1"]
+    assert paper.main(base) == 0
+    runs = out / "seed0" / "runs"
+    summary = json.loads((out / "summary.json").read_text())
+    rows = summary["results"]["0"]
+    assert {"imagenet", "start", "iv", "iv2", "ccl", "cclv"} <= set(rows)
+    assert set(rows["iv"]["curve"]) == {"1"} and set(rows["iv"]["curve"]["1"]) == set(paper.CURVE_COLUMNS)
+    assert (runs / "iv" / "kept" / "step=1.safetensors").is_file()
+    assert (runs / "iv" / "checkpoints" / "last.ckpt").is_file()  # kept: a longer --steps continues
+    assert json.loads((runs / "iv" / "done.json").read_text())["key"] == json.loads((runs / "iv" / "key.json").read_text())["key"]
+    assert "Test curves" in (out / "table.md").read_text()
+    stamps = {n: (runs / n / "done.json").stat().st_mtime_ns for n in ("iv", "iv2", "ccl", "cclv")}
+
+    assert paper.main(base) == 0  # same settings: every row reused
+    assert {n: (runs / n / "done.json").stat().st_mtime_ns for n in stamps} == stamps
+    assert not list(runs.glob("*.old-*"))
+
+    longer = base[:-4] + ["--steps", "2", "--keep-steps", "1", "2"]
+    assert paper.main(longer) == 0
+    assert not (runs / "iv.old-1").exists()  # same settings, longer: continued in place
+    assert json.loads((runs / "iv" / "done.json").read_text())["steps"] == 2
+    assert (runs / "iv" / "kept" / "step=2.safetensors").is_file()
+    for n in ("iv2", "ccl", "cclv"):  # they started from the 1-step IV: other settings now
+        assert (runs / f"{n}.old-1" / "done.json").is_file()
+        assert json.loads((runs / n / "done.json").read_text())["steps"] == 2
+    rows = json.loads((out / "summary.json").read_text())["results"]["0"]
+    assert set(rows["ccl"]["curve"]) == {"1", "2"}
+    assert rows["iv"]["key"] != summary["results"]["0"]["iv"]["key"]

@@ -1,0 +1,77 @@
+"""Reusing finished work in the benchmarks only when it was made with the same settings.
+
+A benchmark that resumes across sittings marks a finished run (or data set) with ``done.json``.
+Reusing it because that file exists, whatever settings made it, silently mixes results of other
+settings into a table. Here a record holds ``key``: a hash of the settings that decide the result;
+it is reused only when the key is the one the current settings give, and a folder made with other
+settings is set aside (renamed, never deleted) before the work is done again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger("benchmarks.reuse")
+
+# What a training configuration cannot show: the meaning of a loss changed in the code. Added to
+# the settings of runs with that loss (``with_loss_semantics``), so that their earlier runs are not
+# reused.
+LOSS_SEMANTICS = {"cycle+identical": "lambda weighs the paper's sums, one normaliser (losses/combined.py)"}
+
+
+def with_loss_semantics(settings: dict[str, Any], loss: str) -> dict[str, Any]:
+    """``settings`` plus ``loss_semantics`` where ``LOSS_SEMANTICS`` names ``loss`` (other losses'
+    keys stay as they were)."""
+    return {**settings, "loss_semantics": LOSS_SEMANTICS[loss]} if loss in LOSS_SEMANTICS else settings
+
+
+def config_key(settings: Any) -> str:
+    """A short hash of JSON-able ``settings`` (key order does not matter; paths and other objects by
+    their ``str``)."""
+    text = json.dumps(settings, sort_keys=True, default=str)
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+def read_record(path: Path) -> dict[str, Any] | None:
+    try:
+        record = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def matching_record(path: Path, key: str) -> dict[str, Any] | None:
+    """The record at ``path`` (e.g. ``done.json``) when it exists and was written for ``key``."""
+    record = read_record(path)
+    return record if record is not None and record.get("key") == key else None
+
+
+def set_aside(folder: Path, reason: str) -> Path | None:
+    """Rename ``folder`` (work of other settings) to ``<name>.old-<n>`` next to it; ``None`` when it
+    does not exist."""
+    folder = Path(folder)
+    if not folder.exists():
+        return None
+    n = 1
+    while (target := folder.with_name(f"{folder.name}.old-{n}")).exists():
+        n += 1
+    folder.rename(target)
+    log.warning("%s: %s; moved to %s, doing it again", folder, reason, target.name)
+    return target
+
+
+def claim(folder: Path, key: str, marker: str = "key.json") -> None:
+    """Make ``folder`` hold the work of ``key``: a folder written for another key (or before keys
+    existed) is set aside, then ``folder/marker`` records ``key`` (before the work starts, so a
+    killed run is continued only with the same settings)."""
+    folder = Path(folder)
+    if folder.exists() and any(folder.iterdir()):
+        record = read_record(folder / marker)
+        if record is None or record.get("key") != key:
+            set_aside(folder, "made with other settings" if record else "made without a settings key")
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / marker).write_text(json.dumps({"key": key}))

@@ -1,0 +1,53 @@
+"""benchmarks/reuse.py: finished work is reused only for the settings that made it."""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+BENCH = Path(__file__).resolve().parents[2] / "benchmarks"
+sys.path.insert(0, str(BENCH))
+spec = importlib.util.spec_from_file_location("reuse", BENCH / "reuse.py")
+reuse = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(reuse)
+
+
+def test_config_key_depends_on_values_not_on_key_order():
+    assert reuse.config_key({"a": 1, "b": [1, 2]}) == reuse.config_key({"b": [1, 2], "a": 1})
+    assert reuse.config_key({"a": 1}) != reuse.config_key({"a": 2})
+    assert reuse.config_key({"p": Path("/x")}) == reuse.config_key({"p": "/x"})
+
+
+def test_a_record_is_reused_only_for_its_key(tmp_path):
+    done = tmp_path / "done.json"
+    assert reuse.matching_record(done, "k1") is None  # missing
+    done.write_text(json.dumps({"steps": 3}))  # written before keys existed
+    assert reuse.matching_record(done, "k1") is None
+    done.write_text(json.dumps({"key": "k1", "steps": 3}))
+    assert reuse.matching_record(done, "k1") == {"key": "k1", "steps": 3}
+    assert reuse.matching_record(done, "k2") is None
+    done.write_text("{not json")
+    assert reuse.matching_record(done, "k1") is None
+
+
+def test_claim_sets_aside_a_folder_of_other_settings_and_keeps_one_of_the_same(tmp_path):
+    run = tmp_path / "run"
+    reuse.claim(run, "k1")
+    (run / "last.ckpt").write_text("state of k1")
+    reuse.claim(run, "k1")  # same settings: continue in place
+    assert (run / "last.ckpt").read_text() == "state of k1" and not (tmp_path / "run.old-1").exists()
+    reuse.claim(run, "k2")  # other settings: the old work is renamed, never deleted
+    assert (tmp_path / "run.old-1" / "last.ckpt").read_text() == "state of k1"
+    assert not (run / "last.ckpt").exists() and json.loads((run / "key.json").read_text()) == {"key": "k2"}
+    legacy = tmp_path / "legacy"
+    legacy.mkdir()
+    (legacy / "done.json").write_text("{}")  # a folder from before keys: set aside too
+    reuse.claim(legacy, "k1")
+    assert (tmp_path / "legacy.old-1" / "done.json").exists() and not (legacy / "done.json").exists()
+    reuse.claim(run, "k3")
+    assert (tmp_path / "run.old-2").is_dir()
+
+
+def test_only_the_combined_loss_gets_a_semantics_marker():
+    assert reuse.with_loss_semantics({"a": 1}, "cycle") == {"a": 1}
+    assert "loss_semantics" in reuse.with_loss_semantics({"a": 1}, "cycle+identical")
