@@ -237,7 +237,7 @@ def train_run(run_dir: Path, spec, conf: dict[str, Any], key: str, keep_steps=()
     return run_dir
 
 
-def evaluate(method, name: str, cache: Path, test, key: str) -> dict[str, Any]:
+def evaluate(method, name: str, cache: Path, test, key: str, device: str = "cpu") -> dict[str, Any]:
     """Metrics and per-keypoint pixel errors (for paired intervals) of one model, cached in ``cache``
     (reused only for the same ``key``: the model's run and length, the test set and its sample)."""
     from cyclecorr.eval import run_benchmark
@@ -245,7 +245,7 @@ def evaluate(method, name: str, cache: Path, test, key: str) -> dict[str, Any]:
     cached = matching_record(cache, key)
     if cached is not None:
         return cached
-    (r,) = run_benchmark([method], test, {"resize": None}, names=[name], progress=False, strict=True)
+    (r,) = run_benchmark([method], test, {"resize": None}, names=[name], progress=False, strict=True, device=device)
     diagonals = [float(np.hypot(*test.image(p["target"]).size)) for p in r.pairs]
     out = {"metrics": {c: r.metrics["keypoints"][c]["mean"] for c in COLUMNS},
            "pairs": r.metrics["num_pairs"], "keypoints": r.metrics["num_keypoints"],
