@@ -301,7 +301,7 @@ def run(a: argparse.Namespace) -> int:
             f"unknown card {device_name!r}: no peak in the table" if a.device.startswith("cuda") else "n/a (CPU)")
         note = " (stopped by the time limit)" if r["stopped_by_time"] and r["name"] != "iv" else ""
         print(f"| {labels[r['name']]} | {r['steps']}{note} | {r['steps_per_s']:.2f} | {r['images_per_s']:.1f} | "
-              f"{tflops:.1f} | {share} |")
+              f"{tflops:.3g} | {share} |")
     print(f"network training FLOPs: {per_image / 1e9:.2f} GFLOP per image at {a.size[0]}x{a.size[1]} "
           "(3x the counted forward; loss not counted)")
     record.update(start=start_note, flops_per_image=per_image, runs=[iv, iv2, cclv])
