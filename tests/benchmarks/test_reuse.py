@@ -51,3 +51,33 @@ def test_claim_sets_aside_a_folder_of_other_settings_and_keeps_one_of_the_same(t
 def test_only_the_combined_loss_gets_a_semantics_marker():
     assert reuse.with_loss_semantics({"a": 1}, "cycle") == {"a": 1}
     assert "loss_semantics" in reuse.with_loss_semantics({"a": 1}, "cycle+identical")
+
+
+def test_fixed_camera_path_trains_a_set_again_when_its_settings_change(tmp_path, monkeypatch):
+    import argparse
+
+    spec = importlib.util.spec_from_file_location("fixed_camera_path", BENCH / "fixed_camera_path.py")
+    fcp = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fcp)
+    calls = []
+
+    def fake_cli(*args):
+        calls.append(args[0])
+        out = Path(args[2] if args[0] == "prepare" else args[list(args).index("--out") + 1])
+        out.mkdir(parents=True, exist_ok=True)
+        (out / ("prepare.json" if args[0] == "prepare" else "summary.json")).write_text("{}")
+
+    monkeypatch.setattr(fcp, "cli", fake_cli)
+    folder = tmp_path / "data" / "paper-0"
+    folder.mkdir(parents=True)
+    (folder / "done.json").write_text(json.dumps({"seed": 0, "frames": 150, "test": 40, "render": [240, 320], "val": 8}))
+    a = argparse.Namespace(work=tmp_path, size=[120, 160], steps=80, every=20, runs=list(fcp.RUNS))
+    fcp.train_runs(folder, a, [])
+    assert calls.count("prepare") == 1 and calls.count("train") == len(fcp.RUNS)
+    calls.clear()
+    fcp.train_runs(folder, a, [])  # same settings: everything reused
+    assert calls == []
+    a.steps = 120  # other settings: the runs are set aside and trained again
+    fcp.train_runs(folder, a, [])
+    assert calls.count("train") == len(fcp.RUNS)
+    assert (tmp_path / "runs" / "paper-0.old-1" / "iv" / "summary.json").is_file()
