@@ -298,7 +298,8 @@ def report(results: dict[str, Any]) -> str:
                 continue
             r = row[key]
             start = r["start_truth"]["pck@10"] if r["start_truth"] else float("nan")
-            lines.append(f"| {name} | {'yes' if row['recipe'] else 'no'} | {row['prepare'].get('shift_cells', float('nan')):.3f} | "
+            mark = "" if "key" in row else " (*)"  # made before the combined loss's reduction changed
+            lines.append(f"| {name}{mark} | {'yes' if row['recipe'] else 'no'} | {row['prepare'].get('shift_cells', float('nan')):.3f} | "
                          f"{RUNS[key]} | {r['written']} | {r['written_truth']['pck@10']:.3f} | "
                          f"{r['best_truth']['pck@10']:.3f} ({r['best_step']}) | {start:.3f} | {r['last_truth']['pck@10']:.3f} |")
             steps = sorted(r["checkpoints"], key=int)
@@ -334,6 +335,9 @@ def report(results: dict[str, Any]) -> str:
         if per_score[s]:
             within = [v for v in per_score[s] if np.isfinite(v)]
             lines.append(f"| {s} | {np.mean(within):+.2f} ({len(within)}) | {spearman(*pooled[s]):+.2f} ({len(pooled[s][0])}) |")
+    if any("key" not in row for row in results.values()):
+        lines += ["", "(*) runs made before the combined loss weighed the paper's sums: their CCL + IV used "
+                  "`loss.reduction=per_term_mean` (lambda about 0.035 in the paper's terms); IV runs are unaffected."]
     return "\n".join(lines)
 
 
