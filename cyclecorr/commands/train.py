@@ -51,7 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-nodes", type=int)
     p.add_argument("--strategy", help="auto, ddp, ... (Lightning strategies; ddp for multi-GPU/multi-node)")
     p.add_argument("--accelerator", help="auto, cpu, gpu")
-    p.add_argument("--masks", help="folder of foreground masks (same stems as the images)")
+    p.add_argument("--masks", help="folder of foreground masks: at the image's relative path or by stem, any image suffix (docs/data.md)")
     p.add_argument("--pattern", metavar="GLOB",
                    help="only image files whose name matches this shell pattern, e.g. '*.color.jpg' in an RGB-D folder")
     p.add_argument("--foreground-fraction", type=float, help="fraction of points drawn on the foreground")

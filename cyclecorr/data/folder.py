@@ -24,6 +24,7 @@ from cyclecorr.data.images import (
     find_images,
     load_image,
     load_mask,
+    match_masks,
     plan_resize,
     to_tensor,
 )
@@ -211,8 +212,9 @@ class UnorderedImageDataset(Dataset):
             ``length = 2000 * batch_size``.
         seed: with :meth:`set_epoch`, makes item ``k`` a function of ``(seed, epoch, k)`` only.
         random_crop: random crop position (training) instead of the centre.
-        masks: optional folder of user masks (png) with the images' file names: looked up at the
-            image's path relative to ``source`` with suffix ``.png``, then by file stem alone.
+        masks: optional folder of user masks, matched by :func:`~cyclecorr.data.images.match_masks`:
+            at the image's path relative to ``source`` with a mask suffix (``.png``, ...), else by
+            file stem at the top of the folder.
         verify: decode every file up front (:meth:`scan`), dropping unreadable ones.
         max_retries: how many replacement images to try after unreadable files before giving up.
         pattern: only files whose name matches this shell pattern (folders only), e.g. ``"*.color.jpg"``.
@@ -314,23 +316,7 @@ class UnorderedImageDataset(Dataset):
     def _find_masks(self, folder: Path) -> list[Path]:
         if not folder.is_dir():
             raise FileNotFoundError(f"mask folder not found: {folder}{_prepare_masks_hint(folder)}")
-        by_stem: dict[str, Path] = {}
-        for p in sorted(folder.rglob("*")):
-            if p.suffix.lower() == ".png":
-                by_stem.setdefault(p.stem, p)
-        out, missing = [], []
-        for path in self.paths:
-            try:
-                rel = path.relative_to(self.source) if self.source.is_dir() else Path(path.name)
-            except ValueError:
-                rel = Path(path.name)
-            candidate = (folder / rel).with_suffix(".png")
-            found = candidate if candidate.is_file() else by_stem.get(path.stem)
-            (out if found is not None else missing).append(found if found is not None else path)
-        if missing:
-            shown = ", ".join(str(p) for p in missing[:5]) + (", ..." if len(missing) > 5 else "")
-            raise FileNotFoundError(f"no mask (<stem>.png) in {folder} for {len(missing)} image(s): {shown}")
-        return out
+        return match_masks(folder, self.paths, root=self.source if self.source.is_dir() else None)
 
     def scan(self, num_threads: int = 4) -> int:
         """Decode every image (and mask) now; drop unreadable ones. Returns how many were dropped."""

@@ -11,6 +11,7 @@ foreground tools all read through it):
 * :func:`read_raw` reads the stored 8- or 16-bit values of a label or depth image unchanged.
 * :func:`resize_long_side` scales an image so its long side has a given length.
 * :func:`find_images` lists the images of a folder (recursively) or of a list file.
+* :func:`match_masks` finds the mask file of each image in a mask folder (the one matching rule).
 * :func:`resize_to` scales an image to cover ``(H, W)`` and crops it, and can return the ``3 x 3``
   map from original to output pixels so points and masks follow the same geometry.
 """
@@ -311,6 +312,92 @@ def find_images(source: str | os.PathLike, pattern: str | None = None) -> list[P
             f"found 0 images in {source} (looked for {', '.join(IMAGE_EXTENSIONS)}{matching}, recursively)"
         )
     return sorted(found, key=lambda p: p.relative_to(source).as_posix())
+
+
+# Mask files may be stored in any image format :func:`read_mask` reads (PNG is what cyclecorr writes).
+MASK_SUFFIXES = IMAGE_EXTENSIONS
+
+
+def _mask_files(folder: Path) -> dict[str, list[Path]]:
+    """The mask files directly in ``folder`` by file stem (hidden files and other suffixes left out)."""
+    by_stem: dict[str, list[Path]] = {}
+    if folder.is_dir():
+        for p in sorted(folder.iterdir()):
+            if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in MASK_SUFFIXES:
+                by_stem.setdefault(p.stem, []).append(p)
+    return by_stem
+
+
+def match_masks(
+    mask_dir: str | os.PathLike,
+    image_paths: Sequence[str | os.PathLike],
+    root: str | os.PathLike | None = None,
+) -> list[Path]:
+    """The mask file of each of ``image_paths`` in ``mask_dir``, by the one mask rule.
+
+    Used by ``train --masks`` (:class:`~cyclecorr.data.folder.UnorderedImageDataset`), the user
+    mask folders of :mod:`cyclecorr.foreground` and the collage crop sources. With ``rel`` the
+    image's path relative to ``root`` (its file name when ``root`` is None or the image is not
+    below it), the mask of an image is
+
+    1. ``mask_dir / rel`` with a mask suffix (``MASK_SUFFIXES``, e.g. ``.png``) in place of the
+       image's: a mask folder laid out like the image folder; else
+    2. ``mask_dir / <stem><mask suffix>``: a flat mask folder (what ``compute_masks`` writes).
+
+    Hidden files (names starting with ``.``) are not masks; nothing deeper is searched.
+
+    Raises:
+        FileNotFoundError: ``mask_dir`` is not a folder, or images have no mask (names them).
+        ValueError: one place holds several masks (``a.bmp`` and ``a.png``: names both), or two
+            images would share one mask (same stem, flat mask folder: names both images).
+    """
+    mask_dir = Path(mask_dir)
+    if not mask_dir.is_dir():
+        raise FileNotFoundError(f"{mask_dir}: mask folder not found")
+    root_path = Path(root) if root is not None else None
+    listings: dict[Path, dict[str, list[Path]]] = {}
+
+    def listing(folder: Path) -> dict[str, list[Path]]:
+        if folder not in listings:
+            listings[folder] = _mask_files(folder)
+        return listings[folder]
+
+    out: list[Path] = []
+    missing: list[str] = []
+    owner: dict[Path, tuple[Path, Path]] = {}  # mask -> (image, its rel) that took it
+    image_paths = [Path(p) for p in image_paths]
+    for image in image_paths:
+        rel = Path(image.name)
+        if root_path is not None:
+            try:
+                rel = image.relative_to(root_path)
+            except ValueError:
+                pass
+        found = listing(mask_dir / rel.parent).get(rel.stem, [])
+        if not found and rel.parent != Path("."):
+            found = listing(mask_dir).get(rel.stem, [])
+        if not found:
+            missing.append(rel.as_posix())
+            continue
+        if len(found) > 1:
+            names = ", ".join(p.relative_to(mask_dir).as_posix() for p in found)
+            raise ValueError(f"{mask_dir}: several masks for {rel.as_posix()}: {names}")
+        mask = found[0]
+        other = owner.setdefault(mask, (image, rel))
+        if other[0] != image:
+            raise ValueError(
+                f"{mask_dir}: two images share the stem {rel.stem!r} ({other[0]}, {image}) and so the mask "
+                f"{mask.relative_to(mask_dir).as_posix()}; give each its mask at its relative path "
+                f"({other[1].with_suffix('.png').as_posix()}, {rel.with_suffix('.png').as_posix()}) or rename one"
+            )
+        out.append(mask)
+    if missing:
+        shown = ", ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
+        raise FileNotFoundError(
+            f"{mask_dir}: no mask for {len(missing)} of {len(image_paths)} images: {shown} (a mask is "
+            f"<relative path or stem> + one of {', '.join(MASK_SUFFIXES)} in the mask folder)"
+        )
+    return out
 
 
 class ResizePlan(NamedTuple):

@@ -22,10 +22,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from cyclecorr.data.images import read_mask
+from cyclecorr.data.images import match_masks, read_mask
 from cyclecorr.foreground.background import camera_report, estimate_background
 from cyclecorr.foreground.io import (
-    IMAGE_SUFFIXES,
     image_size,
     list_images,
     main_size,
@@ -348,43 +347,34 @@ def _image_size(path: Path) -> tuple[int, int]:
     return image_size(path)
 
 
-def find_user_masks(mask_dir: str | Path, image_paths: Sequence[str | Path]) -> list[Path]:
-    """Mask files of ``image_paths`` in ``mask_dir``, matched by file stem, checked for size.
+def find_user_masks(mask_dir: str | Path, image_paths: Sequence[str | Path],
+                    root: str | Path | None = None) -> list[Path]:
+    """Mask files of ``image_paths`` in ``mask_dir``, matched by the one mask rule
+    (:func:`cyclecorr.data.images.match_masks`: at the image's path relative to ``root`` with a
+    mask suffix, else by file stem at the top of ``mask_dir``), checked for size.
 
     Raises:
         FileNotFoundError: ``mask_dir`` is missing, or masks are missing (names them).
-        ValueError: two masks share a stem, or a mask's size differs from its image's (names them).
+        ValueError: several masks for one image, two images sharing one mask, or a mask's size
+            differs from its image's (names them).
     """
     mask_dir = Path(mask_dir)
-    if not mask_dir.is_dir():
-        raise FileNotFoundError(f"{mask_dir}: mask folder not found")
     image_paths = [Path(p) for p in image_paths]
-    _check_stems(image_paths)
-    by_stem: dict[str, list[Path]] = {}
-    for p in sorted(mask_dir.iterdir()):
-        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES:
-            by_stem.setdefault(p.stem, []).append(p)
-    missing = [p.name for p in image_paths if p.stem not in by_stem]
-    if missing:
-        shown = ", ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
-        raise FileNotFoundError(f"{mask_dir}: no mask for {len(missing)} of {len(image_paths)} images: {shown}")
-    out, problems = [], []
-    for img in image_paths:
-        found = by_stem[img.stem]
-        if len(found) > 1:
-            raise ValueError(f"{mask_dir}: several masks for {img.name}: {', '.join(f.name for f in found)}")
-        mh, mw = _image_size(found[0])
+    found = match_masks(mask_dir, image_paths, root=root)
+    problems = []
+    for img, mask in zip(image_paths, found):
+        mh, mw = _image_size(mask)
         ih, iw = _image_size(img)
         if (mh, mw) != (ih, iw):
-            problems.append(f"{found[0].name} is {mw}x{mh} but {img.name} is {iw}x{ih}")
-        out.append(found[0])
+            problems.append(f"{mask.relative_to(mask_dir).as_posix()} is {mw}x{mh} but {img.name} is {iw}x{ih}")
     if problems:
         shown = "; ".join(problems[:10]) + (f"; and {len(problems) - 10} more" if len(problems) > 10 else "")
         raise ValueError(f"{mask_dir}: mask size differs from image size for {len(problems)} images: {shown}")
-    return out
+    return found
 
 
-def load_user_masks(mask_dir: str | Path, image_paths: Sequence[str | Path]) -> list[np.ndarray]:
+def load_user_masks(mask_dir: str | Path, image_paths: Sequence[str | Path],
+                    root: str | Path | None = None) -> list[np.ndarray]:
     """Read the masks of ``image_paths`` from ``mask_dir`` (see :func:`find_user_masks`); ``H, W`` bool
     each, by the one mask rule (``data.images.read_mask``, the reader training uses too)."""
-    return [read_mask(p) for p in find_user_masks(mask_dir, image_paths)]
+    return [read_mask(p) for p in find_user_masks(mask_dir, image_paths, root=root)]

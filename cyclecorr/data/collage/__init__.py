@@ -20,7 +20,7 @@ Crop sources (see ``docs/collage.md``):
   identity is its name from ``objects.json`` (else ``(scene folder, id)``), so two crops of the
   same object never meet in one item. With ``conf["cross_view"]`` scene B pastes the object's crop
   from another frame and the correspondences come from depth reprojection.
-* a folder of images with ``conf["mask_dir"]`` naming the mask folder (matched by stem).
+* a folder of images with ``conf["mask_dir"]`` naming the mask folder (matched by ``cyclecorr.data.images.match_masks``).
 * in code: a list of ``(image, mask)`` arrays (or :class:`ObjectCrop`).
 
 Pixel convention: ``(x, y)``, ``(0, 0)`` the centre of the top-left pixel. OpenCV's

@@ -29,7 +29,7 @@ default_conf: dict[str, Any] = {
     "occlusion_tolerance": 0.01,  # metres (see reproject_points)
     "occlusion_relative": 0.01,
     # crop extraction
-    "mask_dir": None,  # masks for a plain image folder (same stems)
+    "mask_dir": None,  # masks for a plain image folder (matched by data.images.match_masks)
     "mask_kind": "auto",  # "auto" (16-bit: instance ids, 8-bit: binary), "binary", "instance"
     "split_components": True,  # binary masks: one object per connected component
     "min_area": 100,  # crops with fewer mask pixels are skipped (and counted)

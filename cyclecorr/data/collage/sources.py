@@ -17,7 +17,7 @@ import numpy as np
 
 from cyclecorr.data import sim_layout
 from cyclecorr.data.collage.conf import default_conf
-from cyclecorr.data.images import find_images, load_image, read_raw
+from cyclecorr.data.images import find_images, load_image, match_masks, read_raw
 from cyclecorr.utils import merge_conf
 
 
@@ -151,27 +151,6 @@ class _Loader:
             self.crops.append(ObjectCrop(crop_image, crop_mask, source, object_id, origin, view))
 
 
-def _match_masks(images: list[Path], mask_dir: Path) -> list[Path]:
-    """The mask of each image, by file stem; errors name missing or ambiguous masks."""
-    by_stem: dict[str, list[Path]] = {}
-    for p in sorted(mask_dir.iterdir()):
-        if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in (".png", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"):
-            by_stem.setdefault(p.stem, []).append(p)
-    stems: dict[str, Path] = {}
-    for img in images:
-        if img.stem in stems:
-            raise ValueError(f"two images share the stem {img.stem!r} ({stems[img.stem]}, {img}); masks are matched by stem")
-        stems[img.stem] = img
-    missing = [p.name for p in images if p.stem not in by_stem]
-    if missing:
-        shown = ", ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
-        raise FileNotFoundError(f"{mask_dir}: no mask for {len(missing)} of {len(images)} images: {shown}")
-    several = [f"{p.name}: {', '.join(m.name for m in by_stem[p.stem])}" for p in images if len(by_stem[p.stem]) > 1]
-    if several:
-        raise ValueError(f"{mask_dir}: several masks for one image: {'; '.join(several[:5])}")
-    return [by_stem[p.stem][0] for p in images]
-
-
 def _labelled(names: dict[int, str]) -> dict[str, str]:
     """Instance id -> name, keyed by the labels :func:`_object_masks` gives instance masks (``id3``)."""
     return {f"id{i}": name for i, name in names.items()}
@@ -202,7 +181,7 @@ def load_crops(root: str | Path, conf: dict[str, Any] | None = None) -> tuple[li
         if not mask_dir.is_dir():
             raise FileNotFoundError(f"{root}: mask folder {mask_dir} not found (collage crops need masks)")
         images = [p for p in find_images(image_dir) if mask_dir.resolve() not in p.resolve().parents]
-        masks = _match_masks(images, mask_dir)
+        masks = match_masks(mask_dir, images, root=image_dir)
         coco = sim_layout.benchmark_object_names(root)  # sim benchmark: object names per image and mask value
         for image_path, mask_path in zip(images, masks):
             names = _labelled(coco.get(image_path.stem, {}))
