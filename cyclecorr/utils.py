@@ -8,7 +8,8 @@ import math
 import os
 import re
 from collections import OrderedDict
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
 from typing import IO, Any
 
@@ -406,6 +407,46 @@ def check_output_file(path: str | os.PathLike, what: str = "output file") -> Pat
         raise ValueError(f"the {what} {path} is an existing folder, not a file: choose a file name")
     check_output_dir(path.parent if str(path.parent) else Path("."), f"folder of the {what}")
     return path
+
+
+# -- atomic writes ------------------------------------------------------------------------------
+# The one temporary-name rule: a hidden ``.NAME.tmp`` beside the file. A kill between writing and
+# renaming leaves at most that file; ``train`` deletes every ``PARTIAL_GLOB`` in its run folders
+# on the next start (``cyclecorr.train.resume.remove_partial_files``).
+PARTIAL_GLOB = ".*.tmp"
+
+
+def partial_path(path: str | os.PathLike) -> Path:
+    """The temporary file an atomic write of ``path`` goes through: ``.NAME.tmp`` beside it."""
+    path = Path(path)
+    return path.with_name(f".{path.name}.tmp")
+
+
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Write a file atomically: yields :func:`partial_path` ``(path)`` to write, then renames it
+    onto ``path`` (readers see the old file or the whole new one, never half). An exception
+    removes the temporary file; a kill leaves it for the next start's cleanup."""
+    path = Path(path)
+    tmp = partial_path(path)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (see :func:`atomic_path`)."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_path`)."""
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(data)
 
 
 class LRUCache:

@@ -13,7 +13,6 @@ Loading needs only :mod:`cyclecorr.models` (no training code) and never unpickle
 from __future__ import annotations
 
 import json
-import os
 import re
 import warnings
 from collections.abc import Mapping
@@ -21,6 +20,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+from cyclecorr.utils import atomic_path, atomic_write_text
 
 FORMAT_NAME = "cyclecorr-descriptor"
 FORMAT_VERSION = 1
@@ -228,13 +229,10 @@ def save_model(model: torch.nn.Module, path: str | Path, extra: Mapping[str, Any
     }
     # clone: safetensors refuses tensors that share storage, and wants contiguous CPU memory.
     tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
-    # Atomic: a kill leaves the previous file whole (and at most a hidden .tmp beside it).
-    tmp = path.with_name(f".{path.name}.tmp")
-    save_file(tensors, str(tmp), metadata=metadata)
-    os.replace(tmp, path)
-    tmp_json = path.with_name(f".{path.stem}.json.tmp")
-    tmp_json.write_text(json.dumps(info, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp_json, path.with_suffix(".json"))
+    # Atomic: a kill leaves the previous file whole (and at most a hidden .NAME.tmp beside it).
+    with atomic_path(path) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
+    atomic_write_text(path.with_suffix(".json"), json.dumps(info, indent=2, sort_keys=True) + "\n")
     return path
 
 

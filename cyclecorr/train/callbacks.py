@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
 from pathlib import Path
 from typing import Any
 
@@ -15,6 +14,7 @@ from lightning.pytorch.callbacks import Callback, ModelCheckpoint, TQDMProgressB
 from lightning.pytorch.plugins.io.torch_plugin import TorchCheckpointIO
 
 from cyclecorr.models import save_model
+from cyclecorr.utils import atomic_path
 
 
 class ExportModel(Callback):
@@ -59,14 +59,8 @@ class RunFolderCheckpointIO(TorchCheckpointIO):
             raise TypeError("storage_options are not supported by cyclecorr's checkpoint writer")
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
-        try:
-            with open(tmp, "wb") as f:
-                torch.save(checkpoint, f)
-            os.replace(tmp, path)
-        except BaseException:
-            tmp.unlink(missing_ok=True)
-            raise
+        with atomic_path(path) as tmp, open(tmp, "wb") as f:
+            torch.save(checkpoint, f)
 
 
 class CountSkippedImages(Callback):

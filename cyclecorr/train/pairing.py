@@ -26,6 +26,8 @@ from typing import Any
 
 import torch
 
+from cyclecorr.utils import atomic_write_text
+
 log = logging.getLogger("cyclecorr.train")
 
 NEIGHBOURS_FILE = "neighbours.json"
@@ -113,9 +115,7 @@ def write_neighbours(path: Path, paths: Sequence[str | os.PathLike], neighbours:
         "neighbours": [[int(j) for j in row] for row in neighbours],
     }
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(record))
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(record))
 
 
 def read_neighbours(path: Path, paths: Sequence[str | os.PathLike]) -> tuple[list[list[int]], dict[str, Any]]:

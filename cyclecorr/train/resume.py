@@ -21,6 +21,7 @@ import torch
 from torch.utils.data import Sampler
 
 from cyclecorr.models.checkpoint import CheckpointError, read_training_checkpoint
+from cyclecorr.utils import PARTIAL_GLOB
 
 log = logging.getLogger("cyclecorr.train")
 
@@ -42,10 +43,11 @@ def newest_valid_checkpoint(ckpt_dir: Path) -> tuple[Path | None, int]:
 
 
 def remove_partial_files(*folders: Path) -> list[Path]:
-    """Delete the hidden ``.*.tmp`` files an interrupted atomic write left behind."""
+    """Delete the hidden ``.NAME.tmp`` files (``cyclecorr.utils.partial_path``) an interrupted
+    atomic write left behind."""
     removed = []
     for folder in folders:
-        for tmp in folder.glob(".*.tmp") if folder.is_dir() else []:
+        for tmp in folder.glob(PARTIAL_GLOB) if folder.is_dir() else []:
             tmp.unlink(missing_ok=True)
             removed.append(tmp)
     return removed

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import warnings
 from pathlib import Path
 from typing import Any
@@ -45,8 +44,8 @@ from cyclecorr.train.datasets import DATA_KINDS, build_dataset
 from cyclecorr.train.module import DescriptorTrainer
 from cyclecorr.train.pairing import retrieval_candidates
 from cyclecorr.train.resume import StepSampler, newest_valid_checkpoint, remove_partial_files
-from cyclecorr.train.validation import build_validation
-from cyclecorr.utils import ConfigValueError
+from cyclecorr.train.validation import build_validation, unvalidated_summary, write_summary
+from cyclecorr.utils import ConfigValueError, atomic_path, atomic_write_text
 
 log = logging.getLogger("cyclecorr.train")
 
@@ -375,9 +374,9 @@ def train(
                                                     tuple(conf["data"]["size"]), out, resuming=ckpt_path is not None))
 
     out.mkdir(parents=True, exist_ok=True)
-    write_atomic(out / "config.yaml", yaml.safe_dump(conf, sort_keys=False))
+    atomic_write_text(out / "config.yaml", yaml.safe_dump(conf, sort_keys=False))
     if camera is not None:
-        write_atomic(out / "camera.json", json.dumps(camera, indent=2))
+        atomic_write_text(out / "camera.json", json.dumps(camera, indent=2))
 
     callbacks: list[Callback] = [
         CheckedCheckpoint(
@@ -430,12 +429,9 @@ def train(
         raise OSError(f"could not write the training checkpoint {ckpt_dir / 'last.ckpt'}")
     report_skipped_steps(module, trainer)
     if validation is None:
-        summary = {"score": None, "written": "last", "model": str(out / "model.safetensors"),
-                   "steps": int(trainer.global_step),
-                   "sentence": f"no validation (validation.fraction 0 or not an unordered set); wrote the last "
-                               f"model (step {trainer.global_step})"}
+        summary = unvalidated_summary(out, int(trainer.global_step))
         if trainer.is_global_zero:
-            write_atomic(out / "summary.json", json.dumps(summary, indent=2))
+            write_summary(out, summary)
         log.info(summary["sentence"])
     if trainer.is_global_zero and not (out / "model.safetensors").is_file():
         restore_missing_model(out)
@@ -462,9 +458,8 @@ def restore_missing_model(out: Path) -> Path:
         if source.is_file():
             for suffix in (".safetensors", ".json"):
                 if source.with_suffix(suffix).is_file():
-                    tmp = out / f".model{suffix}.tmp"
-                    shutil.copyfile(source.with_suffix(suffix), tmp)
-                    os.replace(tmp, model.with_suffix(suffix))
+                    with atomic_path(model.with_suffix(suffix)) as tmp:
+                        shutil.copyfile(source.with_suffix(suffix), tmp)
             log.warning("%s was missing (removed after the run wrote it?): written again from %s", model, source)
             return model
     step = f" (step {best})" if best is not None else ""
@@ -472,13 +467,6 @@ def restore_missing_model(out: Path) -> Path:
         f"{model} is missing (removed after the run wrote it?) and the best model{step} is stored nowhere else, so "
         f"it was not written again; the network of the last step is in {out / 'last.safetensors'}; train anew into "
         "another --out for a best model (--set validation.save_models=true keeps every scored model)")
-
-
-def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a hidden temporary file (a kill never leaves half a file)."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def report_skipped_steps(module: DescriptorTrainer, trainer: pl.Trainer) -> None:

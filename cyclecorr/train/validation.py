@@ -40,6 +40,7 @@ from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
 from cyclecorr.models import save_model
 from cyclecorr.ops.correspondence import argmax_match, pixel_to_cell, sample_descriptors
 from cyclecorr.train.selection import PointScores, decide
+from cyclecorr.utils import atomic_write_text
 
 log = logging.getLogger("cyclecorr.train")
 
@@ -72,9 +73,7 @@ def split_holdout(count: int, fraction: float, minimum: int, seed: int) -> tuple
 def write_split(path: Path, train: Sequence[str], held_out: Sequence[str], seed: int, source: str) -> None:
     """The split as JSON (``source``, ``seed``, ``train``, ``validation`` file lists)."""
     record = {"source": source, "seed": seed, "train": [str(p) for p in train], "validation": [str(p) for p in held_out]}
-    tmp = path.with_name(f".{path.name}.tmp")  # hidden: a new start removes it after a kill
-    tmp.write_text(json.dumps(record, indent=1))
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(record, indent=1))
 
 
 # -- label-free scores -------------------------------------------------------------------------
@@ -444,9 +443,7 @@ class Validation(Callback):
         self.validate(trainer, module)
         self.summary = self.make_summary()
         if trainer.is_global_zero:
-            tmp = self.out / ".summary.json.tmp"
-            tmp.write_text(json.dumps(self.summary, indent=2))
-            tmp.replace(self.out / "summary.json")
+            write_summary(self.out, self.summary)
         log.info(self.summary["sentence"])
 
     def make_summary(self) -> dict[str, Any]:
@@ -547,6 +544,19 @@ def build_validation(conf: dict[str, Any], dataset, out: Path) -> Validation | N
                                      f"{len(keypoints.pairs)} labelled pairs" if keypoints else ""])), score)
     return Validation(out, score, every, triplets, float(v["radius"]), keypoints, resize, int(v["patience"]),
                       bool(v["save_models"]), held_out=len(held_paths), confidence=float(v["confidence"]))
+
+
+def write_summary(out: Path, summary: dict[str, Any]) -> None:
+    """``out/summary.json``, atomically: the one writer of a run's summary (a validated run's
+    :meth:`Validation.make_summary`, else :func:`unvalidated_summary`)."""
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+
+
+def unvalidated_summary(out: Path, steps: int) -> dict[str, Any]:
+    """The summary of a run without validation: no score, the last model written."""
+    return {"score": None, "written": "last", "model": str(out / "model.safetensors"), "steps": int(steps),
+            "sentence": f"no validation (validation.fraction 0 or not an unordered set); wrote the last "
+                        f"model (step {steps})"}
 
 
 def _split(dataset, conf: dict[str, Any], out: Path) -> tuple[list[Path], list[Path] | None]:
