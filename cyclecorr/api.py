@@ -12,10 +12,12 @@ Images may be numpy arrays (H, W, 3) uint8 or float in [0, 1], PIL images, or te
 
 Input rules (each a ``ValueError`` / ``TypeError`` naming the argument, never a silent result):
 
-* uint8 images are 0-255 (divided by 255), uint16 0-65535; float images (float16, float32,
-  float64; numpy or torch) must lie in [0, 1] (a tolerance of 0.01 is clamped away); a float
-  image with values up to 255 is refused rather than guessed: pass it as uint8 or divide by 255.
-  Floats are converted to float32.
+* arrays follow the one value rule of ``cyclecorr.data.images.image_to_float`` (the data
+  loaders, ``to_tensor`` and the foreground tools use it too): uint8 images are 0-255 (divided by
+  255), uint16 0-65535, bool 0 / 1; float images (float16, float32, float64; numpy or torch) must
+  lie in [0, 1] (a tolerance of 0.01 is clamped away); a float image with values up to 255 is
+  refused rather than guessed: pass it as uint8 or divide by 255. Floats are converted to
+  float32. Grey arrays are repeated to RGB, an alpha channel is dropped.
 * images holding NaN or infinite values are refused (all-NaN images included);
 * each side must be at least one descriptor cell (``model.stride`` pixels, 8);
 * points must be finite and inside the image: x in [-0.5, W - 0.5], y in [-0.5, H - 0.5];
@@ -33,29 +35,21 @@ from typing import Any
 import numpy as np
 import torch
 
+from cyclecorr.data.images import check_unit_range, image_to_float, to_rgb_channels
 from cyclecorr.geometry.homography import inside_image
 from cyclecorr.models import DescriptorNet, load_any
 from cyclecorr.ops.coarse_to_fine import argmax_match_coarse_to_fine
 from cyclecorr.ops.correspondence import match_distribution, sample_descriptors
 
-# float images may overshoot [0, 1] a little after resampling; beyond this they are refused
-_RANGE_TOLERANCE = 0.01
-
 
 def _checked_float(t: torch.Tensor, name: str) -> torch.Tensor:
-    """``t`` as float32 in [0, 1]: refuse non-finite values and float images outside [0, 1]."""
+    """A float tensor image as float32 in [0, 1] by the rule of ``data.images.image_to_float``
+    (refuses non-finite values and values outside [0, 1]; checked where the tensor lives)."""
     t = t.to(torch.float32)
-    if t.numel() == 0:
-        raise ValueError(f"{name}: the image is empty (shape {tuple(t.shape)})")
     finite = torch.isfinite(t)
-    if not bool(finite.all()):
-        bad = int((~finite).sum())
-        what = "only NaN or infinite values" if not bool(finite.any()) else f"{bad} NaN or infinite value(s)"
-        raise ValueError(f"{name}: the image holds {what}")
-    low, high = float(t.min()), float(t.max())
-    if low < -_RANGE_TOLERANCE or high > 1 + _RANGE_TOLERANCE:
-        hint = "; values up to 255: pass uint8, or divide by 255" if high > 1.5 else ""
-        raise ValueError(f"{name}: float image values must lie in [0, 1], got [{low:g}, {high:g}]{hint}")
+    nonfinite = int((~finite).sum()) if t.numel() else 0
+    low, high = (float(t.min()), float(t.max())) if t.numel() and not nonfinite else (0.0, 0.0)
+    check_unit_range(low, high, nonfinite, t.numel(), name)
     return t.clamp(0.0, 1.0)
 
 
@@ -99,21 +93,8 @@ def as_image_tensor(image: Any, name: str = "image") -> torch.Tensor:
         pass
     if not isinstance(image, np.ndarray):
         raise TypeError(f"{name}: expected a numpy array, PIL image or tensor, got {type(image).__name__}")
-    arr = image
-    if arr.ndim == 2:
-        arr = np.repeat(arr[..., None], 3, axis=-1)
-    if arr.ndim != 3 or arr.shape[-1] not in (3, 4):
-        raise ValueError(f"{name}: expected an (H, W, 3) RGB array, got shape {arr.shape}")
-    arr = arr[..., :3]
-    if arr.dtype == np.uint8:
-        out = torch.from_numpy(np.array(arr, dtype=np.float32)) / 255.0
-    elif arr.dtype == np.uint16:
-        out = torch.from_numpy(arr.astype(np.float32)) / 65535.0
-    elif np.issubdtype(arr.dtype, np.floating):
-        out = _checked_float(torch.from_numpy(arr.astype(np.float32)), name)
-    else:
-        raise ValueError(f"{name}: unsupported dtype {arr.dtype} (use uint8 0-255 or float in [0, 1])")
-    return out.permute(2, 0, 1).unsqueeze(0).contiguous()
+    arr = to_rgb_channels(image, name)
+    return torch.from_numpy(np.ascontiguousarray(image_to_float(arr, name))).permute(2, 0, 1).unsqueeze(0).contiguous()
 
 
 def check_points(points: Any, size: tuple[int, int], name: str = "reference_points") -> torch.Tensor:

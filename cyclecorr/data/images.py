@@ -69,19 +69,89 @@ def _open(path: Path) -> Image.Image:
         raise ImageReadError(path, f"corrupt or truncated file ({err})") from err
 
 
-def _to_uint8(array: np.ndarray) -> np.ndarray:
-    """Scale integer / float arrays of any depth to ``uint8``."""
+# -- arrays -> image values: the one rule -----------------------------------------------------
+# float images may overshoot [0, 1] a little after resampling; within this they are clamped
+FLOAT_TOLERANCE = 0.01
+
+
+def check_unit_range(low: float, high: float, nonfinite: int, size: int, name: str = "image") -> None:
+    """``ValueError`` naming ``name`` unless a float image (its minimum ``low``, maximum ``high``,
+    ``nonfinite`` NaN / infinite values of ``size``) lies in [0, 1] within :data:`FLOAT_TOLERANCE`."""
+    if size == 0:
+        raise ValueError(f"{name}: the image is empty")
+    if nonfinite:
+        what = "only NaN or infinite values" if nonfinite == size else f"{nonfinite} NaN or infinite value(s)"
+        raise ValueError(f"{name}: the image holds {what}")
+    if low < -FLOAT_TOLERANCE or high > 1 + FLOAT_TOLERANCE:
+        hint = "; values up to 255: pass uint8, or divide by 255" if high > 1.5 else ""
+        raise ValueError(f"{name}: float image values must lie in [0, 1], got [{low:g}, {high:g}]{hint}")
+
+
+def image_to_float(image: np.ndarray, name: str = "image") -> np.ndarray:
+    """An image array as ``float32`` in [0, 1], same shape: **the** value rule of cyclecorr.
+
+    ``uint8`` is divided by 255, ``uint16`` by 65535, ``bool`` is 0 / 1; float arrays (float16,
+    float32, float64) must be finite and lie in [0, 1] (an overshoot up to :data:`FLOAT_TOLERANCE`
+    is clamped away; a float image with values up to 255 is refused, not guessed). Other dtypes are
+    refused. Every entry point that turns arrays into images goes through it (``to_tensor``,
+    ``image_to_uint8``, ``cyclecorr.api.as_image_tensor``, ``cyclecorr.foreground.io.to_uint8_rgb``).
+
+    Raises:
+        ValueError: naming ``name``: a float image outside [0, 1], non-finite values, an
+            unsupported dtype.
+    """
+    array = np.asarray(image)
+    if array.dtype == np.uint8:
+        return array.astype(np.float32) / np.float32(255.0)
+    if array.dtype == np.uint16:
+        return array.astype(np.float32) / np.float32(65535.0)
+    if array.dtype == np.bool_:
+        return array.astype(np.float32)
+    if np.issubdtype(array.dtype, np.floating):
+        finite = np.isfinite(array)
+        nonfinite = int(array.size - np.count_nonzero(finite))
+        low = float(array.min()) if array.size and not nonfinite else 0.0
+        high = float(array.max()) if array.size and not nonfinite else 0.0
+        check_unit_range(low, high, nonfinite, int(array.size), name)
+        return np.clip(array.astype(np.float32), 0.0, 1.0)
+    raise ValueError(f"{name}: unsupported dtype {array.dtype} (use uint8 0-255, uint16 0-65535, bool, "
+                     "or float in [0, 1])")
+
+
+def image_to_uint8(image: np.ndarray, name: str = "image") -> np.ndarray:
+    """An image array as ``uint8``, same shape, by the rule of :func:`image_to_float` (so ``uint16``
+    becomes ``round(v / 257)`` and floats ``round(v * 255)``)."""
+    array = np.asarray(image)
     if array.dtype == np.uint8:
         return array
-    if array.dtype == np.bool_:
-        return array.astype(np.uint8) * 255
+    return np.round(image_to_float(array, name) * np.float32(255.0)).astype(np.uint8)
+
+
+def to_rgb_channels(image: np.ndarray, name: str = "image") -> np.ndarray:
+    """``(H, W)``, ``(H, W, 1)``, ``(H, W, 3)`` or ``(H, W, 4)`` -> ``(H, W, 3)``: grey is repeated,
+    an alpha channel dropped (arrays; files with alpha are composited on black by :func:`load_image`)."""
+    array = np.asarray(image)
+    if array.ndim == 2:
+        array = array[..., None]
+    if array.ndim != 3 or array.shape[2] not in (1, 3, 4):
+        raise ValueError(f"{name}: expected an (H, W), (H, W, 3) or (H, W, 4) image, got shape {array.shape}")
+    if array.shape[2] == 1:
+        return np.repeat(array, 3, axis=2)
+    return array[..., :3]
+
+
+def _decoded_to_uint8(array: np.ndarray) -> np.ndarray:
+    """Decoded grey file data (PIL ``1``, ``L``, ``I;16``, ``I``, ``F``) -> ``uint8``: integers as
+    16-bit values (clipped to 0..65535), float files by their range ([0, 1] when they fit there,
+    else [0, 255], NaN as 0, clipped), then by :func:`image_to_uint8`."""
+    if array.dtype in (np.uint8, np.bool_):
+        return image_to_uint8(array)
     if np.issubdtype(array.dtype, np.integer):
-        # 16-bit data (uint16, PIL's "I;16" / "I"): full range 0..65535 -> 0..255.
-        return np.clip(np.round(array.astype(np.float64) / 257.0), 0, 255).astype(np.uint8)
-    # float data: [0, 1] when it fits there, otherwise taken as [0, 255]
+        return image_to_uint8(np.clip(array, 0, 65535).astype(np.uint16))
     array = np.nan_to_num(array.astype(np.float64))
-    scale = 255.0 if array.max(initial=0.0) <= 1.0 else 1.0
-    return np.clip(np.round(array * scale), 0, 255).astype(np.uint8)
+    if array.max(initial=0.0) > 1.0:
+        array = array / 255.0
+    return image_to_uint8(np.clip(array, 0.0, 1.0))
 
 
 def load_image(path: str | os.PathLike) -> np.ndarray:
@@ -116,7 +186,7 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
         elif mode == "RGB":
             out = np.asarray(img)
         elif mode in ("1", "L") or mode.startswith("I") or mode == "F":
-            gray = _to_uint8(np.asarray(img))
+            gray = _decoded_to_uint8(np.asarray(img))
             out = np.repeat(gray[..., None], 3, axis=-1)
         else:  # CMYK, YCbCr, LAB, HSV, ...
             out = np.asarray(img.convert("RGB"))
@@ -130,7 +200,7 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
 def _mask_values(array: np.ndarray) -> np.ndarray:
     """One channel of a mask -> bool: 0/1 data (maximum <= 1) is foreground where non-zero;
     otherwise values are brought to 8 bit and foreground is > 127. 16-bit data whose maximum is
-    at most 255 holds 8-bit values; above, it is scaled by 1/257 (``_to_uint8``)."""
+    at most 255 holds 8-bit values; above, it is scaled by 1/257 (``_decoded_to_uint8``)."""
     if array.dtype == np.bool_:
         return array.copy()
     if np.issubdtype(array.dtype, np.integer):
@@ -138,7 +208,7 @@ def _mask_values(array: np.ndarray) -> np.ndarray:
             return array > 0
         if array.max() <= 255:
             return array > 127
-    return _to_uint8(array) > 127
+    return _decoded_to_uint8(array) > 127
 
 
 def read_mask(path: str | os.PathLike) -> np.ndarray:
@@ -527,19 +597,18 @@ def resize_long_side(image: np.ndarray, long_side: int | None, upscale: bool = T
 
 
 def to_tensor(image: np.ndarray) -> torch.Tensor:
-    """``uint8 (H, W, C)`` (or ``(H, W)``, or float in [0, 1]) array -> ``float32 (C, H, W)`` in [0, 1]."""
+    """``(H, W, C)`` or ``(H, W)`` array -> ``float32 (C, H, W)`` in [0, 1], by the value rule of
+    :func:`image_to_float` (``uint8`` / 255, ``uint16`` / 65535, ``bool`` 0 / 1, float in [0, 1])."""
     array = np.asarray(image)
     if array.ndim == 2:
         array = array[..., None]
     if array.ndim != 3:
         raise ValueError(f"expected an (H, W, C) or (H, W) array, got shape {array.shape}")
-    # a read-only array (an image at its own size, straight from PIL) is copied: torch may write to it
-    tensor = torch.from_numpy(np.require(array, requirements=["C", "W"])).permute(2, 0, 1)
-    if array.dtype == np.uint8:
+    if array.dtype == np.uint8:  # the data loaders' case: no float copy in numpy
+        # a read-only array (an image at its own size, straight from PIL) is copied: torch may write to it
+        tensor = torch.from_numpy(np.require(array, requirements=["C", "W"])).permute(2, 0, 1)
         return tensor.float().div_(255.0)
-    if array.dtype == np.bool_:
-        return tensor.float()
-    return tensor.float()
+    return torch.from_numpy(np.ascontiguousarray(image_to_float(array))).permute(2, 0, 1)
 
 
 def tile_images(tiles: Sequence[np.ndarray], cols: int, gap: int = 2, border: int = 0,

@@ -12,34 +12,29 @@ from pathlib import Path
 
 import numpy as np
 
-from cyclecorr.data.images import IMAGE_EXTENSIONS, find_images, load_image, read_image_size
+from cyclecorr.data.images import (
+    IMAGE_EXTENSIONS,
+    find_images,
+    image_to_uint8,
+    load_image,
+    read_image_size,
+    to_rgb_channels,
+)
 from cyclecorr.data.images import resize_to as _resize
 
 IMAGE_SUFFIXES = IMAGE_EXTENSIONS
 
 
 def to_uint8_rgb(image: np.ndarray, name: str = "image") -> np.ndarray:
-    """Convert an ``H, W`` / ``H, W, 3`` / ``H, W, 4`` array (uint8, or float in [0, 1]) to ``H, W, 3`` uint8."""
-    arr = np.asarray(image)
+    """An ``H, W`` / ``H, W, 1`` / ``H, W, 3`` / ``H, W, 4`` array (or a ``C, H, W`` tensor) as
+    ``H, W, 3`` uint8, by the one value rule (``data.images.image_to_uint8``: uint8 as is, uint16
+    / 257, bool 0 / 255, float in [0, 1] times 255); grey is repeated, alpha dropped."""
+    arr = image
     if hasattr(image, "detach"):  # a torch tensor C,H,W in [0, 1]
         arr = image.detach().cpu().numpy()
         if arr.ndim == 3 and arr.shape[0] in (1, 3):
             arr = np.moveaxis(arr, 0, -1)
-    if arr.ndim == 2:
-        arr = arr[..., None]
-    if arr.ndim != 3 or arr.shape[2] not in (1, 3, 4):
-        raise ValueError(f"{name}: expected an H,W,3 image, got shape {arr.shape}")
-    if arr.shape[2] == 1:
-        arr = np.repeat(arr, 3, axis=2)
-    arr = arr[..., :3]
-    if arr.dtype != np.uint8:
-        if np.issubdtype(arr.dtype, np.floating):
-            arr = np.clip(np.rint(arr * 255.0), 0, 255).astype(np.uint8)
-        elif arr.dtype == np.uint16:
-            arr = (arr >> 8).astype(np.uint8)
-        else:
-            arr = np.clip(arr, 0, 255).astype(np.uint8)
-    return np.ascontiguousarray(arr)
+    return np.ascontiguousarray(image_to_uint8(to_rgb_channels(arr, name), name))
 
 
 def read_rgb(path: str | Path) -> np.ndarray:
