@@ -39,7 +39,7 @@ from cyclecorr.data.images import check_unit_range, image_to_float, to_rgb_chann
 from cyclecorr.geometry.homography import inside_image
 from cyclecorr.models import DescriptorNet, load_any
 from cyclecorr.ops.coarse_to_fine import argmax_match_coarse_to_fine
-from cyclecorr.ops.correspondence import match_distribution, sample_descriptors
+from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE, match_distribution, sample_descriptors
 
 
 def _checked_float(t: torch.Tensor, name: str) -> torch.Tensor:
@@ -218,6 +218,17 @@ class DescriptorModel:
     def stride(self) -> int:
         return self.net.stride
 
+    @property
+    def temperature(self) -> float:
+        """The softmax temperature the network was trained with (stored in its model file;
+        ``DEFAULT_TEMPERATURE`` 0.03 for a file that stores none): the matching distribution of
+        :func:`track`, the viewer and the heatmaps uses it unless given another."""
+        return float(getattr(self.net, "temperature", DEFAULT_TEMPERATURE))
+
+    def matching_temperature(self, temperature: float | None = None) -> float:
+        """``temperature`` checked (a positive number), or the model's own when None."""
+        return self.temperature if temperature is None else _positive_number(temperature, "temperature")
+
     def _autocast(self):
         if self.precision == "fp32":
             return torch.autocast(self.device.type, enabled=False)
@@ -270,7 +281,7 @@ def track(
     reference_image: Any,
     reference_points: Sequence[Sequence[float]] | np.ndarray | torch.Tensor,
     target_images: Sequence[Any],
-    temperature: float = 0.03,
+    temperature: float | None = None,
     max_variance: float | None = None,
 ) -> TrackResult:
     """Find points of a reference image in target images.
@@ -284,10 +295,11 @@ def track(
         reference_image: the image the points are annotated in.
         reference_points: ``(N, 2)`` (x, y) pixels inside the reference image.
         target_images: images to search (sizes may differ).
-        temperature: softmax temperature for the confidence.
+        temperature: softmax temperature for the confidence; None (the default): the one the
+            model was trained with (``model.temperature``, 0.03 for older model files).
         max_variance: points with a larger variance are flagged ``found=False``.
     """
-    temperature = _positive_number(temperature, "temperature")
+    temperature = model.matching_temperature(temperature)
     if max_variance is not None:
         max_variance = _positive_number(max_variance, "max_variance", allow_zero=True)
     ref = as_image_tensor(reference_image, "reference_image")

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from cyclecorr.demo.conf import DemoError
+from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE
 from cyclecorr.utils import check_output_dir
 
 if TYPE_CHECKING:
@@ -38,7 +39,7 @@ MARKER = "complete.json"  # written last into a finished cache folder
 OUT_MARKER = ".cyclecorr-demo"  # identifies a demo report folder (safe to overwrite)
 
 # The paper's CCL settings; the demo checks that the resolved configuration keeps them.
-PAPER_CCL = {"temperature": 0.03, "quantile": 0.35, "quantile_drop": True, "variance_scaling": True}
+PAPER_CCL = {"temperature": DEFAULT_TEMPERATURE, "quantile": 0.35, "quantile_drop": True, "variance_scaling": True}
 
 
 def default_cache() -> Path:

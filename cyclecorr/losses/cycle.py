@@ -34,6 +34,7 @@ from torch import nn
 
 from cyclecorr.losses.base import LossOutput, check_data_keys, masked_mean, reduce_errors
 from cyclecorr.ops.correspondence import (
+    DEFAULT_TEMPERATURE,
     VARIANCE_UNITS,
     expected_descriptor,
     match_distribution,
@@ -84,7 +85,7 @@ def foreground_cycle_cells(data: dict[str, torch.Tensor], desc_b: torch.Tensor) 
 
 class CycleLoss(nn.Module):
     default_conf = {
-        "temperature": 0.03,
+        "temperature": DEFAULT_TEMPERATURE,
         "quantile": 0.35,
         "quantile_drop": True,
         "variance_scaling": True,

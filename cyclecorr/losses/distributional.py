@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from cyclecorr.losses.base import LossOutput, check_data_keys, masked_mean, reduce_errors
-from cyclecorr.ops.correspondence import match_distribution, sample_descriptors
+from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE, match_distribution, sample_descriptors
 from cyclecorr.utils import check_shape, merge_conf
 
 
@@ -44,7 +44,7 @@ class DistributionalLoss(nn.Module):
     """Supervised loss on given correspondences (ground truth, or synthetic ones for the identical
     view)."""
 
-    default_conf = {"temperature": 0.03, "reduction": "mean"}
+    default_conf = {"temperature": DEFAULT_TEMPERATURE, "reduction": "mean"}
     required_data_keys = ("desc_a", "desc_b", "points_a", "points_b", "valid")
 
     def __init__(self, conf: dict | None = None, stride: int = 8):

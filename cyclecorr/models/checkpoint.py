@@ -3,7 +3,9 @@
 Format ``cyclecorr-descriptor`` version 1:
 
 * ``model.safetensors``: the ``DescriptorNet`` state dict; its header metadata holds
-  ``format``, ``format_version``, ``cyclecorr_version``, ``config`` (JSON) and ``extra`` (JSON).
+  ``format``, ``format_version``, ``cyclecorr_version``, ``config`` (JSON), ``extra`` (JSON) and
+  ``temperature`` (the softmax temperature the network was trained with; files without it, written
+  before it was stored, read as ``DEFAULT_TEMPERATURE`` 0.03).
 * ``model.json`` beside it: the same information as readable JSON, for people and tools; loading
   reads only the ``.safetensors`` file.
 
@@ -21,6 +23,7 @@ from typing import Any
 
 import torch
 
+from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE
 from cyclecorr.utils import atomic_path, atomic_write_text
 
 FORMAT_NAME = "cyclecorr-descriptor"
@@ -178,6 +181,17 @@ def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
     return state
 
 
+def _temperature(value: Any, path: Path) -> float:
+    """``value`` as a softmax temperature (finite, > 0); ``ValueError`` naming ``path`` otherwise."""
+    try:
+        t = float(value)
+    except (TypeError, ValueError):
+        t = float("nan")
+    if not (t > 0 and t < float("inf")):
+        raise ValueError(f"{path}: the temperature must be a positive number, got {value!r}")
+    return t
+
+
 def _version() -> str:
     from cyclecorr import __version__
 
@@ -219,6 +233,7 @@ def save_model(model: torch.nn.Module, path: str | Path, extra: Mapping[str, Any
         "cyclecorr_version": _version(),
         "config": dict(config),
         "extra": dict(extra or {}),
+        "temperature": _temperature(getattr(model, "temperature", DEFAULT_TEMPERATURE), path),
     }
     metadata = {
         "format": FORMAT_NAME,
@@ -226,6 +241,7 @@ def save_model(model: torch.nn.Module, path: str | Path, extra: Mapping[str, Any
         "cyclecorr_version": info["cyclecorr_version"],
         "config": json.dumps(info["config"], sort_keys=True),
         "extra": json.dumps(info["extra"], sort_keys=True),
+        "temperature": repr(info["temperature"]),
     }
     # clone: safetensors refuses tensors that share storage, and wants contiguous CPU memory.
     tensors = {k: v.detach().to("cpu").contiguous().clone() for k, v in model.state_dict().items()}
@@ -239,7 +255,8 @@ def save_model(model: torch.nn.Module, path: str | Path, extra: Mapping[str, Any
 def read_checkpoint_info(path: str | Path) -> dict[str, Any]:
     """Read and check the metadata of a checkpoint without loading its tensors.
 
-    Returns ``{"format", "format_version", "cyclecorr_version", "config", "extra", "path"}``.
+    Returns ``{"format", "format_version", "cyclecorr_version", "config", "extra", "temperature",
+    "path"}`` (``temperature``: ``DEFAULT_TEMPERATURE`` for a file that stores none).
     Raises ``FileNotFoundError`` for a missing file and ``ValueError`` (naming the file) for
     anything that is not a cyclecorr descriptor checkpoint.
     """
@@ -289,6 +306,7 @@ def read_checkpoint_info(path: str | Path) -> dict[str, Any]:
         "cyclecorr_version": metadata.get("cyclecorr_version"),
         "config": config,
         "extra": extra,
+        "temperature": _temperature(metadata.get("temperature", DEFAULT_TEMPERATURE), path),
         "path": str(path),
     }
 
@@ -312,12 +330,13 @@ def load_model(path: str | Path, map_location: str | torch.device = "cpu"):
     except Exception as e:  # noqa: BLE001 - a header that reads but tensor data that does not
         raise CheckpointError(path, f"tensor data cannot be read ({type(e).__name__}: {e})") from None
     check_finite(path, state)
-    return _build_with_weights(path, info["config"], state, map_location)
+    return _build_with_weights(path, info["config"], state, map_location, info["temperature"])
 
 
 def _build_with_weights(path: Path, config: Mapping[str, Any], state: dict[str, torch.Tensor],
-                        map_location: str | torch.device):
-    """The ``DescriptorNet`` of ``config`` with exactly the tensors ``state`` (errors name ``path``)."""
+                        map_location: str | torch.device, temperature: float = DEFAULT_TEMPERATURE):
+    """The ``DescriptorNet`` of ``config`` with exactly the tensors ``state`` (errors name ``path``)
+    and the softmax ``temperature`` it was trained with."""
     from cyclecorr.models.descriptor import DescriptorNet
     from cyclecorr.models.weights import load_strict
 
@@ -326,6 +345,7 @@ def _build_with_weights(path: Path, config: Mapping[str, Any], state: dict[str, 
     except Exception as e:  # noqa: BLE001 - bad config in a file
         raise ValueError(f"{path}: cannot build the model from its config {config} ({e})") from e
     load_strict(model, state, f"{path} (model config {dict(config).get('backbone')})", error=ValueError)
+    model.temperature = float(temperature)
     return model.to(map_location).eval()
 
 
@@ -388,7 +408,9 @@ def _training_checkpoint_model(path: Path, map_location: str | torch.device):
     state = {k[len("model."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("model.")}
     if not state:
         raise ValueError(f"{path}: the checkpoint's state_dict has no 'model.*' entries")
-    return _build_with_weights(path, config, state, map_location)
+    loss = conf.get("loss") if isinstance(conf.get("loss"), dict) else {}
+    temperature = _temperature(loss.get("temperature", DEFAULT_TEMPERATURE), path)
+    return _build_with_weights(path, config, state, map_location, temperature)
 
 
 def stored_model_config(path: str | Path) -> dict[str, Any] | None:

@@ -17,7 +17,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from cyclecorr.models.backbones import Backbone, check_images, create_backbone
-from cyclecorr.ops.correspondence import upsample_bilinear
+from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE, upsample_bilinear
 from cyclecorr.utils import merge_conf
 
 
@@ -51,6 +51,9 @@ class DescriptorNet(nn.Module):
         dim: descriptor dimension ``D``.
         config: the merged configuration; ``DescriptorNet(net.config, pretrained=False)`` rebuilds
             the same architecture.
+        temperature: the softmax temperature ``tau`` the network was trained with (training sets
+            ``loss.temperature``); saved in the model file, and the matching distribution of
+            ``cyclecorr.api.track``, the viewer and the heatmaps uses it. Not part of ``config``.
     """
 
     default_conf: dict[str, Any] = {
@@ -83,6 +86,7 @@ class DescriptorNet(nn.Module):
         )
         self.stride = self.backbone.stride
         self.dim = dim
+        self.temperature = DEFAULT_TEMPERATURE
         c = self.backbone.out_channels
         if hidden:
             self.head = nn.Sequential(

@@ -22,6 +22,10 @@ from cyclecorr.utils import check_shape
 
 VARIANCE_UNITS = ("cells", "pixels", "normalized")
 
+# The softmax temperature ``tau`` of the paper: the training default (``loss.temperature``) and the
+# matching temperature of a model file that stores none (files written before models carried it).
+DEFAULT_TEMPERATURE = 0.03
+
 
 class MatchDistribution(NamedTuple):
     """Result of matching ``N`` query descriptors against a descriptor map.
@@ -98,7 +102,7 @@ def similarity_heatmap(queries: torch.Tensor, desc: torch.Tensor) -> torch.Tenso
 
 
 def heatmap_softmax(
-    similarity: torch.Tensor, temperature: float = 0.03, allowed: torch.Tensor | None = None
+    similarity: torch.Tensor, temperature: float = DEFAULT_TEMPERATURE, allowed: torch.Tensor | None = None
 ) -> torch.Tensor:
     """Temperature softmax over the cells: ``(B, N, h, w) -> (B, N, h, w)``, computed in float32.
 
@@ -166,7 +170,7 @@ def match_distribution(
     queries: torch.Tensor,
     desc: torch.Tensor,
     stride: int = 1,
-    temperature: float = 0.03,
+    temperature: float = DEFAULT_TEMPERATURE,
     allowed: torch.Tensor | None = None,
 ) -> MatchDistribution:
     """Matching distribution of ``(B, N, D)`` queries over a ``(B, D, h, w)`` map, with its

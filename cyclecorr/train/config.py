@@ -21,6 +21,7 @@ from typing import Any
 from cyclecorr.geometry.augment import PairAugmentation
 from cyclecorr.losses import LOSSES
 from cyclecorr.models.descriptor import DescriptorNet
+from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE
 from cyclecorr.train.datasets import DATA_KINDS
 from cyclecorr.utils import (  # noqa: F401 - nested and parse_override are re-exported
     ConfigKeyError,
@@ -62,7 +63,7 @@ DEFAULT_CONF: dict[str, Any] = {
     },
     "loss": {
         "name": "cycle",  # a registered loss: cycle | identical | cycle+identical | distributional | ...
-        "temperature": 0.03,
+        "temperature": DEFAULT_TEMPERATURE,  # stored in the model file: tracking and viewing use it
         "quantile": 0.35,
         "quantile_drop": True,
         "variance_scaling": True,

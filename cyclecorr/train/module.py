@@ -44,6 +44,7 @@ from cyclecorr.losses import LOSSES, create_loss, needs_correspondences
 from cyclecorr.losses.base import masked_mean
 from cyclecorr.models import DescriptorNet, create_model
 from cyclecorr.models.head_init import freeze_batchnorm, freeze_early_layers
+from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE
 from cyclecorr.train.frozen import copy_weights, ema_update, frozen_copy, mirrored_forward
 from cyclecorr.train.resume import step_seed
 
@@ -96,6 +97,8 @@ class DescriptorTrainer(pl.LightningModule):
         head = dict(m.get("head") or DescriptorNet.default_conf["head"])
         self.model = create_model(m["backbone"], dim=m["dim"], pretrained=m["pretrained"], weights=m["weights"],
                                   head=head)
+        # the model file carries the loss's temperature: tracking and viewing match at it
+        self.model.temperature = float(conf["loss"].get("temperature", DEFAULT_TEMPERATURE))
         if conf["trainer"].get("channels_last"):
             self.model.to(memory_format=torch.channels_last)  # saved weights stay in the standard order
         if m.get("frozen_fraction"):

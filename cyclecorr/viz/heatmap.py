@@ -25,10 +25,12 @@ def _to_numpy_image(t: torch.Tensor) -> np.ndarray:
 
 def matching_heatmaps(
     model: DescriptorModel, reference_image: Any, points: Sequence[Sequence[float]], target_images: Sequence[Any],
-    temperature: float = 0.03,
+    temperature: float | None = None,
 ) -> list[dict[str, Any]]:
     """For each target: the matching distribution of every point (upsampled to the target's
-    pixels, ``(N, H, W)``), its expectation ``(N, 2)`` and summed variance ``(N,)`` in pixels^2."""
+    pixels, ``(N, H, W)``), its expectation ``(N, 2)`` and summed variance ``(N,)`` in pixels^2.
+    ``temperature``: None for the model's own (``model.temperature``)."""
+    temperature = model.matching_temperature(temperature)
     ref = as_image_tensor(reference_image, "reference_image")
     pts = check_points(points, tuple(ref.shape[-2:]), "points").to(model.device)[None]
     target_images = check_image_list(target_images, "target_images")
@@ -46,7 +48,7 @@ def matching_heatmaps(
 
 def plot_matching_heatmaps(
     model: DescriptorModel, reference_image: Any, points: Sequence[Sequence[float]], target_images: Sequence[Any],
-    path: str | Path, temperature: float = 0.03,
+    path: str | Path, temperature: float | None = None,
 ) -> Path:
     """A PNG: the reference with its points, then each target with the matching distribution of
     each point overlaid, the predicted point (cross) and a circle of one standard deviation."""
@@ -80,10 +82,13 @@ def plot_matching_heatmaps(
     return path
 
 
-def confidence_map(model: DescriptorModel, image: Any, reference_image: Any, temperature: float = 0.03) -> torch.Tensor:
+def confidence_map(model: DescriptorModel, image: Any, reference_image: Any,
+                   temperature: float | None = None) -> torch.Tensor:
     """Per-pixel confidence of finding each pixel of ``image`` in ``reference_image``: the summed
     variance (pixels^2) of its matching distribution over the reference, ``(H, W)``; low means a
-    distinctive, confidently matched pixel. Computed on the stride-8 map, upsampled."""
+    distinctive, confidently matched pixel. Computed on the stride-8 map, upsampled; at the
+    model's own temperature unless ``temperature`` is given."""
+    temperature = model.matching_temperature(temperature)
     img = as_image_tensor(image, "image")
     coarse, (h, w) = model.describe_coarse(img)
     ref_coarse, _ = model.describe_coarse(reference_image)

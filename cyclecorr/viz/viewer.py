@@ -92,10 +92,10 @@ def _png_bytes(array: np.ndarray) -> bytes:
 class ViewerState:
     """Images, their descriptors (computed once) and the click query."""
 
-    def __init__(self, model: DescriptorModel, images: list[np.ndarray], temperature: float = 0.03):
+    def __init__(self, model: DescriptorModel, images: list[np.ndarray], temperature: float | None = None):
         if len(images) < 2:
             raise ValueError("the viewer needs at least two images")
-        self.model, self.temperature = model, temperature
+        self.model, self.temperature = model, model.matching_temperature(temperature)  # None: the model's
         self.images = [np.asarray(img)[..., :3].astype(np.uint8) for img in images]
         self.coarse = [model.describe_coarse(img)[0] for img in self.images]
         self.full = [upsample_descriptors(c, img.shape[:2], model.stride) for c, img in zip(self.coarse, self.images)]
