@@ -1,4 +1,6 @@
-"""Sub-commands of the ``cyclecorr`` CLI (argument parsing only)."""
+"""Sub-commands of the ``cyclecorr`` CLI: argument parsing and the glue to the library (arguments
+turned into configurations and calls, early checks of paths and options, what is printed); the
+computing is done by the library modules they call."""
 
 from __future__ import annotations
 

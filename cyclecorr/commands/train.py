@@ -1,4 +1,5 @@
-"""``cyclecorr train``: argument parsing for cyclecorr.train.run.train."""
+"""``cyclecorr train``: the arguments, the early checks (output folder, start model, run folder),
+the one scan of the images and the recipe choice, then cyclecorr.train.run.train."""
 
 from __future__ import annotations
 

@@ -1,7 +1,9 @@
 """Robust image loading, image lists and aspect-preserving resizing.
 
-The one module that reads image and mask files (training, evaluation, ``prepare`` and the
-foreground tools all read through it):
+Training, evaluation, ``prepare``, the collage sources and the foreground tools decode image and
+mask files through this module (elsewhere only file headers are read: ``data/folder.py``'s
+16-bit and size checks, ``data/rgbd.py``; the simulator loads its own texture files with PIL), and
+arrays become image values here by one rule (:func:`image_to_float`):
 
 * :func:`load_image` reads any common file (grayscale, palette, RGBA, 16-bit, CMYK, EXIF-rotated)
   into ``uint8 (H, W, 3)`` RGB, or raises :class:`ImageReadError` naming the file.
@@ -12,6 +14,8 @@ foreground tools all read through it):
 * :func:`resize_long_side` scales an image so its long side has a given length.
 * :func:`find_images` lists the images of a folder (recursively) or of a list file.
 * :func:`match_masks` finds the mask file of each image in a mask folder (the one matching rule).
+* :func:`image_to_float` / :func:`image_to_uint8` / :func:`to_tensor` turn arrays into image
+  values by the one value rule (``cyclecorr.api`` and the foreground tools use it too).
 * :func:`resize_to` scales an image to cover ``(H, W)`` and crops it, and can return the ``3 x 3``
   map from original to output pixels so points and masks follow the same geometry.
 """

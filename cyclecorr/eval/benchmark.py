@@ -4,7 +4,10 @@
 object as it is), names the rows uniquely (``report.unique_names``), runs ``matching.evaluate`` on
 each with the same options and collects what could not be created or evaluated in ``failed``
 (name -> reason) instead of stopping the comparison. The ``cyclecorr evaluate`` command, the demo
-and the benchmark scripts all go through it.
+and the comparison scripts (``benchmarks/compare.py``, ``fixed_camera_path.py``, ``paper_regime.py``,
+``validation_study.py``) go through it; the timing scripts (``benchmarks/speed.py``,
+``search_speed.py``) and training's labelled validation score call ``matching.evaluate`` directly
+for their one method.
 """
 
 from __future__ import annotations

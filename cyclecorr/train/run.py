@@ -3,14 +3,20 @@
 Output folder layout (``conf["out"]``)::
 
     config.yaml               the full configuration of the run
+    camera.json               the fixed-camera test of the training images (unordered sets only)
     checkpoints/last.ckpt     latest training state (weights, optimizer, step): resume point
-    checkpoints/step=*.ckpt   the checkpoint written every ``trainer.checkpoint_every`` steps
+    checkpoints/step=*.ckpt   the latest checkpoint of those written every ``trainer.checkpoint_every``
+                              steps (Lightning keeps one)
     model.safetensors(.json)  the descriptor network alone (loads without training code): the
-                              best-scoring model by validation, the start included
+                              best-scoring model by validation, the start included; without
+                              validation the network at the last step
     last.safetensors(.json)   the network at the last step
-    split.json                the held-out validation images (never trained on)
+    split.json                the held-out validation images (never trained on; only when a share
+                              of an unordered set is held out)
+    validation/step=N.safetensors(.json)  every scored model (validation.save_models only)
     neighbours.json           B's candidates per training image (pairing.mode retrieval only)
-    summary.json              start, best and last validation scores and which model was written
+    summary.json              with validation: start, best and last scores and which model was
+                              written; without: that the last model was written
     tb/                       TensorBoard logs
     csv/version_N/metrics.csv the same scalars as CSV, one folder per (re)start
 """

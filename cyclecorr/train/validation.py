@@ -555,8 +555,8 @@ def write_summary(out: Path, summary: dict[str, Any]) -> None:
 def unvalidated_summary(out: Path, steps: int) -> dict[str, Any]:
     """The summary of a run without validation: no score, the last model written."""
     return {"score": None, "written": "last", "model": str(out / "model.safetensors"), "steps": int(steps),
-            "sentence": f"no validation (validation.fraction 0 or not an unordered set); wrote the last "
-                        f"model (step {steps})"}
+            "sentence": f"no validation (nothing held out: validation.fraction 0, a set too small to split or "
+                        f"not an unordered set, and no --val / --val-keypoints); wrote the last model (step {steps})"}
 
 
 def _split(dataset, conf: dict[str, Any], out: Path) -> tuple[list[Path], list[Path] | None]:
