@@ -8,7 +8,7 @@ from cyclecorr.data.images import (
     load_image,
     load_mask,
     plan_resize,
-    resize_to,
+    resize_and_crop,
     to_tensor,
 )
 from cyclecorr.data.pairs import CorrespondenceDataset, CorrespondenceFormatError, read_correspondences
@@ -25,6 +25,6 @@ __all__ = [
     "plan_resize",
     "read_correspondences",
     "read_pair_list",
-    "resize_to",
+    "resize_and_crop",
     "to_tensor",
 ]

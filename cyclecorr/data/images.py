@@ -16,8 +16,9 @@ arrays become image values here by one rule (:func:`image_to_float`):
 * :func:`match_masks` finds the mask file of each image in a mask folder (the one matching rule).
 * :func:`image_to_float` / :func:`image_to_uint8` / :func:`to_tensor` turn arrays into image
   values by the one value rule (``cyclecorr.api`` and the foreground tools use it too).
-* :func:`resize_to` scales an image to cover ``(H, W)`` and crops it, and can return the ``3 x 3``
-  map from original to output pixels so points and masks follow the same geometry.
+* :func:`resize_and_crop` scales an image to cover ``(H, W)`` and crops it, and can return the
+  ``3 x 3`` map from original to output pixels so points and masks follow the same geometry;
+  :func:`stretch_to` resizes to ``(H, W)`` ignoring the aspect ratio.
 """
 
 from __future__ import annotations
@@ -552,7 +553,7 @@ def apply_resize(image: np.ndarray, plan: ResizePlan, interpolation: str = "auto
     return np.ascontiguousarray(scaled[top : top + oh, left : left + ow])
 
 
-def resize_to(
+def resize_and_crop(
     image: np.ndarray,
     size: Sequence[int] = (240, 320),
     mode: str = "crop",
@@ -560,12 +561,14 @@ def resize_to(
     return_transform: bool = False,
     interpolation: str = "auto",
 ):
-    """Resize an image to ``size = (H, W)`` keeping its aspect ratio (see :func:`plan_resize`).
+    """Scale an image so it covers ``size = (H, W)`` keeping its aspect ratio, and crop it to
+    ``(H, W)`` (see :func:`plan_resize`).
 
     Args:
         image: ``(h, w, C)`` or ``(h, w)`` array.
         size: target ``(H, W)``.
-        mode: ``"crop"`` (centre crop), ``"random_crop"`` (crop position from ``rng``) or ``"stretch"``.
+        mode: ``"crop"`` (centre crop) or ``"random_crop"`` (crop position from ``rng``);
+            ``"stretch"`` (no crop, aspect ratio ignored) is :func:`stretch_to` with the transform.
         return_transform: also return the ``3 x 3`` map from original to output pixels.
         interpolation: ``"auto"`` or ``"nearest"`` (see :func:`apply_resize`).
 
@@ -575,6 +578,16 @@ def resize_to(
     plan = plan_resize(image.shape[:2], size, mode, rng)
     out = apply_resize(image, plan, interpolation)
     return (out, plan.matrix()) if return_transform else out
+
+
+def stretch_to(image: np.ndarray, size: Sequence[int], interpolation: str = "auto") -> np.ndarray:
+    """Resize ``image (h, w[, C])`` to ``size = (H, W)`` ignoring the aspect ratio (area averaging
+    when shrinking, bilinear when enlarging: :func:`apply_resize`); an image of that size already
+    is returned as it is."""
+    h, w = int(size[0]), int(size[1])
+    if tuple(image.shape[:2]) == (h, w):
+        return image
+    return apply_resize(image, plan_resize(image.shape[:2], (h, w), "stretch"), interpolation)
 
 
 def long_side_size(size: Sequence[int], long_side: int) -> tuple[int, int]:
@@ -597,7 +610,7 @@ def resize_long_side(image: np.ndarray, long_side: int | None, upscale: bool = T
     size = long_side_size(image.shape[:2], long_side)
     if size == tuple(image.shape[:2]):
         return image
-    return resize_to(image, size, mode="stretch")
+    return stretch_to(image, size)
 
 
 def to_tensor(image: np.ndarray) -> torch.Tensor:

@@ -37,8 +37,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from cyclecorr.data.images import long_side_size
-from cyclecorr.foreground.io import format_sizes, image_size, iter_rgb, main_size, resize_to, size_label
+from cyclecorr.data.images import long_side_size, stretch_to
+from cyclecorr.foreground.io import format_sizes, image_size, iter_rgb, main_size, size_label
 
 ImageSource = Sequence[str | Path | np.ndarray] | Iterable[str | Path | np.ndarray]
 
@@ -98,7 +98,7 @@ def _subset(images: ImageSource, max_frames: int, size: tuple[int, int] | None, 
         pool = np.arange(n) if resized else np.array([i for i in range(n) if labels[i] == main])
         idx = np.sort(rng.choice(pool, size=min(len(pool), max_frames), replace=False))
         target = target_for(Counter(dims[i] for i in pool).most_common(1)[0][0])
-        frames = [resize_to(img, target) for img in iter_rgb(images[i] for i in idx)]
+        frames = [stretch_to(img, target) for img in iter_rgb(images[i] for i in idx)]
     else:
         by_group: dict[str, list] = {}  # label -> [frames, count, target]
         for k, img in enumerate(iter_rgb(images)):
@@ -107,11 +107,11 @@ def _subset(images: ImageSource, max_frames: int, size: tuple[int, int] | None, 
             group = by_group.setdefault(label, [[], 0, target_for(hw)])
             kept, seen, target = group
             if len(kept) < max_frames:
-                kept.append(resize_to(img, target))
+                kept.append(stretch_to(img, target))
             else:  # reservoir sampling: every frame seen so far is kept with equal probability
                 j = int(rng.integers(0, seen + 1))
                 if j < max_frames:
-                    kept[j] = resize_to(img, target)
+                    kept[j] = stretch_to(img, target)
             group[1] += 1
         n = sum(g[1] for g in by_group.values())
         if n < 3:
@@ -121,7 +121,7 @@ def _subset(images: ImageSource, max_frames: int, size: tuple[int, int] | None, 
         resized = counts[main] < 3 and len(counts) > 1
         if resized:
             target = by_group[main][2]
-            frames = [resize_to(f, target) for g in by_group.values() for f in g[0]]
+            frames = [stretch_to(f, target) for g in by_group.values() for f in g[0]]
             if len(frames) > max_frames:
                 frames = [frames[i] for i in np.sort(rng.choice(len(frames), max_frames, replace=False))]
         else:

@@ -7,7 +7,7 @@ clear errors, ``ImageReadError``); ``foreground`` sits above ``data`` in the lay
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +20,6 @@ from cyclecorr.data.images import (
     read_image_size,
     to_rgb_channels,
 )
-from cyclecorr.data.images import resize_to as _resize
 
 IMAGE_SUFFIXES = IMAGE_EXTENSIONS
 
@@ -62,15 +61,6 @@ def iter_rgb(images: Iterable[str | Path | np.ndarray]) -> Iterable[np.ndarray]:
             yield read_rgb(item)
         else:
             yield to_uint8_rgb(item, f"image {i}")
-
-
-def resize_to(image: np.ndarray, size: tuple[int, int] | Sequence[int]) -> np.ndarray:
-    """Resize an ``H, W, C`` array to ``size = (height, width)``, ignoring the aspect ratio (area
-    filter when shrinking, bilinear when enlarging: ``data.images.resize_to(mode="stretch")``)."""
-    h, w = int(size[0]), int(size[1])
-    if image.shape[:2] == (h, w):
-        return image
-    return _resize(image, (h, w), mode="stretch")
 
 
 def image_size(item: str | Path | np.ndarray) -> tuple[int, int]:

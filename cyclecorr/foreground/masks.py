@@ -22,14 +22,13 @@ from typing import Any
 import cv2
 import numpy as np
 
-from cyclecorr.data.images import match_masks, read_mask
+from cyclecorr.data.images import match_masks, read_mask, stretch_to
 from cyclecorr.foreground.background import camera_report, estimate_background
 from cyclecorr.foreground.io import (
     image_size,
     list_images,
     main_size,
     read_rgb,
-    resize_to,
     size_label,
     to_uint8_rgb,
 )
@@ -276,7 +275,7 @@ def compute_masks(images: str | Path | Sequence[str | Path], out_dir: str | Path
         if background is None:
             background = backgrounds[main]
             resized_background.append(p.name)
-        mask = foreground_mask(resize_to(img, background.shape[:2]), background, conf=conf)
+        mask = foreground_mask(stretch_to(img, background.shape[:2]), background, conf=conf)
         if mask.shape != (h, w):  # images of another size: mask at the image's own size
             mask = cv2.resize(mask.astype(np.uint8), (w, h), interpolation=cv2.INTER_NEAREST) > 0
         write_mask(out_dir / f"{p.stem}.png", mask)

@@ -15,7 +15,7 @@ from cyclecorr.data.images import (
     load_mask,
     plan_resize,
     read_raw,
-    resize_to,
+    resize_and_crop,
     to_tensor,
 )
 
@@ -169,7 +169,7 @@ def _coordinate_array(h: int, w: int) -> np.ndarray:
 def test_resize_matrix_matches_the_pixels(in_size, size, mode):
     """A resized coordinate image holds, at output pixel p, the original point M^-1 p."""
     coords = _coordinate_array(*in_size)
-    out, m = resize_to(coords, size, mode=mode, rng=np.random.default_rng(0), return_transform=True)
+    out, m = resize_and_crop(coords, size, mode=mode, rng=np.random.default_rng(0), return_transform=True)
     assert out.shape == (*size, 2)
     grid = _coordinate_array(*size).reshape(-1, 2)
     inv = np.linalg.inv(m)

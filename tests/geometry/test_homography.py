@@ -97,14 +97,14 @@ def test_resize_homography_on_hpatches():
     """Warping resized image 1 with the resized H must reproduce resized image k (photometrically)."""
     from kornia.geometry.transform import warp_perspective
 
-    from cyclecorr.data.images import load_image, resize_to, to_tensor
+    from cyclecorr.data.images import load_image, stretch_to, to_tensor
     from tests.conftest import shared_data
 
     seq = shared_data("hpatches", "v_churchill")
     h_1k = torch.from_numpy(np.loadtxt(seq / "H_1_2")).double()
     im1, imk = load_image(seq / "1.ppm"), load_image(seq / "2.ppm")
     size = (240, 320)
-    r1, rk = (to_tensor(resize_to(im, size, mode="stretch"))[None] for im in (im1, imk))
+    r1, rk = (to_tensor(stretch_to(im, size))[None] for im in (im1, imk))
     h = resize_homography(h_1k, im1.shape[:2], size, imk.shape[:2], size).float()
     warped = warp_perspective(r1, h[None], size, align_corners=True)
     valid = warp_perspective(torch.ones_like(r1[:, :1]), h[None], size, align_corners=True) > 0.999

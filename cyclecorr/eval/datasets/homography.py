@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cyclecorr.data.images import long_side_size, resize_to
+from cyclecorr.data.images import long_side_size, stretch_to
 from cyclecorr.eval.datasets.base import (
     EvalDataset,
     ImageReadError,
@@ -220,5 +220,5 @@ class HomographySequences(EvalDataset):
                 raise ImageReadError(record.path, f"image is {image.shape[1]}x{image.shape[0]}, header said "
                                      f"{record.size[1]}x{record.size[0]}")
             # area averaging when shrinking (no aliasing), bilinear when enlarging
-            image = resize_to(image, record.size, mode="stretch")
+            image = stretch_to(image, record.size)
         return image
