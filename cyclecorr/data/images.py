@@ -1,7 +1,9 @@
 """Robust image loading, image lists and aspect-preserving resizing.
 
-The one module that reads image and mask files (training, evaluation, ``prepare`` and the
-foreground tools all read through it):
+Training, evaluation, ``prepare``, the collage sources and the foreground tools decode image and
+mask files through this module (elsewhere only file headers are read: ``data/folder.py``'s
+16-bit and size checks, ``data/rgbd.py``; the simulator loads its own texture files with PIL), and
+arrays become image values here by one rule (:func:`image_to_float`):
 
 * :func:`load_image` reads any common file (grayscale, palette, RGBA, 16-bit, CMYK, EXIF-rotated)
   into ``uint8 (H, W, 3)`` RGB, or raises :class:`ImageReadError` naming the file.
@@ -11,8 +13,12 @@ foreground tools all read through it):
 * :func:`read_raw` reads the stored 8- or 16-bit values of a label or depth image unchanged.
 * :func:`resize_long_side` scales an image so its long side has a given length.
 * :func:`find_images` lists the images of a folder (recursively) or of a list file.
-* :func:`resize_to` scales an image to cover ``(H, W)`` and crops it, and can return the ``3 x 3``
-  map from original to output pixels so points and masks follow the same geometry.
+* :func:`match_masks` finds the mask file of each image in a mask folder (the one matching rule).
+* :func:`image_to_float` / :func:`image_to_uint8` / :func:`to_tensor` turn arrays into image
+  values by the one value rule (``cyclecorr.api`` and the foreground tools use it too).
+* :func:`resize_and_crop` scales an image to cover ``(H, W)`` and crops it, and can return the
+  ``3 x 3`` map from original to output pixels so points and masks follow the same geometry;
+  :func:`stretch_to` resizes to ``(H, W)`` ignoring the aspect ratio.
 """
 
 from __future__ import annotations
@@ -68,19 +74,89 @@ def _open(path: Path) -> Image.Image:
         raise ImageReadError(path, f"corrupt or truncated file ({err})") from err
 
 
-def _to_uint8(array: np.ndarray) -> np.ndarray:
-    """Scale integer / float arrays of any depth to ``uint8``."""
+# -- arrays -> image values: the one rule -----------------------------------------------------
+# float images may overshoot [0, 1] a little after resampling; within this they are clamped
+FLOAT_TOLERANCE = 0.01
+
+
+def check_unit_range(low: float, high: float, nonfinite: int, size: int, name: str = "image") -> None:
+    """``ValueError`` naming ``name`` unless a float image (its minimum ``low``, maximum ``high``,
+    ``nonfinite`` NaN / infinite values of ``size``) lies in [0, 1] within :data:`FLOAT_TOLERANCE`."""
+    if size == 0:
+        raise ValueError(f"{name}: the image is empty")
+    if nonfinite:
+        what = "only NaN or infinite values" if nonfinite == size else f"{nonfinite} NaN or infinite value(s)"
+        raise ValueError(f"{name}: the image holds {what}")
+    if low < -FLOAT_TOLERANCE or high > 1 + FLOAT_TOLERANCE:
+        hint = "; values up to 255: pass uint8, or divide by 255" if high > 1.5 else ""
+        raise ValueError(f"{name}: float image values must lie in [0, 1], got [{low:g}, {high:g}]{hint}")
+
+
+def image_to_float(image: np.ndarray, name: str = "image") -> np.ndarray:
+    """An image array as ``float32`` in [0, 1], same shape: **the** value rule of cyclecorr.
+
+    ``uint8`` is divided by 255, ``uint16`` by 65535, ``bool`` is 0 / 1; float arrays (float16,
+    float32, float64) must be finite and lie in [0, 1] (an overshoot up to :data:`FLOAT_TOLERANCE`
+    is clamped away; a float image with values up to 255 is refused, not guessed). Other dtypes are
+    refused. Every entry point that turns arrays into images goes through it (``to_tensor``,
+    ``image_to_uint8``, ``cyclecorr.api.as_image_tensor``, ``cyclecorr.foreground.io.to_uint8_rgb``).
+
+    Raises:
+        ValueError: naming ``name``: a float image outside [0, 1], non-finite values, an
+            unsupported dtype.
+    """
+    array = np.asarray(image)
+    if array.dtype == np.uint8:
+        return array.astype(np.float32) / np.float32(255.0)
+    if array.dtype == np.uint16:
+        return array.astype(np.float32) / np.float32(65535.0)
+    if array.dtype == np.bool_:
+        return array.astype(np.float32)
+    if np.issubdtype(array.dtype, np.floating):
+        finite = np.isfinite(array)
+        nonfinite = int(array.size - np.count_nonzero(finite))
+        low = float(array.min()) if array.size and not nonfinite else 0.0
+        high = float(array.max()) if array.size and not nonfinite else 0.0
+        check_unit_range(low, high, nonfinite, int(array.size), name)
+        return np.clip(array.astype(np.float32), 0.0, 1.0)
+    raise ValueError(f"{name}: unsupported dtype {array.dtype} (use uint8 0-255, uint16 0-65535, bool, "
+                     "or float in [0, 1])")
+
+
+def image_to_uint8(image: np.ndarray, name: str = "image") -> np.ndarray:
+    """An image array as ``uint8``, same shape, by the rule of :func:`image_to_float` (so ``uint16``
+    becomes ``round(v / 257)`` and floats ``round(v * 255)``)."""
+    array = np.asarray(image)
     if array.dtype == np.uint8:
         return array
-    if array.dtype == np.bool_:
-        return array.astype(np.uint8) * 255
+    return np.round(image_to_float(array, name) * np.float32(255.0)).astype(np.uint8)
+
+
+def to_rgb_channels(image: np.ndarray, name: str = "image") -> np.ndarray:
+    """``(H, W)``, ``(H, W, 1)``, ``(H, W, 3)`` or ``(H, W, 4)`` -> ``(H, W, 3)``: grey is repeated,
+    an alpha channel dropped (arrays; files with alpha are composited on black by :func:`load_image`)."""
+    array = np.asarray(image)
+    if array.ndim == 2:
+        array = array[..., None]
+    if array.ndim != 3 or array.shape[2] not in (1, 3, 4):
+        raise ValueError(f"{name}: expected an (H, W), (H, W, 3) or (H, W, 4) image, got shape {array.shape}")
+    if array.shape[2] == 1:
+        return np.repeat(array, 3, axis=2)
+    return array[..., :3]
+
+
+def _decoded_to_uint8(array: np.ndarray) -> np.ndarray:
+    """Decoded grey file data (PIL ``1``, ``L``, ``I;16``, ``I``, ``F``) -> ``uint8``: integers as
+    16-bit values (clipped to 0..65535), float files by their range ([0, 1] when they fit there,
+    else [0, 255], NaN as 0, clipped), then by :func:`image_to_uint8`."""
+    if array.dtype in (np.uint8, np.bool_):
+        return image_to_uint8(array)
     if np.issubdtype(array.dtype, np.integer):
-        # 16-bit data (uint16, PIL's "I;16" / "I"): full range 0..65535 -> 0..255.
-        return np.clip(np.round(array.astype(np.float64) / 257.0), 0, 255).astype(np.uint8)
-    # float data: [0, 1] when it fits there, otherwise taken as [0, 255]
+        return image_to_uint8(np.clip(array, 0, 65535).astype(np.uint16))
     array = np.nan_to_num(array.astype(np.float64))
-    scale = 255.0 if array.max(initial=0.0) <= 1.0 else 1.0
-    return np.clip(np.round(array * scale), 0, 255).astype(np.uint8)
+    if array.max(initial=0.0) > 1.0:
+        array = array / 255.0
+    return image_to_uint8(np.clip(array, 0.0, 1.0))
 
 
 def load_image(path: str | os.PathLike) -> np.ndarray:
@@ -115,7 +191,7 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
         elif mode == "RGB":
             out = np.asarray(img)
         elif mode in ("1", "L") or mode.startswith("I") or mode == "F":
-            gray = _to_uint8(np.asarray(img))
+            gray = _decoded_to_uint8(np.asarray(img))
             out = np.repeat(gray[..., None], 3, axis=-1)
         else:  # CMYK, YCbCr, LAB, HSV, ...
             out = np.asarray(img.convert("RGB"))
@@ -129,7 +205,7 @@ def load_image(path: str | os.PathLike) -> np.ndarray:
 def _mask_values(array: np.ndarray) -> np.ndarray:
     """One channel of a mask -> bool: 0/1 data (maximum <= 1) is foreground where non-zero;
     otherwise values are brought to 8 bit and foreground is > 127. 16-bit data whose maximum is
-    at most 255 holds 8-bit values; above, it is scaled by 1/257 (``_to_uint8``)."""
+    at most 255 holds 8-bit values; above, it is scaled by 1/257 (``_decoded_to_uint8``)."""
     if array.dtype == np.bool_:
         return array.copy()
     if np.issubdtype(array.dtype, np.integer):
@@ -137,7 +213,7 @@ def _mask_values(array: np.ndarray) -> np.ndarray:
             return array > 0
         if array.max() <= 255:
             return array > 127
-    return _to_uint8(array) > 127
+    return _decoded_to_uint8(array) > 127
 
 
 def read_mask(path: str | os.PathLike) -> np.ndarray:
@@ -313,6 +389,92 @@ def find_images(source: str | os.PathLike, pattern: str | None = None) -> list[P
     return sorted(found, key=lambda p: p.relative_to(source).as_posix())
 
 
+# Mask files may be stored in any image format :func:`read_mask` reads (PNG is what cyclecorr writes).
+MASK_SUFFIXES = IMAGE_EXTENSIONS
+
+
+def _mask_files(folder: Path) -> dict[str, list[Path]]:
+    """The mask files directly in ``folder`` by file stem (hidden files and other suffixes left out)."""
+    by_stem: dict[str, list[Path]] = {}
+    if folder.is_dir():
+        for p in sorted(folder.iterdir()):
+            if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in MASK_SUFFIXES:
+                by_stem.setdefault(p.stem, []).append(p)
+    return by_stem
+
+
+def match_masks(
+    mask_dir: str | os.PathLike,
+    image_paths: Sequence[str | os.PathLike],
+    root: str | os.PathLike | None = None,
+) -> list[Path]:
+    """The mask file of each of ``image_paths`` in ``mask_dir``, by the one mask rule.
+
+    Used by ``train --masks`` (:class:`~cyclecorr.data.folder.UnorderedImageDataset`), the user
+    mask folders of :mod:`cyclecorr.foreground` and the collage crop sources. With ``rel`` the
+    image's path relative to ``root`` (its file name when ``root`` is None or the image is not
+    below it), the mask of an image is
+
+    1. ``mask_dir / rel`` with a mask suffix (``MASK_SUFFIXES``, e.g. ``.png``) in place of the
+       image's: a mask folder laid out like the image folder; else
+    2. ``mask_dir / <stem><mask suffix>``: a flat mask folder (what ``compute_masks`` writes).
+
+    Hidden files (names starting with ``.``) are not masks; nothing deeper is searched.
+
+    Raises:
+        FileNotFoundError: ``mask_dir`` is not a folder, or images have no mask (names them).
+        ValueError: one place holds several masks (``a.bmp`` and ``a.png``: names both), or two
+            images would share one mask (same stem, flat mask folder: names both images).
+    """
+    mask_dir = Path(mask_dir)
+    if not mask_dir.is_dir():
+        raise FileNotFoundError(f"{mask_dir}: mask folder not found")
+    root_path = Path(root) if root is not None else None
+    listings: dict[Path, dict[str, list[Path]]] = {}
+
+    def listing(folder: Path) -> dict[str, list[Path]]:
+        if folder not in listings:
+            listings[folder] = _mask_files(folder)
+        return listings[folder]
+
+    out: list[Path] = []
+    missing: list[str] = []
+    owner: dict[Path, tuple[Path, Path]] = {}  # mask -> (image, its rel) that took it
+    image_paths = [Path(p) for p in image_paths]
+    for image in image_paths:
+        rel = Path(image.name)
+        if root_path is not None:
+            try:
+                rel = image.relative_to(root_path)
+            except ValueError:
+                pass
+        found = listing(mask_dir / rel.parent).get(rel.stem, [])
+        if not found and rel.parent != Path("."):
+            found = listing(mask_dir).get(rel.stem, [])
+        if not found:
+            missing.append(rel.as_posix())
+            continue
+        if len(found) > 1:
+            names = ", ".join(p.relative_to(mask_dir).as_posix() for p in found)
+            raise ValueError(f"{mask_dir}: several masks for {rel.as_posix()}: {names}")
+        mask = found[0]
+        other = owner.setdefault(mask, (image, rel))
+        if other[0] != image:
+            raise ValueError(
+                f"{mask_dir}: two images share the stem {rel.stem!r} ({other[0]}, {image}) and so the mask "
+                f"{mask.relative_to(mask_dir).as_posix()}; give each its mask at its relative path "
+                f"({other[1].with_suffix('.png').as_posix()}, {rel.with_suffix('.png').as_posix()}) or rename one"
+            )
+        out.append(mask)
+    if missing:
+        shown = ", ".join(missing[:10]) + (f" and {len(missing) - 10} more" if len(missing) > 10 else "")
+        raise FileNotFoundError(
+            f"{mask_dir}: no mask for {len(missing)} of {len(image_paths)} images: {shown} (a mask is "
+            f"<relative path or stem> + one of {', '.join(MASK_SUFFIXES)} in the mask folder)"
+        )
+    return out
+
+
 class ResizePlan(NamedTuple):
     """How an image of ``in_size`` becomes ``out_size``: resize to ``scaled_size``, then crop.
 
@@ -391,7 +553,7 @@ def apply_resize(image: np.ndarray, plan: ResizePlan, interpolation: str = "auto
     return np.ascontiguousarray(scaled[top : top + oh, left : left + ow])
 
 
-def resize_to(
+def resize_and_crop(
     image: np.ndarray,
     size: Sequence[int] = (240, 320),
     mode: str = "crop",
@@ -399,12 +561,14 @@ def resize_to(
     return_transform: bool = False,
     interpolation: str = "auto",
 ):
-    """Resize an image to ``size = (H, W)`` keeping its aspect ratio (see :func:`plan_resize`).
+    """Scale an image so it covers ``size = (H, W)`` keeping its aspect ratio, and crop it to
+    ``(H, W)`` (see :func:`plan_resize`).
 
     Args:
         image: ``(h, w, C)`` or ``(h, w)`` array.
         size: target ``(H, W)``.
-        mode: ``"crop"`` (centre crop), ``"random_crop"`` (crop position from ``rng``) or ``"stretch"``.
+        mode: ``"crop"`` (centre crop) or ``"random_crop"`` (crop position from ``rng``);
+            ``"stretch"`` (no crop, aspect ratio ignored) is :func:`stretch_to` with the transform.
         return_transform: also return the ``3 x 3`` map from original to output pixels.
         interpolation: ``"auto"`` or ``"nearest"`` (see :func:`apply_resize`).
 
@@ -414,6 +578,16 @@ def resize_to(
     plan = plan_resize(image.shape[:2], size, mode, rng)
     out = apply_resize(image, plan, interpolation)
     return (out, plan.matrix()) if return_transform else out
+
+
+def stretch_to(image: np.ndarray, size: Sequence[int], interpolation: str = "auto") -> np.ndarray:
+    """Resize ``image (h, w[, C])`` to ``size = (H, W)`` ignoring the aspect ratio (area averaging
+    when shrinking, bilinear when enlarging: :func:`apply_resize`); an image of that size already
+    is returned as it is."""
+    h, w = int(size[0]), int(size[1])
+    if tuple(image.shape[:2]) == (h, w):
+        return image
+    return apply_resize(image, plan_resize(image.shape[:2], (h, w), "stretch"), interpolation)
 
 
 def long_side_size(size: Sequence[int], long_side: int) -> tuple[int, int]:
@@ -436,23 +610,22 @@ def resize_long_side(image: np.ndarray, long_side: int | None, upscale: bool = T
     size = long_side_size(image.shape[:2], long_side)
     if size == tuple(image.shape[:2]):
         return image
-    return resize_to(image, size, mode="stretch")
+    return stretch_to(image, size)
 
 
 def to_tensor(image: np.ndarray) -> torch.Tensor:
-    """``uint8 (H, W, C)`` (or ``(H, W)``, or float in [0, 1]) array -> ``float32 (C, H, W)`` in [0, 1]."""
+    """``(H, W, C)`` or ``(H, W)`` array -> ``float32 (C, H, W)`` in [0, 1], by the value rule of
+    :func:`image_to_float` (``uint8`` / 255, ``uint16`` / 65535, ``bool`` 0 / 1, float in [0, 1])."""
     array = np.asarray(image)
     if array.ndim == 2:
         array = array[..., None]
     if array.ndim != 3:
         raise ValueError(f"expected an (H, W, C) or (H, W) array, got shape {array.shape}")
-    # a read-only array (an image at its own size, straight from PIL) is copied: torch may write to it
-    tensor = torch.from_numpy(np.require(array, requirements=["C", "W"])).permute(2, 0, 1)
-    if array.dtype == np.uint8:
+    if array.dtype == np.uint8:  # the data loaders' case: no float copy in numpy
+        # a read-only array (an image at its own size, straight from PIL) is copied: torch may write to it
+        tensor = torch.from_numpy(np.require(array, requirements=["C", "W"])).permute(2, 0, 1)
         return tensor.float().div_(255.0)
-    if array.dtype == np.bool_:
-        return tensor.float()
-    return tensor.float()
+    return torch.from_numpy(np.ascontiguousarray(image_to_float(array))).permute(2, 0, 1)
 
 
 def tile_images(tiles: Sequence[np.ndarray], cols: int, gap: int = 2, border: int = 0,

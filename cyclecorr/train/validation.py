@@ -42,6 +42,7 @@ from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
 from cyclecorr.models import save_model
 from cyclecorr.ops.correspondence import argmax_match, pixel_to_cell, sample_descriptors
 from cyclecorr.train.selection import PointScores, decide
+from cyclecorr.utils import atomic_write_text
 
 log = logging.getLogger("cyclecorr.train")
 
@@ -77,9 +78,7 @@ def write_split(path: Path, train: Sequence[str], held_out: Sequence[str], seed:
     ``annotated``: the training folder's images that the labelled keypoints use, never trained on)."""
     record = {"source": source, "seed": seed, "train": [str(p) for p in train], "validation": [str(p) for p in held_out],
               "annotated": [str(p) for p in annotated]}
-    tmp = path.with_name(f".{path.name}.tmp")  # hidden: a new start removes it after a kill
-    tmp.write_text(json.dumps(record, indent=1))
-    tmp.replace(path)
+    atomic_write_text(path, json.dumps(record, indent=1))
 
 
 def annotated_images(paths: Sequence[str | Path], labels: str | Path) -> list[int]:
@@ -465,9 +464,7 @@ class Validation(Callback):
         self.validate(trainer, module)
         self.summary = self.make_summary()
         if trainer.is_global_zero:
-            tmp = self.out / ".summary.json.tmp"
-            tmp.write_text(json.dumps(self.summary, indent=2))
-            tmp.replace(self.out / "summary.json")
+            write_summary(self.out, self.summary)
         log.info(self.summary["sentence"])
 
     def make_summary(self) -> dict[str, Any]:
@@ -593,6 +590,19 @@ def _take_out_annotated(dataset, labels: str | Path) -> list[Path]:
     log.info("took the %d labelled images of %s out of the training images (never trained on; named in split.json)",
              len(taken), labels)
     return [paths[i] for i in sorted(taken)]
+
+
+def write_summary(out: Path, summary: dict[str, Any]) -> None:
+    """``out/summary.json``, atomically: the one writer of a run's summary (a validated run's
+    :meth:`Validation.make_summary`, else :func:`unvalidated_summary`)."""
+    atomic_write_text(out / "summary.json", json.dumps(summary, indent=2))
+
+
+def unvalidated_summary(out: Path, steps: int) -> dict[str, Any]:
+    """The summary of a run without validation: no score, the last model written."""
+    return {"score": None, "written": "last", "model": str(out / "model.safetensors"), "steps": int(steps),
+            "sentence": f"no validation (nothing held out: validation.fraction 0, a set too small to split or "
+                        f"not an unordered set, and no --val / --val-keypoints); wrote the last model (step {steps})"}
 
 
 def _split(dataset, conf: dict[str, Any], out: Path,

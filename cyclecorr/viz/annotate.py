@@ -177,13 +177,10 @@ def _coco_problem(data: Any) -> str | None:
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to a hidden temporary file beside ``path``, then rename it over ``path``."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "w") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """Write ``text`` to ``path`` atomically (``cyclecorr.utils.atomic_write_text``)."""
+    from cyclecorr.utils import atomic_write_text
+
+    atomic_write_text(path, text)
 
 
 # -- the session -------------------------------------------------------------------------------
@@ -196,9 +193,11 @@ class AnnotationSession:
 
     def __init__(self, model: DescriptorModel, frames: Sequence[Path], out: str | Path,
                  names: Sequence[str] = (), data: dict | None = None, max_side: int | None = 640,
-                 temperature: float = 0.03, reference: str = "mean"):
+                 temperature: float | None = None, reference: str = "mean"):
         if reference not in ("first", "mean"):
             raise ValueError(f"reference must be 'first' or 'mean', got {reference!r}")
+        # None: the temperature the model was trained with (its file's, 0.03 for older files)
+        temperature = model.temperature if temperature is None else temperature
         self.model, self.out, self.temperature, self.reference = model, Path(out), temperature, reference
         self.frames = [Path(p) for p in frames]
         from cyclecorr.data.images import load_image
