@@ -23,6 +23,8 @@ def run(args: argparse.Namespace) -> int:
     from cyclecorr.viz.viewer import ViewerState, check_port, load_viewer_images, make_server
 
     check_port(args.port)  # before the model load and the descriptors
+    if args.max_side is not None and args.max_side < 8:  # one descriptor cell of the stride-8 map
+        raise ValueError(f"--max-side must be at least 8 pixels (one descriptor cell), got {args.max_side}")
     check_device(args.device)
     model = DescriptorModel.load(args.model, device=check_device(args.device))
     state = ViewerState(model, load_viewer_images(args.images, args.max_side, min_side=model.stride))

@@ -191,9 +191,28 @@ class ViewerApp:
         if path.startswith("/image/") and path.endswith(".png"):
             return image_response(self.state.pngs, path)
         if path == "/match":
-            result = self.state.match(int(query["src"][0]), float(query["x"][0]), float(query["y"][0]))
+            result = self.state.match(int(query_number(query, "src", int)), query_number(query, "x"),
+                                      query_number(query, "y"))
             return 200, json.dumps(result).encode(), "application/json"
         return 404, b"not found", "text/plain"
+
+
+def query_number(query: dict[str, list[str]], name: str, kind: type = float) -> float:
+    """The finite number ``name`` of a request's query; a ``ValueError`` that names it otherwise
+    (the server answers 400 with the message)."""
+    import math
+
+    values = query.get(name)
+    if not values:
+        raise ValueError(f"missing parameter {name!r} (a number)")
+    try:
+        value = kind(values[0])
+    except ValueError:
+        raise ValueError(f"parameter {name!r} must be {'an integer' if kind is int else 'a number'}, "
+                         f"got {values[0][:40]!r}") from None
+    if not math.isfinite(value):
+        raise ValueError(f"parameter {name!r} must be finite, got {values[0][:40]!r}")
+    return value
 
 
 def image_response(pngs: list[bytes], path: str) -> tuple[int, bytes, str]:

@@ -153,3 +153,23 @@ def test_port_in_use_or_out_of_range_is_one_clear_error(server, capsys):
     assert main(["view", "--model", "missing.safetensors", "a.png", "b.png", "--port", "70000"]) == 1
     err = capsys.readouterr().err
     assert err.startswith("cyclecorr view: error: port 70000 is out of range") and err.count("\n") == 1
+
+
+@pytest.mark.parametrize("query, message", [("src=0&y=3", "missing parameter 'x'"), ("src=0&x=abc&y=3", "'x' must be a number"),
+                                            ("src=0&x=nan&y=3", "'x' must be finite"), ("x=1&y=1", "missing parameter 'src'"),
+                                            ("src=1.5&x=1&y=1", "'src' must be an integer")])
+def test_match_with_a_missing_or_bad_parameter_says_which(server, query, message):
+    _, url = server
+    with pytest.raises(urllib.error.HTTPError) as err:
+        urllib.request.urlopen(url + "/match?" + query)
+    assert err.value.code == 400 and message in json.loads(err.value.read())["error"]
+
+
+@pytest.mark.parametrize("side", ["3", "-5"])
+def test_view_max_side_below_one_cell_names_the_flag(tmp_path, capsys, side):
+    from cyclecorr.cli import main
+
+    image = tmp_path / "a.png"
+    Image.fromarray(photo("astronaut")).save(image)
+    assert main(["view", "--model", str(tmp_path / "missing.safetensors"), str(image), "--max-side", side]) == 1
+    assert "--max-side must be at least 8" in capsys.readouterr().err
