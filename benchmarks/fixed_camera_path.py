@@ -107,8 +107,10 @@ def cli(*args: str) -> None:
 def work_key(name: str, set_settings: dict[str, Any], a: argparse.Namespace) -> str:
     """The key of a set's preparation, runs and evaluations: the set (name and the settings its
     ``done.json`` records) and the training settings; ``cycle+identical`` with its meaning."""
-    return config_key(with_loss_semantics({"set": name, "data": set_settings, "size": list(a.size), "steps": a.steps,
-                                           "every": a.every}, "cycle+identical"))
+    settings = {"set": name, "data": set_settings, "size": list(a.size), "steps": a.steps, "every": a.every}
+    if a.lr:  # only when given: the keys of runs at the preset's rate stay as they were
+        settings["lr"] = a.lr
+    return config_key(with_loss_semantics(settings, "cycle+identical"))
 
 
 def train_runs(folder: Path, a: argparse.Namespace, log_lines: list[str]) -> dict[str, Path]:
@@ -126,7 +128,7 @@ def train_runs(folder: Path, a: argparse.Namespace, log_lines: list[str]) -> dic
         cli("prepare", folder / "train", prep, "--overwrite")
     common = ["--config", "cpu", "--data", prep, "--size", *a.size, "--steps", a.steps,
               "--set", "validation.save_models=true", "--set", f"validation.every={a.every}",
-              "--set", f"trainer.checkpoint_every={a.every}"]
+              "--set", f"trainer.checkpoint_every={a.every}"] + (["--lr", a.lr] if a.lr else [])
     handler = _Capture(log_lines)
     logging.getLogger("cyclecorr.train").addHandler(handler)
     try:
@@ -231,6 +233,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=80)
     p.add_argument("--every", type=int, default=20)
     p.add_argument("--val", type=int, default=8, help="labelled validation scenes per set (for --val-keypoints)")
+    p.add_argument("--lr", type=float, default=None, help="a learning rate instead of the preset's (use its own --work)")
     p.add_argument("--work", type=Path, default=RESULTS)
     a = p.parse_args(argv)
     a.work.mkdir(parents=True, exist_ok=True)
