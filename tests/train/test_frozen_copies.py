@@ -189,7 +189,8 @@ def test_copies_are_in_checkpoints_and_never_in_exported_models(photo_set, tmp_p
     start = load_model(tmp_path / "model.safetensors").state_dict()
     assert all(torch.equal(state[f"anchor_net.{k}"], v) for k, v in start.items())
     anchors = column(read_metrics(tmp_path), "train/anchor")
-    assert len(anchors) == 2 and all(a >= 0 for a in anchors)
+    # 1 - cos of unit vectors: non-negative up to float rounding (identical networks at the start give ~1e-10)
+    assert len(anchors) == 2 and all(a >= -1e-6 for a in anchors)
 
 
 def test_checkpoints_from_other_options_resume_or_fail_clearly():
