@@ -108,7 +108,7 @@ def work_key(name: str, set_settings: dict[str, Any], a: argparse.Namespace) -> 
     """The key of a set's preparation, runs and evaluations: the set (name and the settings its
     ``done.json`` records) and the training settings; ``cycle+identical`` with its meaning."""
     settings = {"set": name, "data": set_settings, "size": list(a.size), "steps": a.steps, "every": a.every}
-    if a.lr:  # only when given: the keys of runs at the preset's rate stay as they were
+    if getattr(a, "lr", None):  # only when given: the keys of runs at the preset's rate stay as they were
         settings["lr"] = a.lr
     return config_key(with_loss_semantics(settings, "cycle+identical"))
 
@@ -128,7 +128,7 @@ def train_runs(folder: Path, a: argparse.Namespace, log_lines: list[str]) -> dic
         cli("prepare", folder / "train", prep, "--overwrite")
     common = ["--config", "cpu", "--data", prep, "--size", *a.size, "--steps", a.steps,
               "--set", "validation.save_models=true", "--set", f"validation.every={a.every}",
-              "--set", f"trainer.checkpoint_every={a.every}"] + (["--lr", a.lr] if a.lr else [])
+              "--set", f"trainer.checkpoint_every={a.every}"] + (["--lr", a.lr] if getattr(a, "lr", None) else [])
     handler = _Capture(log_lines)
     logging.getLogger("cyclecorr.train").addHandler(handler)
     try:
