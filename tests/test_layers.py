@@ -32,6 +32,7 @@ LAYERS: list[tuple[str, ...]] = [
     ("demo",),
     ("commands",),
     ("cli",),
+    ("__main__",),  # ``python -m cyclecorr``: the entry point again
 ]
 RANK = {part: i for i, parts in enumerate(LAYERS) for part in parts}
 
@@ -106,7 +107,7 @@ def test_only_cli_imports_commands_and_cli():
         own = part_of(module)
         for target in targets:
             if part_of(target) == "cli":
-                assert own == "cli", f"{module} imports {target}"
+                assert own in ("cli", "__main__"), f"{module} imports {target}"
             if part_of(target) == "commands":
                 assert own in ("cli", "commands"), f"{module} imports {target}"
 

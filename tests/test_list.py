@@ -61,3 +61,12 @@ def test_train_list(capsys):
                         ("kinds", data_kind_names())):
         assert names and all(f"\n  {name} " in blocks[kind] for name in names), kind
     assert "timm:<name>" in blocks["backbones"]
+
+
+def test_python_dash_m_runs_the_command():
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-m", "cyclecorr", "list", "losses"], capture_output=True, text=True,
+                         timeout=300)
+    assert out.returncode == 0 and "cycle+identical" in out.stdout, out.stderr
