@@ -20,6 +20,9 @@ import torch
 from cyclecorr.data.textures import _rand, random_textures
 from cyclecorr.utils import check_shape
 
+# background.replacement: random textures, or shifted copies of other images of the batch
+BACKGROUND_REPLACEMENTS = ("textures", "shifted")
+
 
 def shifted_replacements(images: torch.Tensor, generator: torch.Generator | None = None,
                          max_angle: float = 180.0, scale_range: tuple[float, float] = (0.8, 1.25),

@@ -35,7 +35,7 @@ from torch import nn
 from cyclecorr.losses.base import LossOutput, check_data_keys, masked_mean, reduce_errors
 from cyclecorr.ops.correspondence import (
     DEFAULT_TEMPERATURE,
-    VARIANCE_UNITS,
+    check_variance_unit,
     expected_descriptor,
     match_distribution,
     sample_descriptors,
@@ -97,8 +97,7 @@ class CycleLoss(nn.Module):
     def __init__(self, conf: dict | None = None, stride: int = 8):
         super().__init__()
         self.conf = merge_conf(self.default_conf, conf)
-        if self.conf["variance_unit"] not in VARIANCE_UNITS:
-            raise ValueError(f"variance_unit must be one of {VARIANCE_UNITS}, got {self.conf['variance_unit']!r}")
+        check_variance_unit(self.conf["variance_unit"])  # before any work (variance_in_unit checks it too)
         self.stride = stride
 
     def forward(self, data: dict[str, torch.Tensor]) -> LossOutput:

@@ -15,6 +15,9 @@ from collections.abc import Iterable
 import torch
 import torch.nn as nn
 
+# model.head_init: random (as built) or pca (pca_init_head on the first training batches)
+HEAD_INITS = ("random", "pca")
+
 
 @torch.no_grad()
 def pca_init_head(

@@ -181,6 +181,12 @@ def match_distribution(
     return MatchDistribution(prob, mean, var)
 
 
+def check_variance_unit(unit: str) -> None:
+    """``ValueError`` unless ``unit`` is one of ``VARIANCE_UNITS``."""
+    if unit not in VARIANCE_UNITS:
+        raise ValueError(f"unknown variance unit {unit!r}; choose one of {', '.join(VARIANCE_UNITS)}")
+
+
 def variance_in_unit(var_px: torch.Tensor, unit: str, stride: int, image_size: tuple[int, int]) -> torch.Tensor:
     """Convert variances from input pixels squared to ``unit``.
 
@@ -195,11 +201,10 @@ def variance_in_unit(var_px: torch.Tensor, unit: str, stride: int, image_size: t
         return var_px
     if unit == "cells":
         return var_px / float(stride) ** 2
-    if unit == "normalized":
-        h, w = image_size
-        scale = var_px.new_tensor([(2.0 / max(w - 1, 1)) ** 2, (2.0 / max(h - 1, 1)) ** 2])
-        return var_px * scale
-    raise ValueError(f"unknown variance unit {unit!r}; choose one of {VARIANCE_UNITS}")
+    check_variance_unit(unit)  # the one unit left: normalized
+    h, w = image_size
+    scale = var_px.new_tensor([(2.0 / max(w - 1, 1)) ** 2, (2.0 / max(h - 1, 1)) ** 2])
+    return var_px * scale
 
 
 def argmax_match(

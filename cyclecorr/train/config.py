@@ -18,11 +18,15 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from cyclecorr.foreground.randomize import BACKGROUND_REPLACEMENTS
 from cyclecorr.geometry.augment import PairAugmentation
-from cyclecorr.losses import LOSSES
+from cyclecorr.losses import LOSSES, teacher_losses
+from cyclecorr.losses.combined import REDUCTIONS
 from cyclecorr.models.descriptor import DescriptorNet
-from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE
+from cyclecorr.models.head_init import HEAD_INITS
+from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE, VARIANCE_UNITS
 from cyclecorr.train.datasets import DATA_KINDS
+from cyclecorr.train.selection import SCORE_CHOICES
 from cyclecorr.utils import (  # noqa: F401 - nested and parse_override are re-exported
     ConfigKeyError,
     ConfigValueError,
@@ -215,16 +219,16 @@ _FRACTION = _interval(0, 1)
 RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = {
     "model.dim": _POSITIVE,
     "model.head.hidden_dim": _interval(0),
-    "model.head_init": _one_of("random", "pca"),
+    "model.head_init": _one_of(*HEAD_INITS),
     "model.head_init_batches": _POSITIVE,
     "model.frozen_fraction": _FRACTION,
     "loss.name": _registered(LOSSES),
     "loss.temperature": _interval(0, low_open=True),
     "loss.quantile": _interval(0, 1, low_open=True),
-    "loss.variance_unit": _one_of("cells", "pixels", "normalized"),
+    "loss.variance_unit": _one_of(*VARIANCE_UNITS),
     "loss.weight_identical": _interval(0),
     # per_term_mean: only cycle+identical, the former reduction (cyclecorr/losses/combined.py)
-    "loss.reduction": _one_of("mean", "sum", "per_term_mean"),
+    "loss.reduction": _one_of(*REDUCTIONS),
     "data.kind": _registered(DATA_KINDS),
     "data.size": ((lambda v: len(v) == 2 and all(in_range(x, MIN_TRAINING_SIDE) for x in v)),
                   f"two positive integers [H, W] of at least {MIN_TRAINING_SIDE} pixels: the losses match points "
@@ -237,7 +241,7 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = 
     "sampling.num_points": _POSITIVE,
     "sampling.foreground_fraction": _FRACTION,
     "background.randomize": _FRACTION,
-    "background.replacement": _one_of("textures", "shifted"),
+    "background.replacement": _one_of(*BACKGROUND_REPLACEMENTS),
     "background.foreground_cycle_dilation": _interval(0),
     "anchor.weight": _interval(0),
     "pairing.mode": _one_of("random", "retrieval"),
@@ -262,8 +266,7 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = 
     "validation.radius": _interval(0, low_open=True),
     "validation.points": _POSITIVE,
     "validation.patience": _interval(0),
-    "validation.score": _one_of("auto", "start", "cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg",
-                                "identical_fg", "pck@10", "auc"),
+    "validation.score": _one_of(*SCORE_CHOICES),
 }
 
 
@@ -301,23 +304,30 @@ def check_ranges(conf: dict[str, Any]) -> None:
         rule = RANGE_RULES.get(key)
         must = f"; must be {rule[1]}" if rule is not None and isinstance(rule[1], str) else ""
         raise ConfigValueError(f"config {key}: {value!r} is not a finite number{must}", key)
-    for key, (test, text) in RANGE_RULES.items():
-        value = _get(conf, key)
-        if value is None or isinstance(value, bool):
-            continue
-        text = text() if callable(text) else text
-        if isinstance(value, str) and not text.startswith("one of"):
-            continue  # a multi-type key's string form (e.g. "auto"): not a number to range-check
-        try:
-            ok = bool(test(value))
-        except TypeError:
-            ok = False
-        if not ok and text.startswith("one of "):
-            choices = text[len("one of "):].split(", ")
-            allowed = ", ".join(choices[:-1]) + " or " + choices[-1] if len(choices) > 1 else choices[0]
-            raise ConfigValueError(f"config {key}: {value!r} is not allowed; {key} must be {allowed}", key)
-        if not ok:
-            raise ConfigValueError(f"config {key}: {value!r} is out of range; must be {text}", key)
+    for key in RANGE_RULES:
+        check_value(key, _get(conf, key))
+
+
+def check_value(key: str, value: Any) -> None:
+    """Check one value against its rule in ``RANGE_RULES`` (the check of :func:`check_ranges`, for
+    the code that reads the value: it raises the same ``ConfigValueError``, naming the key).
+    ``None`` and booleans pass (their types are checked against the defaults)."""
+    test, text = RANGE_RULES[key]
+    if value is None or isinstance(value, bool):
+        return
+    text = text() if callable(text) else text
+    if isinstance(value, str) and not text.startswith("one of"):
+        return  # a multi-type key's string form (e.g. "auto"): not a number to range-check
+    try:
+        ok = bool(test(value))
+    except TypeError:
+        ok = False
+    if not ok and text.startswith("one of "):
+        choices = text[len("one of "):].split(", ")
+        allowed = ", ".join(choices[:-1]) + " or " + choices[-1] if len(choices) > 1 else choices[0]
+        raise ConfigValueError(f"config {key}: {value!r} is not allowed; {key} must be {allowed}", key)
+    if not ok:
+        raise ConfigValueError(f"config {key}: {value!r} is out of range; must be {text}", key)
 
 
 def load_preset(name_or_path: str) -> dict[str, Any]:
@@ -372,10 +382,10 @@ def check_option_combinations(conf: dict[str, Any]) -> None:
     """The options beyond the paper that do not fit the rest of ``conf``: ``ConfigValueError``
     naming the key (configurations without those sections, saved before they existed, pass)."""
     teacher = (conf.get("teacher") or {}).get("ema", 0.0)
-    if teacher and conf["loss"]["name"] not in ("cycle", "cycle+identical"):
+    if teacher and conf["loss"]["name"] not in teacher_losses():
         raise ConfigValueError(
-            f"config teacher.ema: {teacher} needs a loss that matches through B (cycle or cycle+identical); "
-            f"the {conf['loss']['name']!r} loss never uses B's descriptors", "teacher.ema"
+            f"config teacher.ema: {teacher} needs a loss that matches through B ({' or '.join(teacher_losses())}); "
+            f"the {conf['loss']['name']!r} loss does not use a teacher's descriptors of B", "teacher.ema"
         )
     if (conf.get("pairing") or {}).get("mode", "random") == "retrieval":
         if conf["data"]["kind"] != "unordered":

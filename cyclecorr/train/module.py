@@ -40,18 +40,16 @@ from kornia.augmentation import ColorJitter
 
 from cyclecorr.foreground.randomize import randomize_background, shifted_replacements
 from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
-from cyclecorr.losses import LOSSES, create_loss, needs_correspondences
+from cyclecorr.losses import LOSSES, create_loss, needs_correspondences, uses_image_b
 from cyclecorr.losses.base import masked_mean
 from cyclecorr.models import DescriptorNet, create_model
 from cyclecorr.models.head_init import freeze_batchnorm, freeze_early_layers
 from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE
+from cyclecorr.train.config import check_option_combinations, check_value
 from cyclecorr.train.frozen import copy_weights, ema_update, frozen_copy, mirrored_forward
 from cyclecorr.train.resume import step_seed
 
 log = logging.getLogger("cyclecorr.train")
-
-# The losses whose cycle matches through B: the only ones a teacher of B can serve.
-TEACHER_LOSSES = ("cycle", "cycle+identical")
 
 
 def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
@@ -115,9 +113,7 @@ class DescriptorTrainer(pl.LightningModule):
         # Beyond the paper: absent from configurations saved before they existed (then off).
         self.anchor_weight = float((conf.get("anchor") or {}).get("weight", 0.0))
         self.teacher_decay = float((conf.get("teacher") or {}).get("ema", 0.0))
-        if self.teacher_decay > 0 and self.loss_name not in TEACHER_LOSSES:
-            raise ValueError(f"teacher.ema needs a loss that matches through B ({' or '.join(TEACHER_LOSSES)}); "
-                             f"the {self.loss_name!r} loss does not use a teacher's descriptors of B")
+        check_option_combinations(conf)  # teacher.ema with a loss that matches through B (as build_config checks)
         # Copies of the network as built here; train() sets them again once the start weights are
         # final (PCA head, --init weights), and a resumed run loads them from its checkpoint.
         self.anchor_net = frozen_copy(self.model) if self.anchor_weight > 0 else None
@@ -217,7 +213,7 @@ class DescriptorTrainer(pl.LightningModule):
         # Identical view never looks at B: describing it would cost a third of the step (B is
         # still drawn and augmented above, so the step's random numbers stay the same). With
         # BatchNorm in training mode its batch statistics then come from A and A^ alone.
-        uses_b = self.loss_name != "identical"
+        uses_b = uses_image_b(self.loss_name)
         stack = torch.cat([a, ahat, b] if uses_b else [a, ahat])
         desc = self.model(stack)
         if not uses_b:
@@ -258,8 +254,7 @@ class DescriptorTrainer(pl.LightningModule):
 
     def new_background(self, images: torch.Tensor, masks: torch.Tensor, probability: float) -> torch.Tensor:
         kind = self.conf["background"]["replacement"]
-        if kind not in ("textures", "shifted"):
-            raise ValueError(f"background.replacement must be textures or shifted, got {kind!r}")
+        check_value("background.replacement", kind)  # as build_config checks it
         replacements = shifted_replacements(images) if kind == "shifted" else None
         return randomize_background(images, masks, replacements, probability=probability)
 

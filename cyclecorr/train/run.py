@@ -45,7 +45,7 @@ from cyclecorr.train.callbacks import (
     RunFolderCheckpointIO,
     StepsProgressBar,
 )
-from cyclecorr.train.config import check_option_combinations
+from cyclecorr.train.config import check_option_combinations, check_value
 from cyclecorr.train.datasets import DATA_KINDS, build_dataset
 from cyclecorr.train.module import DescriptorTrainer
 from cyclecorr.train.pairing import retrieval_candidates
@@ -283,9 +283,7 @@ def check_run_start(conf: dict[str, Any], ckpt_path: Path | None, fresh: bool = 
 def init_head(module: DescriptorTrainer, loader, conf: dict[str, Any]) -> dict[str, float]:
     """``model.head_init``: set the head from the first training batches (fresh starts only: a
     resumed run or ``init`` weights keep theirs)."""
-    how = conf["model"]["head_init"]
-    if how != "pca":
-        raise ValueError(f"model.head_init must be random or pca, got {how!r}")
+    check_value("model.head_init", conf["model"]["head_init"])  # as build_config checks it
     count = int(conf["model"]["head_init_batches"])
     images = (batch["image_a"] for _, batch in zip(range(count), loader))
     info = pca_init_head(module.model, images)

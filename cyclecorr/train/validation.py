@@ -41,18 +41,18 @@ from lightning.pytorch.callbacks import Callback
 from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
 from cyclecorr.models import save_model
 from cyclecorr.ops.correspondence import argmax_match, pixel_to_cell, sample_descriptors
-from cyclecorr.train.selection import PointScores, decide
+from cyclecorr.train.config import check_value
+from cyclecorr.train.selection import (  # noqa: F401 - the score names are re-exported
+    LABEL_FREE_SCORES,
+    LABELLED_SCORES,
+    SCORE_CHOICES,
+    SELECTION_RULES,
+    PointScores,
+    decide,
+)
 from cyclecorr.utils import atomic_write_text
 
 log = logging.getLogger("cyclecorr.train")
-
-LABEL_FREE_SCORES = ("cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg", "identical_fg")
-LABELLED_SCORES = ("pck@10", "auc")
-# What ``validation.score: auto`` selects by, as measured (benchmarks/README.md, "Validation
-# scores"): labels when given; with foreground masks (a fixed camera) fg_to_fg, the one label-free
-# score that rose and fell with the true accuracy; otherwise no label-free score did (the
-# self-consistency scores rose while cross-scene accuracy fell), so the start is kept: "start".
-SELECTION_RULES = ("start",)
 
 
 # -- the split ---------------------------------------------------------------------------------
@@ -514,11 +514,9 @@ def choose_score(conf: dict[str, Any], has_masks: bool, labelled: bool) -> str:
     PCK@10 alone is too coarse to see a gain through its interval), else the measured label-free
     default."""
     name = conf["validation"]["score"]
+    check_value("validation.score", name)  # the configuration's own check (a dict not built by build_config)
     if name == "auto":
         return "auc" if labelled else "fg_to_fg" if has_masks else "start"
-    known = LABEL_FREE_SCORES + LABELLED_SCORES + SELECTION_RULES
-    if name not in known:
-        raise ValueError(f"validation.score must be auto or one of {', '.join(known)}; got {name!r}")
     if name in LABELLED_SCORES and not labelled:
         raise ValueError(f"validation.score {name!r} needs labelled keypoints (validation.keypoints, --val-keypoints)")
     if (name.endswith("_fg") or name == "fg_to_fg") and not has_masks:

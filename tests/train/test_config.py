@@ -166,3 +166,79 @@ def test_bad_option_values_and_combinations_are_refused(sets, message):
     with pytest.raises(ConfigValueError) as err:
         build_config("cpu", [parse_override(s) for s in sets])
     assert message in str(err.value)
+
+
+# -- one check per option: the configuration's, which the code reading the value calls too ------
+def _choices(key):
+    from cyclecorr.foreground.randomize import BACKGROUND_REPLACEMENTS
+    from cyclecorr.losses.combined import REDUCTIONS
+    from cyclecorr.models.head_init import HEAD_INITS
+    from cyclecorr.ops.correspondence import VARIANCE_UNITS
+    from cyclecorr.train.selection import SCORE_CHOICES
+
+    return {"background.replacement": BACKGROUND_REPLACEMENTS, "model.head_init": HEAD_INITS,
+            "loss.variance_unit": VARIANCE_UNITS, "loss.reduction": REDUCTIONS,
+            "validation.score": SCORE_CHOICES}[key]
+
+
+BAD_CHOICES = [("background.replacement", "noise"), ("model.head_init", "svd"), ("loss.variance_unit", "metres"),
+               ("loss.reduction", "avg"), ("validation.score", "best")]
+
+
+@pytest.mark.parametrize("key, bad", BAD_CHOICES)
+def test_a_bad_choice_is_refused_when_the_config_is_built_naming_the_key_and_every_choice(key, bad):
+    choices = _choices(key)
+    with pytest.raises(ConfigValueError) as err:
+        build_config("cpu", [parse_override(f"{key}={bad}")])
+    assert err.value.key == key
+    allowed = ", ".join(choices[:-1]) + " or " + choices[-1]
+    assert str(err.value) == f"config {key}: {bad!r} is not allowed; {key} must be {allowed}"
+    for good in choices:  # every listed choice is accepted
+        build_config("cpu", [parse_override(f"{key}={good}")])
+
+
+def _bypassing_the_check(key, value, **sets):
+    """A built configuration whose ``key`` is then set to ``value`` (as a dict made by hand)."""
+    conf = build_config("cpu", [parse_override("model.pretrained=false"), parse_override("data.size=[64, 64]"),
+                                *(parse_override(f"{k}={v}") for k, v in sets.items())])
+    section, name = key.split(".")
+    conf[section][name] = value
+    return conf
+
+
+def _message_of(key, bad, **sets):
+    with pytest.raises(ConfigValueError) as err:
+        build_config("cpu", [parse_override(f"{k}={v}") for k, v in {**sets, key: bad}.items()])
+    return str(err.value)
+
+
+def test_the_code_reading_an_option_refuses_a_bad_value_with_the_configs_own_message():
+    import torch
+
+    from cyclecorr.losses import CycleLoss
+    from cyclecorr.train.module import DescriptorTrainer
+    from cyclecorr.train.run import init_head
+    from cyclecorr.train.validation import choose_score
+
+    # background.replacement: the step that replaces backgrounds
+    module = DescriptorTrainer(_bypassing_the_check("background.replacement", "textures"))
+    module.conf["background"]["replacement"] = "noise"
+    with pytest.raises(ConfigValueError) as err:
+        module.new_background(torch.rand(2, 3, 64, 64), torch.ones(2, 1, 64, 64), 1.0)
+    assert str(err.value) == _message_of("background.replacement", "noise")
+    # model.head_init: the head's initialisation (before it reads a batch)
+    with pytest.raises(ConfigValueError) as err:
+        init_head(None, [], _bypassing_the_check("model.head_init", "svd"))
+    assert str(err.value) == _message_of("model.head_init", "svd")
+    # validation.score: the choice of the score
+    with pytest.raises(ConfigValueError) as err:
+        choose_score(_bypassing_the_check("validation.score", "best"), has_masks=True, labelled=True)
+    assert str(err.value) == _message_of("validation.score", "best")
+    # teacher.ema with a loss that never matches through B: the trainer
+    with pytest.raises(ConfigValueError) as err:
+        DescriptorTrainer(_bypassing_the_check("loss.name", "identical", **{"teacher.ema": 0.9}))
+    assert str(err.value) == _message_of("loss.name", "identical", **{"teacher.ema": 0.9})
+    assert "(cycle or cycle+identical)" in str(err.value)
+    # loss.variance_unit: the loss itself, built without a configuration, names the unit and the choices
+    with pytest.raises(ValueError, match="unknown variance unit 'metres'; choose one of cells, pixels, normalized"):
+        CycleLoss({"variance_unit": "metres"})
