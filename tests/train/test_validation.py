@@ -17,6 +17,7 @@ from cyclecorr.train.run import train
 from cyclecorr.train.validation import (
     build_triplets,
     build_validation,
+    choose_score,
     label_free_scores,
     split_holdout,
     summary_sentence,
@@ -211,6 +212,49 @@ def test_bad_score_names_are_errors(photo_set, tmp_path):
         train(conf_for(photo_set, tmp_path, "trainer.max_steps=1", "validation.score=nope"), resume=None)
     with pytest.raises(ValueError, match="needs foreground masks"):
         train(conf_for(photo_set, tmp_path / "b", "trainer.max_steps=1", "validation.score=fg_to_fg"), resume=None)
+
+
+@pytest.mark.parametrize("has_masks, labelled, expected", [
+    (False, False, "start"),  # no label-free score predicted accuracy there: keep the start
+    (True, False, "fg_to_fg"),  # a fixed camera's masks: the one label-free score that did
+    (False, True, "auc"),  # labels
+    (True, True, "auc"),  # labels win over masks
+])
+def test_auto_chooses_the_score_by_the_data_it_has(has_masks, labelled, expected):
+    conf = conf_for(Path("unused"), Path("unused"), "validation.score=auto")
+    assert choose_score(conf, has_masks=has_masks, labelled=labelled) == expected
+
+
+def test_a_named_score_is_kept_when_its_data_are_there():
+    for name, has_masks, labelled in [("cycle", False, False), ("start", False, False), ("cycle_fg", True, False),
+                                      ("fg_to_fg", True, True), ("pck@10", False, True), ("auc", True, True)]:
+        conf = conf_for(Path("unused"), Path("unused"), f"validation.score={name}")
+        assert choose_score(conf, has_masks=has_masks, labelled=labelled) == name
+    with pytest.raises(ValueError, match="'pck@10' needs labelled keypoints"):
+        choose_score(conf_for(Path("u"), Path("u"), "validation.score=pck@10"), has_masks=True, labelled=False)
+    with pytest.raises(ValueError, match="'identical_fg' needs foreground masks"):
+        choose_score(conf_for(Path("u"), Path("u"), "validation.score=identical_fg"), has_masks=False, labelled=True)
+
+
+def test_a_run_with_masks_selects_and_logs_by_fg_to_fg(photo_set, tmp_path, caplog):
+    masks = tmp_path / "masks"
+    masks.mkdir()
+    for img in photo_set.glob("*.png"):
+        w, h = Image.open(img).size
+        m = np.zeros((h, w), np.uint8)
+        m[h // 4 : 3 * h // 4, w // 4 : 3 * w // 4] = 255
+        Image.fromarray(m).save(masks / img.name)
+    conf = conf_for(photo_set, tmp_path / "run", "trainer.max_steps=2", "validation.score=auto")
+    conf["data"]["masks"] = str(masks)
+    with caplog.at_level("INFO", logger="cyclecorr.train"):
+        train(conf, resume=None)
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["score"] == "fg_to_fg"
+    assert summary["start"] == summary["history"][0]["fg_to_fg"]
+    assert any(r.getMessage().endswith("selecting by fg_to_fg") for r in caplog.records)
+    assert [h["step"] for h in summary["history"]] == [0, 2]
+    assert [float(r["val/fg_to_fg"]) for r in read_metrics(tmp_path / "run") if r.get("val/fg_to_fg")] == \
+        pytest.approx([h["fg_to_fg"] for h in summary["history"]])
 
 
 # -- labelled validation ------------------------------------------------------------------------
