@@ -5,6 +5,7 @@ import importlib.util
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 spec = importlib.util.spec_from_file_location(
     "paper_regime", Path(__file__).resolve().parents[2] / "benchmarks" / "paper_regime.py"
@@ -46,6 +47,25 @@ def test_paired_difference_and_verdicts():
     m, h = paper.seed_interval([0.1, 0.2, 0.3])
     assert abs(m - 0.2) < 1e-12 and h > 0
     assert np.isnan(paper.seed_interval([0.1])[1])
+
+
+def test_seed_interval_is_the_t_interval_over_the_seeds():
+    # 1..5: mean 3, sample sd sqrt(2.5), se sqrt(2.5 / 5); t(0.975, 4 degrees of freedom) = 2.7764451 (tables)
+    m, h = paper.seed_interval([1.0, 2.0, 3.0, 4.0, 5.0])
+    assert m == 3.0
+    assert h == pytest.approx(2.7764451051977987 * np.sqrt(2.5 / 5), rel=1e-9)  # 1.9632432
+    # two seeds: t(0.975, 1) = 12.7062047
+    m, h = paper.seed_interval([0.1, 0.3])
+    assert m == pytest.approx(0.2) and h == pytest.approx(12.706204736174707 * np.sqrt(0.02 / 2), rel=1e-9)
+
+
+def test_paired_is_the_normal_interval_of_the_per_keypoint_difference():
+    # differences 1..5 (x - y, not y - x): mean 3, 1.96 standard errors sqrt(2.5 / 5)
+    m, h = paper.paired([1.0, 3.0, 5.0, 7.0, 9.0], [0.0, 1.0, 2.0, 3.0, 4.0])
+    assert m == 3.0 and h == pytest.approx(1.96 * np.sqrt(2.5 / 5), rel=1e-12)  # 1.3859293
+    assert paper.verdict(m, h) == "+3.000 ± 1.386 (better)"
+    m, h = paper.paired([0.0, 1.0, 2.0, 3.0, 4.0], [1.0, 3.0, 5.0, 7.0, 9.0])
+    assert paper.verdict(m, h) == "-3.000 ± 1.386 (worse)"
 
 
 def test_report_lists_rows_with_their_seed_counts_and_compares_ccl_with_the_control():

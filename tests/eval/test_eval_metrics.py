@@ -68,3 +68,44 @@ def test_summarize_empty_is_nan_not_error():
     assert math.isnan(result["keypoints"]["pck@3"]["mean"])
     with pytest.raises(ValueError):
         M.summarize([np.zeros(2)], [])
+
+
+# -- paired_difference: hand-computed intervals, one case per verdict ---------------------------
+Z95 = 1.959963984540054  # the normal's 97.5% quantile
+
+
+@pytest.mark.parametrize("a, b, interval, verdict", [
+    # d = a - b = 1, 2, 3: mean 2, se = sqrt(sum (d - 2)^2) / 3 = sqrt(2) / 3
+    ([2.0, 3.0, 4.0], [1.0, 1.0, 1.0], (2.0 - Z95 * 2**0.5 / 3, 2.0 + Z95 * 2**0.5 / 3), "better than"),
+    # the same pairs the other way round: the interval below zero
+    ([1.0, 1.0, 1.0], [2.0, 3.0, 4.0], (-2.0 - Z95 * 2**0.5 / 3, -2.0 + Z95 * 2**0.5 / 3), "worse than"),
+    # d = 1, -1, 2, -2: mean 0, se = sqrt(10) / 4: the interval holds zero
+    ([1.0, 0.0, 2.0, 0.0], [0.0, 1.0, 0.0, 2.0], (-Z95 * 10**0.5 / 4, Z95 * 10**0.5 / 4), "not distinguishable from"),
+    # d = 0.5, 0.1, 0.3, 0.3 (+ a NaN point, left out): mean 0.3, se = sqrt(0.08) / 4; 0.3 > 1.96 * 0.0707
+    ([1.5, 1.1, np.nan, 1.3, 1.3], [1.0, 1.0, 5.0, 1.0, 1.0], (0.3 - Z95 * 0.08**0.5 / 4, 0.3 + Z95 * 0.08**0.5 / 4),
+     "better than"),
+])
+def test_paired_difference_is_the_hand_computed_interval_of_a_minus_b(a, b, interval, verdict):
+    from cyclecorr.demo.report import verdict as verdict_of
+
+    mean, low, high = M.paired_difference(np.array(a), np.array(b))
+    assert mean == pytest.approx((interval[0] + interval[1]) / 2, abs=1e-12)
+    assert (low, high) == pytest.approx(interval, abs=1e-12)
+    assert verdict_of((mean, low, high)) == verdict
+
+
+def test_paired_difference_clusters_sum_the_deviations_of_each_cluster():
+    a, b = np.array([1.0, 1.0, 3.0, 3.0]), np.zeros(4)  # d = 1, 1, 3, 3: mean 2
+    # every point its own cluster: se = sqrt(4 * 1) / 4 = 0.5
+    assert M.paired_difference(a, b) == pytest.approx((2.0, 2.0 - Z95 * 0.5, 2.0 + Z95 * 0.5), abs=1e-12)
+    # two clusters of two: their deviations sum to -2 and 2, se = sqrt(8) / 4: wider, and no longer above zero at 99.9%
+    se = 8**0.5 / 4
+    assert M.paired_difference(a, b, np.array([7, 7, 9, 9])) == pytest.approx((2.0, 2.0 - Z95 * se, 2.0 + Z95 * se),
+                                                                               abs=1e-12)
+    z999 = 3.2905267314918945
+    assert M.paired_difference(a, b, np.array([7, 7, 9, 9]), confidence=0.999)[1] == pytest.approx(2.0 - z999 * se)
+    assert M.paired_difference(a, b, np.array([7, 7, 9, 9]), confidence=0.999)[1] < 0 < \
+        M.paired_difference(a, b, confidence=0.999)[1]
+    # 50%: z = 0.6744897501960817; confidence 0: a zero-width interval
+    assert M.paired_difference(a, b, confidence=0.5)[1] == pytest.approx(2.0 - 0.6744897501960817 * 0.5, abs=1e-12)
+    assert M.paired_difference(a, b, confidence=0.0) == (2.0, 2.0, 2.0)
