@@ -103,6 +103,66 @@ def test_quantile_drop_keeps_exactly_ceil_qn_lowest(q):
     assert not (keep & ~valid).any()
 
 
+def known_variance_cycle():
+    """Two images of 23 points in A whose summed variances are known by construction: B shows the
+    content of a chosen set of A's cells (copied in at the same cells: a peaked match, X ~ 0) and
+    nothing else of A (a spread match over B, X > 1 cell^2). Image 0: 9 such sharp
+    points among 23 valid ones (ceil(0.35 * 23) = 9); image 1: 10 sharp points, 3 of them invalid,
+    so 7 among 20 valid ones (ceil(0.35 * 20) = 7). The sharp points' targets in A^ are their true
+    locations moved by 1, 2, ... px along x: those errors, summed over exactly the sharp set, are
+    the loss."""
+    wd = world()
+    a, ahat = crop(wd, 2, 2), crop(wd, 4, 3)  # A cell (x, y) is A^ cell (x - 2, y - 1)
+    grid = [(x, y) for y in range(4, 8) for x in range(3, 11)]  # 32 cells inside A^
+    cells = torch.tensor([grid[k] for k in range(0, 32) if k % 4 != 3][:23])  # 23 distinct cells
+    sharp = [[0, 3, 4, 8, 11, 12, 16, 19, 22], [1, 2, 5, 6, 9, 13, 14, 17, 20, 21]]
+    invalid = [2, 9, 17]  # image 1: three of its sharp points are invalid
+    pa = C.cell_to_pixel(cells.float(), S)
+    descs_b, targets, valid = [], [], torch.ones(2, 23, dtype=torch.bool)
+    valid[1, invalid] = False
+    for image in range(2):
+        b = world(seed=7 + image)[:, :, :12, :16].clone()  # unrelated to A
+        target = shift_px(pa, 2, 1).clone()
+        for rank, k in enumerate(sharp[image]):
+            x, y = cells[k].tolist()
+            b[:, :, y, x] = a[:, :, y, x]
+            target[k, 0] += rank + 1.0  # error rank + 1 px
+        descs_b.append(b)
+        targets.append(target)
+    data = {"desc_a": a.expand(2, -1, -1, -1).contiguous(), "desc_b": torch.cat(descs_b),
+            "desc_ahat": ahat.expand(2, -1, -1, -1).contiguous(), "points_a": pa.expand(2, -1, -1).contiguous(),
+            "points_ahat": torch.stack(targets), "valid": valid}
+    kept = torch.zeros(2, 23, dtype=torch.bool)
+    kept[0, sharp[0]] = True
+    kept[1, [k for k in sharp[1] if k not in invalid]] = True
+    errors = torch.zeros(2, 23)
+    for image in range(2):
+        for rank, k in enumerate(sharp[image]):
+            errors[image, k] = rank + 1.0
+    return data, kept, errors
+
+
+def test_the_kept_points_are_exactly_the_35_percent_of_smallest_summed_variance():
+    data, kept, errors = known_variance_cycle()
+    assert int(kept[0].sum()) == math.ceil(0.35 * 23) == 9 and int(kept[1].sum()) == math.ceil(0.35 * 20) == 7
+    total = CycleLoss({"variance_scaling": False, "reduction": "sum"})(data)
+    x = total.per_point["variance"]
+    assert float(x[kept].max()) < 0.01 and float(x[~kept & data["valid"]].min()) > 1  # the construction holds
+    assert torch.equal(total.per_point["keep"], kept)
+    # the hand-computed loss over exactly those points: image 0 errors 1..9, image 1 the valid ones of 1..10
+    by_hand = sum(range(1, 10)) + sum(r + 1 for r, k in enumerate([1, 2, 5, 6, 9, 13, 14, 17, 20, 21])
+                                      if k not in (2, 9, 17))
+    assert by_hand == float(errors[kept].sum()) == 45 + 40
+    assert math.isclose(float(total.loss), by_hand, rel_tol=1e-3)
+    mean = CycleLoss({"variance_scaling": False})(data)
+    assert math.isclose(float(mean.loss), by_hand / 16, rel_tol=1e-3)
+    assert math.isclose(mean.diagnostics["kept_fraction"], 16 / 43, rel_tol=1e-6)
+    # variance scaling weighs exactly those points' errors by 1 / (1 + X)
+    scaled = CycleLoss()(data)
+    assert torch.equal(scaled.per_point["keep"], kept)
+    assert math.isclose(float(scaled.loss), float((errors / (1 + x))[kept].sum()) / 16, rel_tol=1e-3)
+
+
 def test_variance_weights_are_one_over_one_plus_x_and_carry_no_gradient():
     torch.manual_seed(0)
     a = F.normalize(torch.randn(1, 16, 6, 8), dim=1).requires_grad_(True)
