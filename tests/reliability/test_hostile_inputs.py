@@ -58,10 +58,17 @@ BAD_CHECKPOINTS = {
 
 
 @pytest.mark.parametrize("name", sorted(BAD_CHECKPOINTS))
-def test_train_init_with_a_bad_checkpoint_fails_before_any_work(hostile, cli, tmp_path, name):
+def test_train_init_with_a_bad_checkpoint_fails_before_any_work(hostile, cli, tmp_path, monkeypatch, name):
+    import cyclecorr.commands.train as train_command
+
+    scans = []
+    scan = train_command.scan_training_images
+    monkeypatch.setattr(train_command, "scan_training_images", lambda conf: scans.append(conf) or scan(conf))
     code, _, err = cli("train", "--data", hostile["images"], "--init", hostile["ckpt"] / name, "--out", tmp_path / "run")
     assert code == 1
     one_error(err, "train", name, BAD_CHECKPOINTS[name])
+    assert scans == []  # the images were never read
+    assert not (tmp_path / "run").exists() or not any((tmp_path / "run").iterdir())  # nothing written
 
 
 @pytest.mark.parametrize("name", sorted(BAD_CHECKPOINTS))
@@ -78,8 +85,17 @@ def test_evaluate_skips_a_bad_checkpoint_and_evaluates_the_others(hostile, cli, 
                        "--method", hostile["ckpt"] / "truncated.safetensors", "--out", tmp_path, "--no-progress",
                        "--quiet")
     assert code == 3  # some method failed
-    failed = json.loads((tmp_path / "results.json").read_text())["failed_methods"]
-    assert list(failed) == [str(hostile["ckpt"] / "truncated.safetensors")]
+    report = json.loads((tmp_path / "results.json").read_text())
+    assert list(report["failed_methods"]) == [str(hostile["ckpt"] / "truncated.safetensors")]
+    # the good model was evaluated, as it is on its own
+    code, _, _ = cli("evaluate", "--data", hostile["coco"], "--format", "coco", "--method", hostile["model"],
+                     "--out", tmp_path / "alone", "--no-progress", "--quiet")
+    assert code == 0
+    (alone,) = json.loads((tmp_path / "alone" / "results.json").read_text())["methods"]
+    (good,) = report["methods"]
+    assert good["method"] == alone["method"] == hostile["model"].stem
+    assert good["metrics"]["num_pairs"] > 0 and good["metrics"]["num_keypoints"] > 0
+    assert good["metrics"] == alone["metrics"]
 
 
 @pytest.mark.parametrize("command", ["viz", "view"])
