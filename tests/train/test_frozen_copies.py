@@ -12,7 +12,7 @@ from cyclecorr.models import create_model, load_model
 from cyclecorr.models.checkpoint import load_state_dict_file
 from cyclecorr.train.config import build_config
 from cyclecorr.train.frozen import ema_update, frozen_copy, mirrored_forward
-from cyclecorr.train.module import DescriptorTrainer
+from cyclecorr.train.module import DescriptorTrainer, anchor_distance
 from cyclecorr.train.run import train
 
 from train_helpers import conf_for, read_metrics
@@ -97,12 +97,37 @@ def test_the_anchor_term_is_zero_before_any_update():
     assert float(module.unordered_inputs(batch_of(images, 0))["anchor"]) > 1e-4  # moved: the term sees it
 
 
-def test_the_anchor_covers_what_identical_view_describes():
-    module = make_module(loss__name="identical", anchor__weight=1.0)
+def moved(module: DescriptorTrainer) -> DescriptorTrainer:
+    """The network's head moved away from the start copy (which stays as it was)."""
+    with torch.no_grad():
+        for p in module.model.head.parameters():
+            p.add_(0.05 * torch.randn(p.shape, generator=torch.Generator().manual_seed(3)))
+    return module
+
+
+def described_stacks(module: DescriptorTrainer) -> list[torch.Tensor]:
+    """Every input the network describes from now on (a forward pre-hook)."""
+    stacks = []
+    module.model.register_forward_pre_hook(lambda net, args: stacks.append(args[0].detach().clone()))
+    return stacks
+
+
+@pytest.mark.parametrize("loss, views", [("identical", 2), ("cycle", 3)])
+def test_the_anchor_covers_what_the_loss_describes(loss, views):
+    """Identical view describes [A, A^] (never B), the cycle [A, A^, B]: the anchor term is the mean
+    1 - cos over exactly that stack, against the start copy's descriptors of it."""
+    module = moved(make_module(loss__name=loss, anchor__weight=1.0))
+    stacks = described_stacks(module)
     torch.manual_seed(0)
     data = module.unordered_inputs(batch_of(photos(), 0))
-    assert data["desc_b"] is None  # identical view describes [A, A^] only, and so does the anchor
-    assert float(data["anchor"].detach()) == pytest.approx(0.0, abs=1e-6)
+    assert (data["desc_b"] is None) == (loss == "identical")
+    stack = stacks[0]  # the network's forward, then the start copy's (through the network's modules)
+    assert len(stacks) == 2 and torch.equal(stacks[1], stack)
+    assert stack.shape[0] == views * 2  # batches of 2
+    with torch.no_grad():
+        expected = anchor_distance(module.model(stack), mirrored_forward(module.model, module.anchor_net, stack))
+    assert float(expected) > 1e-3  # the moved network describes unlike the start
+    assert float(data["anchor"].detach()) == pytest.approx(float(expected), rel=1e-5)
 
 
 def test_the_anchor_keeps_the_descriptors_nearer_the_start():
@@ -213,6 +238,16 @@ def test_the_anchor_serves_the_supervised_loss_too():
              "points_b": torch.full((2, 8, 2), 30.0), "valid": torch.ones(2, 8, dtype=torch.bool)}
     data = module.supervised_inputs(batch)
     assert float(data["anchor"].detach()) == pytest.approx(0.0, abs=1e-6)
+    # moved away from the start: the anchor over [A, B] enters the step's loss with its weight
+    moved(module)
+    stack = torch.cat([batch["image_a"], batch["image_b"]])
+    with torch.no_grad():
+        expected = anchor_distance(module.model(stack), mirrored_forward(module.model, module.anchor_net, stack))
+        plain = module.loss(module.supervised_inputs(batch)).loss
+    assert float(expected) > 1e-3
+    assert float(module.supervised_inputs(batch)["anchor"].detach()) == pytest.approx(float(expected), rel=1e-5)
+    module.anchor_weight = 3.0
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        assert torch.isfinite(module.training_step(batch, 0))
+        loss = module.training_step(batch, 0)
+    assert float(loss) == pytest.approx(float(plain) + 3.0 * float(expected), rel=1e-5)
