@@ -159,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
     from cyclecorr.train.callbacks import quiet_lightning
 
     quiet_lightning()
+    from cyclecorr.train.datasets import is_image_folder
     from cyclecorr.train.run import check_run_start, resolve_resume
 
     resume = None if args.resume in ("none", "no", "") else args.resume
@@ -169,13 +170,13 @@ def run(args: argparse.Namespace) -> int:
     data = conf["data"]
     scan = None
     # one scan of the image folder: the camera test, the masks and the dataset use its readable images
-    plain = data["kind"] == "unordered" and data["root"] and data["verify"] and not data["pairs"]
+    plain = is_image_folder(data["kind"]) and data["root"] and data["verify"] and not data["pairs"]
     if plain and Path(data["root"]).exists():
         from cyclecorr.train.recipe import is_prepared
 
         if not (args.recipe == "auto" and is_prepared(data["root"])):  # a prepare output: after the recipe
             scan = scan_training_images(conf)
-    if args.recipe == "auto" and data["kind"] == "unordered" and data["root"]:
+    if args.recipe == "auto" and is_image_folder(data["kind"]) and data["root"]:
         from cyclecorr.train.recipe import detect_recipe
 
         recipe = detect_recipe(data["root"], conf["out"], data["masks"], long_side=max(data["size"]),

@@ -25,7 +25,7 @@ from cyclecorr.losses.combined import REDUCTIONS
 from cyclecorr.models.descriptor import DescriptorNet
 from cyclecorr.models.head_init import HEAD_INITS
 from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE, VARIANCE_UNITS
-from cyclecorr.train.datasets import DATA_KINDS
+from cyclecorr.train.datasets import DATA_KINDS, is_image_folder
 from cyclecorr.train.selection import SCORE_CHOICES
 from cyclecorr.utils import (  # noqa: F401 - nested and parse_override are re-exported
     ConfigKeyError,
@@ -388,7 +388,7 @@ def check_option_combinations(conf: dict[str, Any]) -> None:
             f"the {conf['loss']['name']!r} loss does not use a teacher's descriptors of B", "teacher.ema"
         )
     if (conf.get("pairing") or {}).get("mode", "random") == "retrieval":
-        if conf["data"]["kind"] != "unordered":
+        if not is_image_folder(conf["data"]["kind"]):
             raise ConfigValueError(
                 f"config pairing.mode: retrieval draws B for unordered images; data.kind {conf['data']['kind']!r} "
                 "brings its own pairs", "pairing.mode"

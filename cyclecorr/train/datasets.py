@@ -1,8 +1,11 @@
 """The training data kinds (``data.kind``, ``cyclecorr train --kind``) and the datasets they build.
 
 ``DATA_KINDS`` maps each name to a :class:`DataKind`: a builder ``(conf, size, length) -> Dataset``
-and whether its items carry given correspondences (``points_a``, ``points_b``, ``valid``: the
-supervised losses need them, the others need unordered images). ``register_data_kind`` adds one.
+whether its items carry given correspondences (``points_a``, ``points_b``, ``valid``: the
+supervised losses need them, the others need unordered images), and whether it draws its pairs
+from the images of ``data.root`` (``image_folder``: the training scans them once, tests them for a
+fixed camera, holds some out for validation and can pair them by retrieval). ``register_data_kind``
+adds one.
 This module imports no dataset code until a builder runs, so the configuration checks and
 ``cyclecorr train --help`` can read the names cheaply.
 """
@@ -18,20 +21,28 @@ from cyclecorr.utils import Registry
 class DataKind(NamedTuple):
     """``build(conf, size, length)``: the dataset of a full training config at ``size = (H, W)``
     with ``length`` items per epoch; ``correspondences``: its items carry given correspondences;
-    ``description``: one line for ``cyclecorr list kinds``."""
+    ``description``: one line for ``cyclecorr list kinds``; ``image_folder``: it draws its pairs
+    from the images of ``data.root`` (see the module docstring)."""
 
     build: Callable[[dict[str, Any], tuple[int, int], int], Any]
     correspondences: bool
     description: str
+    image_folder: bool = False
 
 
 DATA_KINDS = Registry("data kind")
 
 
 def register_data_kind(name: str, build: Callable[[dict[str, Any], tuple[int, int], int], Any],
-                       correspondences: bool, description: str = "") -> None:
+                       correspondences: bool, description: str = "", image_folder: bool = False) -> None:
     """Add a data kind; a name that is already registered is a ``ValueError``."""
-    DATA_KINDS.register(name, DataKind(build, bool(correspondences), description))
+    DATA_KINDS.register(name, DataKind(build, bool(correspondences), description, bool(image_folder)))
+
+
+def is_image_folder(name: str) -> bool:
+    """Whether the data kind ``name`` draws its pairs from the images of ``data.root`` (False for a
+    name not registered)."""
+    return name in DATA_KINDS and DATA_KINDS.get(name).image_folder
 
 
 def data_kind_names() -> list[str]:
@@ -77,7 +88,8 @@ def _collage(conf: dict[str, Any], size: tuple[int, int], length: int):
 
 
 register_data_kind("unordered", _unordered, False,
-                   "a folder or list file of images, pairs drawn at random (cycle and identical-view losses)")
+                   "a folder or list file of images, pairs drawn at random (cycle and identical-view losses)",
+                   image_folder=True)
 register_data_kind("correspondences", _correspondences, True,
                    "an index of image pairs with x1 y1 x2 y2 correspondence files")
 register_data_kind("rgbd", _rgbd, True,
@@ -97,6 +109,6 @@ def build_dataset(conf: dict[str, Any], images=None):
         raise ValueError("no training data: set data.root (cyclecorr train --data DIR)")
     kind = DATA_KINDS.get(d["kind"])  # an unknown name lists the registered ones
     size, length = tuple(d["size"]), t["batches_per_epoch"] * t["batch_size"]
-    if images is not None and d["kind"] == "unordered" and kind.build is _unordered:
+    if images is not None and kind.image_folder and kind.build is _unordered:
         return _unordered(conf, size, length, scanned=images)
     return kind.build(conf, size, length)

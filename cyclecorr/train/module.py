@@ -53,22 +53,18 @@ log = logging.getLogger("cyclecorr.train")
 
 
 def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
-    """The loss section of a training config, in the form the chosen loss class takes."""
+    """The loss section of a training config, in the form the chosen loss class takes: the keys of
+    its ``default_conf``, from the section's flat keys (``loss.temperature``, ``loss.quantile``, ...).
+    A nested default is a sub-loss's settings (cycle+identical: ``cycle``, ``identical``, which name
+    no reduction: the combined loss owns it, losses/combined.py), filled from the same flat keys.
+    An unknown name lists the registered ones."""
     c = conf["loss"]
-    cycle = {k: c[k] for k in ("temperature", "quantile", "quantile_drop", "variance_scaling", "variance_unit", "reduction")}
-    identical = {k: c[k] for k in ("temperature", "reduction")}
-    if c["name"] == "cycle":
-        return cycle
-    if c["name"] in ("identical", "distributional"):
-        return identical
-    if c["name"] == "cycle+identical":
-        # One reduction for both terms together, so lambda weighs them as in the paper (losses/combined.py).
-        return {"weight_identical": c["weight_identical"], "reduction": c["reduction"],
-                "cycle": {k: v for k, v in cycle.items() if k != "reduction"},
-                "identical": {k: v for k, v in identical.items() if k != "reduction"}}
-    # Another registered loss: the loss settings its default_conf names (an unknown name lists the registered ones).
-    defaults = getattr(LOSSES.get(c["name"]), "default_conf", {})
-    return {k: c[k] for k in defaults if k in c and k != "name"}
+
+    def fill(defaults: dict[str, Any]) -> dict[str, Any]:
+        return {key: fill(default) if isinstance(default, dict) else c[key]
+                for key, default in defaults.items() if isinstance(default, dict) or (key in c and key != "name")}
+
+    return fill(getattr(LOSSES.get(c["name"]), "default_conf", {}))
 
 
 def anchor_distance(desc: torch.Tensor, desc_start: torch.Tensor) -> torch.Tensor:

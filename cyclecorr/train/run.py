@@ -46,7 +46,7 @@ from cyclecorr.train.callbacks import (
     StepsProgressBar,
 )
 from cyclecorr.train.config import check_option_combinations, check_value
-from cyclecorr.train.datasets import DATA_KINDS, build_dataset
+from cyclecorr.train.datasets import DATA_KINDS, build_dataset, is_image_folder
 from cyclecorr.train.module import DescriptorTrainer
 from cyclecorr.train.pairing import retrieval_candidates
 from cyclecorr.train.resume import StepSampler, newest_valid_checkpoint, remove_partial_files
@@ -77,7 +77,7 @@ def check_loss_matches_data(conf: dict[str, Any]) -> None:
 def report_camera(dataset, conf: dict[str, Any]) -> dict[str, Any] | None:
     """Say at training start whether the set looks fixed-camera, and what that implies."""
     paths = getattr(dataset, "paths", None)
-    if conf["data"]["kind"] != "unordered" or not paths:
+    if not is_image_folder(conf["data"]["kind"]) or not paths:
         return None
     from cyclecorr.foreground import camera_report
     from cyclecorr.foreground.background import describe_camera

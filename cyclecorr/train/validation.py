@@ -42,6 +42,7 @@ from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
 from cyclecorr.models import save_model
 from cyclecorr.ops.correspondence import argmax_match, pixel_to_cell, sample_descriptors
 from cyclecorr.train.config import check_value
+from cyclecorr.train.datasets import is_image_folder
 from cyclecorr.train.selection import (  # noqa: F401 - the score names are re-exported
     LABEL_FREE_SCORES,
     LABELLED_SCORES,
@@ -542,7 +543,7 @@ def build_validation(conf: dict[str, Any], dataset, out: Path) -> Validation | N
     held_paths: list[Path] = []
     held_masks: list[Path] | None = None
     annotated: list[Path] = []
-    if keypoints is not None and conf["data"]["kind"] == "unordered" and hasattr(dataset, "keep_images"):
+    if keypoints is not None and is_image_folder(conf["data"]["kind"]) and hasattr(dataset, "keep_images"):
         annotated = _take_out_annotated(dataset, v["keypoints"])
     if v["root"]:
         from cyclecorr.data.images import find_images
@@ -550,7 +551,7 @@ def build_validation(conf: dict[str, Any], dataset, out: Path) -> Validation | N
         held_paths = find_images(v["root"])
         if len(held_paths) < 2:
             raise ValueError(f"validation folder {v['root']}: needs at least 2 images, found {len(held_paths)}")
-    elif conf["data"]["kind"] == "unordered" and hasattr(dataset, "keep_images") and v["fraction"] > 0:
+    elif is_image_folder(conf["data"]["kind"]) and hasattr(dataset, "keep_images") and v["fraction"] > 0:
         held_paths, held_masks = _split(dataset, conf, out, annotated)
     if annotated and not (out / "split.json").is_file():  # no held-out split: still name them
         out.mkdir(parents=True, exist_ok=True)

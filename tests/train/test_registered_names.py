@@ -124,3 +124,74 @@ def test_help_names_the_kinds_without_importing_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert "collage, correspondences, rgbd, unordered" in out and "--loss LOSS" in out
     assert out.strip().endswith("no torch")
+
+
+# -- what each registered loss and data kind declares (the trainer reads it, never the names) -----
+# (reads B's descriptors, trains on given correspondences, a mean teacher of B can serve it)
+LOSS_PROPERTIES = {
+    "identical": (False, False, False),
+    "cycle": (True, False, True),
+    "cycle+identical": (True, False, True),
+    "distributional": (True, True, False),
+}
+
+
+@pytest.mark.parametrize("name", LOSSES.list())
+def test_every_registered_loss_declares_its_data_and_the_trainer_follows(name):
+    import torch
+
+    from cyclecorr.losses import teacher_losses, uses_image_b
+    from cyclecorr.train.module import DescriptorTrainer
+
+    assert name in LOSS_PROPERTIES, f"a new loss {name!r}: add what it declares to LOSS_PROPERTIES"
+    reads_b, supervised, teacher = LOSS_PROPERTIES[name]
+    cls = LOSSES.get(name)
+    assert {"desc_a", "points_a", "valid"} <= set(cls.required_data_keys)
+    assert uses_image_b(name) == reads_b == ("desc_b" in cls.required_data_keys)
+    assert needs_correspondences(name) == supervised
+    assert (name in teacher_losses()) == teacher
+    # the built loss takes the configuration's loss settings (its sub-losses all but the reduction)
+    conf = build_config("cpu", [parse_override(o) for o in (
+        f"loss.name={name}", "loss.temperature=0.2", "loss.quantile=0.5", "loss.variance_unit=pixels",
+        "loss.reduction=sum", "loss.weight_identical=0.3", "model.pretrained=false", "data.size=[64, 64]",
+        "data.kind=" + ("rgbd" if supervised else "unordered"))])
+
+    def leaves(d, sub=False):
+        for key, value in d.items():
+            if isinstance(value, dict):
+                yield from leaves(value, sub=True)
+            else:
+                yield key, value, sub
+
+    module = DescriptorTrainer(conf)
+    for key, value, sub in leaves(module.loss.conf):
+        assert value == ("sum" if sub and key == "reduction" else conf["loss"][key]), key
+    assert module.supervised == supervised
+    if supervised:
+        return
+    # an unordered step describes B exactly when the loss reads it
+    stacks = []
+    module.model.register_forward_pre_hook(lambda net, args: stacks.append(args[0].shape[0]))
+    torch.manual_seed(0)
+    images = torch.rand(4, 3, 64, 64)
+    data = module.unordered_inputs({"image_a": images[:2], "image_b": images[2:]})
+    assert stacks == [6 if reads_b else 4]
+    assert (data["desc_b"] is not None) == reads_b
+    module.loss(data)  # what it declares is what it gets
+
+
+@pytest.mark.parametrize("name", DATA_KINDS.list())
+def test_every_registered_data_kind_declares_whether_it_draws_from_an_image_folder(name):
+    from cyclecorr.train.config import check_option_combinations
+    from cyclecorr.train.datasets import is_image_folder
+
+    kind = DATA_KINDS.get(name)
+    assert is_image_folder(name) == (name == "unordered") == (not kind.correspondences)
+    conf = build_config("cpu", [parse_override(f"data.kind={name}")])
+    conf["pairing"]["mode"] = "retrieval"  # retrieval pairs the images of a folder, nothing else
+    if is_image_folder(name):
+        check_option_combinations(conf)
+    else:
+        with pytest.raises(ConfigValueError, match="brings its own pairs"):
+            check_option_combinations(conf)
+    assert not is_image_folder("no-such-kind")
