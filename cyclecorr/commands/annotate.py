@@ -72,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     from cyclecorr.commands import check_device
     from cyclecorr.utils import check_output_file
     from cyclecorr.viz.annotate import open_session, parse_names, read_labels
-    from cyclecorr.viz.viewer import check_port, make_server
+    from cyclecorr.viz.viewer import check_port, make_server, serve_until_interrupted
 
     check_port(args.port)  # every check before the model load and the descriptors
     check_device(args.device)
@@ -94,11 +94,6 @@ def run(args: argparse.Namespace) -> int:
     host, port = server.server_address[:2]
     print(f"cyclecorr annotate on http://{host}:{port}/  ({session.progress()}; saving to {out}; Ctrl-C to stop)",
           flush=True)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.server_close()
+    serve_until_interrupted(server)
     print(f"{session.progress()}; saved {out}")
     return 0

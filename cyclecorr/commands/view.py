@@ -20,7 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from cyclecorr.api import DescriptorModel
     from cyclecorr.commands import check_device
-    from cyclecorr.viz.viewer import ViewerState, check_port, load_viewer_images, make_server
+    from cyclecorr.viz.viewer import ViewerState, check_port, load_viewer_images, make_server, serve_until_interrupted
 
     check_port(args.port)  # before the model load and the descriptors
     if args.max_side is not None and args.max_side < 8:  # one descriptor cell of the stride-8 map
@@ -31,10 +31,5 @@ def run(args: argparse.Namespace) -> int:
     server = make_server(state, args.port)
     host, port = server.server_address[:2]
     print(f"cyclecorr viewer on http://{host}:{port}/  (Ctrl-C to stop)", flush=True)
-    try:
-        server.serve_forever()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        server.server_close()
+    serve_until_interrupted(server)
     return 0

@@ -231,6 +231,16 @@ def is_local_origin(value: str | None) -> bool:
     return url.scheme in ("http", "https") and is_local_host_header(url.netloc)
 
 
+def serve_until_interrupted(server: ThreadingHTTPServer) -> None:
+    """Serve requests until Ctrl-C, then close the socket (``view`` and ``annotate``)."""
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+
+
 def make_server(state: Any, port: int = 0, host: str = "127.0.0.1") -> ThreadingHTTPServer:
     """An HTTP server for ``state`` (a :class:`ViewerState`, or an app with ``respond``, see
     :class:`ViewerApp`) bound to localhost (``port=0`` picks a free port).

@@ -1,7 +1,6 @@
 """The web viewer: its query, its HTTP routes, and a real click in headless Chromium."""
 
 import json
-import shutil
 import threading
 import urllib.request
 
@@ -61,24 +60,13 @@ def test_http_routes(server):
         make_server(server[0], host="0.0.0.0")
 
 
-def test_click_in_headless_chromium(server, tmp_path):
-    chromium, driver = shutil.which("chromium"), shutil.which("chromedriver")
-    if not (chromium and driver):
-        pytest.skip("chromium and chromedriver are not installed (.ci/run installs them)")
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
+def test_click_in_headless_chromium(server, chromium, tmp_path):
     from selenium.webdriver.common.action_chains import ActionChains
     from selenium.webdriver.common.by import By
     from selenium.webdriver.support.ui import WebDriverWait
 
     _, url = server
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = chromium
-    for flag in ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                 f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1200,800"]:
-        opts.add_argument(flag)
-    browser = webdriver.Chrome(service=Service(driver), options=opts)
+    browser = chromium("1200,800")
     try:
         browser.get(url + "/")
         img = WebDriverWait(browser, 30).until(lambda b: b.find_element(By.ID, "img0"))
