@@ -15,7 +15,10 @@ replaced by crops of another size (the camera test must still say fixed; the cro
 of the camera test and get their own masks).
 
 The same two runs are repeated with ``--val-keypoints`` on the set's 8 labelled validation scenes
-(``generate_paper(val=8)``, never test scenes): the path with a few annotated frames.
+(``generate_paper(val=8)``, never test scenes): the path with a few annotated frames. The README's
+collage step (``--config fixed-camera --kind collage --loss distributional --data PREP/images --set
+data.collage.conf.mask_dir=PREP/masks --init IV``) runs from each IV: without labels it does not
+validate and writes its last model; with ``--val-keypoints`` it selects by them.
 
 Reported: whether the recipe ran (the line ``train`` printed), the written checkpoint's true
 PCK@10 beside the best checkpoint's and the start's, per run; and, over all runs and checkpoints,
@@ -50,7 +53,12 @@ from reuse import config_key, matching_record, set_aside, with_loss_semantics  #
 RESULTS = ROOT / "benchmarks" / "results" / "fixed_camera_path"
 LABEL_FREE = ("cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg", "identical_fg")
 # the README path (label-free selection), then the same with --val-keypoints (labelled selection)
-RUNS = {"iv": "IV", "ccl": "CCL + IV", "iv-l": "IV, --val-keypoints", "ccl-l": "CCL + IV, --val-keypoints"}
+RUNS = {"iv": "IV", "ccl": "CCL + IV", "iv-l": "IV, --val-keypoints", "ccl-l": "CCL + IV, --val-keypoints",
+        "collage": "collage from IV", "collage-l": "collage from IV, --val-keypoints"}
+# runs of the README's collage step (not a frame folder: without labels it does not validate and
+# writes its last model) and the run each starts from
+COLLAGE = {"collage": "iv", "collage-l": "iv-l"}
+FINAL = ("ccl", "collage", "ccl-l", "collage-l")  # the path's last models, against the untrained start
 
 
 def occlude(folder: Path, seed: int) -> None:
@@ -142,6 +150,12 @@ def train_runs(folder: Path, a: argparse.Namespace, log_lines: list[str]) -> dic
             cli("train", *common, *labelled, "--loss", "identical", "--set", "model.head_init=pca", "--out", runs / "iv-l")
         if "ccl-l" in a.runs and not (runs / "ccl-l" / "summary.json").is_file():
             cli("train", *common, *labelled, "--loss", "cycle+identical", "--init", runs / "iv-l", "--out", runs / "ccl-l")
+        # the README's collage step: crops cut out of the frames by prepare's masks, from IV
+        for key, init in COLLAGE.items():
+            if key in a.runs and not (runs / key / "summary.json").is_file():
+                cli("train", *common, "--config", "fixed-camera", "--kind", "collage", "--loss", "distributional",
+                    "--data", prep / "images", "--set", f"data.collage.conf.mask_dir={prep / 'masks'}",
+                    *(labelled if key.endswith("-l") else []), "--init", runs / init, "--out", runs / key)
     finally:
         logging.getLogger("cyclecorr.train").removeHandler(handler)
     return {key: runs / key for key in RUNS if key in a.runs}
@@ -245,7 +259,7 @@ def main(argv=None) -> int:
                                   "val": a.val}, a)
         if results.get(name, {}).get("key") != key_now:
             results.pop(name, None)
-        if name in results and all("replay" in results[name].get(key, {}) for key in a.runs):
+        if name in results and all("written_truth" in results[name].get(key, {}) for key in a.runs):
             continue
         folder = make_set(name, seed, a)
         lines: list[str] = []
@@ -255,9 +269,17 @@ def main(argv=None) -> int:
             (m for m in lines if "fixed-camera" in m and "training with" in m), None),
             "prepare": json.loads((a.work / "prep" / name / "prepare.json").read_text())["camera"], "key": key_now}
         for key, run in runs.items():
-            if key in row and "replay" in row[key]:
+            if key in row and "written_truth" in row[key]:
                 continue
             summary = json.loads((run / "summary.json").read_text())
+            if "history" not in summary:  # no validation (collage without labels): the last model
+                start = true_score(runs[COLLAGE[key]] / "model.safetensors", test_json,
+                                   a.work / "eval" / name / COLLAGE[key] / "written.json")
+                written = true_score(run / "model.safetensors", test_json, a.work / "eval" / name / key / "written.json")
+                row[key] = {"written": summary["written"], "written_truth": written, "last_truth": written,
+                            "best_step": None, "best_truth": None, "start_truth": start, "checkpoints": {},
+                            "sentence": summary["sentence"]}
+                continue
             checkpoints = {}
             for h in summary["history"]:
                 path = run / "validation" / f"step={h['step']}.safetensors"
@@ -302,9 +324,10 @@ def report(results: dict[str, Any]) -> str:
             r = row[key]
             start = r["start_truth"]["pck@10"] if r["start_truth"] else float("nan")
             mark = "" if "key" in row else " (*)"  # made before the combined loss's reduction changed
+            best = f"{r['best_truth']['pck@10']:.3f} ({r['best_step']})" if r["best_truth"] else "n/a"
             lines.append(f"| {name}{mark} | {'yes' if row['recipe'] else 'no'} | {row['prepare'].get('shift_cells', float('nan')):.3f} | "
                          f"{RUNS[key]} | {r['written']} | {r['written_truth']['pck@10']:.3f} | "
-                         f"{r['best_truth']['pck@10']:.3f} ({r['best_step']}) | {start:.3f} | {r['last_truth']['pck@10']:.3f} |")
+                         f"{best} | {start:.3f} | {r['last_truth']['pck@10']:.3f} |")
             steps = sorted(r["checkpoints"], key=int)
             truth = [r["checkpoints"][s]["truth"]["pck@10"] for s in steps]
             for s in LABEL_FREE:
@@ -332,6 +355,24 @@ def report(results: dict[str, Any]) -> str:
             lines.append(f"| {name} | {RUNS[key]} | {kept['pck@10']} | {kept['auc']} | {at('pck@10', 0)} / "
                          f"{at('pck@10', kept['pck@10'])} / {at('pck@10', kept['auc'])} / {r['best_truth']['pck@10']:.3f} | "
                          f"{at('auc', 0)} / {at('auc', kept['pck@10'])} / {at('auc', kept['auc'])} / {best_auc:.3f} |")
+    lines += ["", "The model each run wrote against the untrained start (IV's step 0: ImageNet features, PCA head) "
+              "on the set's test: PCK@10 / AUC.", "",
+              "| set | untrained start | " + " | ".join(RUNS[k] for k in FINAL) + " |",
+              "|---|---|" + "---|" * len(FINAL)]
+    above = {k: [0, 0] for k in FINAL}
+    for name, row in results.items():
+        start = (row.get("iv") or {}).get("start_truth")
+        if not start:
+            continue
+        cells = []
+        for k in FINAL:
+            w = (row.get(k) or {}).get("written_truth")
+            cells.append(f"{w['pck@10']:.3f} / {w['auc']:.3f}" if w else "")
+            if w:
+                above[k][0] += w["auc"] > start["auc"]
+                above[k][1] += 1
+        lines.append(f"| {name} | {start['pck@10']:.3f} / {start['auc']:.3f} | " + " | ".join(cells) + " |")
+    lines.append("| written AUC above the start | | " + " | ".join(f"{a} of {n}" for a, n in above.values()) + " |")
     lines += ["", "| label-free score | mean within-run Spearman with true PCK@10 (runs) | pooled Spearman (checkpoints) |",
               "|---|---|---|"]
     for s in LABEL_FREE:

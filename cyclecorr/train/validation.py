@@ -496,7 +496,9 @@ class Validation(Callback):
 
 
 # -- from a training config --------------------------------------------------------------------
-def _load_held_out(paths: Sequence[Path], masks: Sequence[Path] | None, size: tuple[int, int]):
+def load_held_out(paths: Sequence[Path], masks: Sequence[Path] | None, size: tuple[int, int]):
+    """Held-out images ``(V, 3, H, W)`` at the training size ``(H, W)`` (centre crop) and their masks
+    ``(V, 1, H, W)`` (None without), as validation scores them."""
     from cyclecorr.data.images import apply_resize, load_image, load_mask, plan_resize, to_tensor
 
     images, mask_tensors = [], []
@@ -543,7 +545,7 @@ def build_validation(conf: dict[str, Any], dataset, out: Path) -> Validation | N
     held_paths: list[Path] = []
     held_masks: list[Path] | None = None
     annotated: list[Path] = []
-    if keypoints is not None and is_image_folder(conf["data"]["kind"]) and hasattr(dataset, "keep_images"):
+    if keypoints is not None and hasattr(dataset, "keep_images"):  # image folders and collage crop sources
         annotated = _take_out_annotated(dataset, v["keypoints"])
     if v["root"]:
         from cyclecorr.data.images import find_images
@@ -562,7 +564,7 @@ def build_validation(conf: dict[str, Any], dataset, out: Path) -> Validation | N
     triplets = None
     if held_paths:
         use = slice(0, int(v["max_images"]))
-        images, masks = _load_held_out(held_paths[use], held_masks[use] if held_masks else None, size)
+        images, masks = load_held_out(held_paths[use], held_masks[use] if held_masks else None, size)
         triplets = build_triplets(images, masks, conf["augment"], int(v["points"]), int(conf["trainer"]["seed"]))
     score = choose_score(conf, triplets is not None and triplets.masks is not None, keypoints is not None)
     if triplets is None and score not in LABELLED_SCORES:

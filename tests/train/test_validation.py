@@ -435,3 +435,38 @@ def test_labelled_images_are_never_trained_on(photo_set, tmp_path):
     assert not set(split["train"]) & expected and not set(split["validation"]) & expected
     assert len(split["train"]) + len(split["validation"]) == 9
     assert seen.paths and not seen.paths & expected
+
+
+def test_labelled_images_are_never_pasted_into_collages(photo_set, tmp_path):
+    """Collage training (crops cut from an image folder by its masks) with labelled validation:
+    the crops of the labelled images are left out of training and the images named in split.json;
+    the run selects by the labels (AUC)."""
+    from cyclecorr.data.collage import CollageDataset
+    from cyclecorr.train.validation import build_validation
+
+    images, masks = tmp_path / "frames" / "images", tmp_path / "frames" / "masks"
+    images.mkdir(parents=True)
+    masks.mkdir()
+    for path in sorted(photo_set.glob("*.png")):
+        image = Image.open(path)
+        image.save(images / path.name)
+        mask = np.zeros((image.height, image.width), np.uint8)
+        mask[image.height // 4: image.height // 2, image.width // 4: image.width // 2] = 255
+        Image.fromarray(mask).save(masks / path.name)
+    labelled = ["coffee-1.png", "chelsea-2.png"]
+    coco = {"images": [{"id": i, "file_name": str(images / n)} for i, n in enumerate(labelled)],
+            "annotations": [{"id": i, "image_id": i, "category_id": 1, "keypoints": [20.5, 30.5, 2, 60.5, 40.5, 2]}
+                            for i in range(2)],
+            "categories": [{"id": 1, "name": "object", "keypoints": ["a", "b"]}]}
+    (tmp_path / "labels.json").write_text(json.dumps(coco))
+    conf = conf_for(images, tmp_path / "run", "data.kind=collage", f"data.collage.conf.mask_dir={masks}",
+                    "loss.name=distributional", f"validation.keypoints={tmp_path / 'labels.json'}")
+    dataset = CollageDataset(images, size=(64, 80), num_points=16, length=4, conf={"mask_dir": str(masks)})
+    assert len(dataset.paths) == 12 and len(dataset.crops) == 12
+    validation = build_validation(conf, dataset, tmp_path / "run")
+    assert validation is not None and validation.score == "auc"
+    assert {p.name for p in dataset.paths} == {p.name for p in photo_set.glob("*.png")} - set(labelled)
+    assert len(dataset.crops) == 10 and not {c.image_path.name for c in dataset.crops} & set(labelled)
+    assert dataset[0]["valid"].any()  # still draws items (the object index was rebuilt)
+    split = json.loads((tmp_path / "run" / "split.json").read_text())
+    assert {Path(p).name for p in split["annotated"]} == set(labelled)

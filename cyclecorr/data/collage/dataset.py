@@ -87,12 +87,7 @@ class CollageDataset(torch.utils.data.Dataset):
             c if conf["cross_view"] and c.view is not None else shrink_crop(c, largest / math.sqrt(c.area))
             for c in self._load(root)
         ]
-        self.counts["crops"] = len(self.crops)
-        if conf["cross_view"]:
-            self._init_views()
-        ids = {name: i for i, name in enumerate(sorted({c.object_id for c in self.crops}))}
-        self._object_index = np.array([ids[c.object_id] for c in self.crops])
-        self.num_distinct = len(ids)
+        self._index_crops()
         self.backgrounds = find_images(backgrounds) if backgrounds is not None else []
         self._bad_backgrounds: set[int] = set()
         p = conf["texture_probability"]
@@ -102,6 +97,32 @@ class CollageDataset(torch.utils.data.Dataset):
         self.length = int(length) if length is not None else len(self.crops)
         if self.length < 1:
             raise ValueError(f"length must be >= 1, got {self.length}")
+
+    def _index_crops(self) -> None:
+        """The crop count, the object index of every crop and, in cross-view mode, its partners."""
+        self.counts["crops"] = len(self.crops)
+        if self.conf["cross_view"]:
+            self._init_views()
+        ids = {name: i for i, name in enumerate(sorted({c.object_id for c in self.crops}))}
+        self._object_index = np.array([ids[c.object_id] for c in self.crops])
+        self.num_distinct = len(ids)
+
+    @property
+    def paths(self) -> list[Path]:
+        """The image files the crops were cut from, sorted (none for crops of arrays)."""
+        return sorted({c.image_path for c in self.crops if c.image_path is not None})
+
+    def keep_images(self, indices: Sequence[int]) -> None:
+        """Keep only the crops cut from ``paths[i]`` for ``i`` in ``indices`` (and crops of arrays):
+        the images left out are never pasted (``train --val-keypoints`` takes its labelled frames
+        out this way, as it does from an unordered image set)."""
+        paths = self.paths
+        kept = {paths[i] for i in indices}
+        crops = [c for c in self.crops if c.image_path is None or c.image_path in kept]
+        if not crops:
+            raise ValueError(f"no collage crops left after keeping {len(kept)} of the {len(paths)} source images")
+        self.crops = crops
+        self._index_crops()
 
     def _init_views(self) -> None:
         """Cross-view mode: the RGB-D folders of the crops and, per crop, the crops of the same

@@ -32,6 +32,7 @@ class ObjectCrop:
         object_id: identity: crops with the same id show the same object and are never combined.
         origin: ``(x0, y0)`` of the crop in its source image (crop pixel + origin = image pixel).
         view: ``(folder, frame number, instance id)`` for crops of an RGB-D frame folder, else None.
+        image_path: the image file it was cut from (None for crops of arrays).
     """
 
     image: np.ndarray
@@ -40,6 +41,7 @@ class ObjectCrop:
     object_id: str
     origin: tuple[int, int] = (0, 0)
     view: tuple[str, int, int] | None = None
+    image_path: Path | None = None
     _pixels: np.ndarray | None = field(default=None, repr=False)
     _centroid: np.ndarray | None = field(default=None, repr=False)
 
@@ -148,7 +150,7 @@ class _Loader:
             crop_image, crop_mask, origin = _cut(image, mask, int(self.conf["padding"]))
             object_id = identity(label) if identity is not None else source
             view = (frame[0], frame[1], int(label[2:])) if frame is not None and label.startswith("id") else None
-            self.crops.append(ObjectCrop(crop_image, crop_mask, source, object_id, origin, view))
+            self.crops.append(ObjectCrop(crop_image, crop_mask, source, object_id, origin, view, Path(image_path)))
 
 
 def _labelled(names: dict[int, str]) -> dict[str, str]:
@@ -241,7 +243,8 @@ def shrink_crop(crop: ObjectCrop, factor: float) -> ObjectCrop:
     mask = cv2.resize(crop.mask.astype(np.float32), size, interpolation=cv2.INTER_AREA) > 0.5
     if not mask.any():
         return crop
-    return ObjectCrop(image, mask, crop.source, crop.object_id)  # no origin / view: a new pixel grid
+    # no origin / view: a new pixel grid (the file it came from stays)
+    return ObjectCrop(image, mask, crop.source, crop.object_id, image_path=crop.image_path)
 
 
 def crops_from_arrays(objects: Sequence[Any], min_area: int = 1, padding: int = 2) -> list[ObjectCrop]:
