@@ -62,10 +62,11 @@ def test_tiny_demo_writes_every_report_file(tiny_run):
     for name in ("pck.png", "demo.json", "configs/demo.yaml", "configs/identical.yaml", "configs/ccl.yaml",
                  "eval/results.json", "eval/results.csv", "eval/results.md", "models/identical/model.safetensors",
                  "models/identical/last.safetensors", "models/identical/validation/step=0.safetensors",
-                 "models/ccl/model.safetensors", "models/ccl/last.safetensors"):
+                 "models/ccl/model.safetensors", "models/ccl/last.safetensors", "configs/collage.yaml",
+                 "models/collage/model.safetensors", "models/collage/last.safetensors"):
         assert (out / name).is_file(), name
     heatmaps = sorted(out.glob("heatmap-*.png"))
-    assert len(heatmaps) == 2 * conf["heatmaps"]["queries"]  # the two written models
+    assert len(heatmaps) == 3 * conf["heatmaps"]["queries"]  # the three written models
     text = report.read_text()
     for heat in heatmaps:
         assert f"]({heat.name})" in text  # linked from the report
@@ -104,10 +105,11 @@ def test_tiny_demo_reports_start_written_and_last_with_the_selection(tiny_run):
     assert f"{conf['sim']['val_scenes']} labelled validation scenes" in text
     demo = json.loads((report.parent / "demo.json").read_text())
     roles = demo["roles"]
-    assert set(roles) == {"baseline", "start", "IV written", "IV last", "CCL + IV written", "CCL + IV last"}
+    assert set(roles) == {"baseline", "start", "IV written", "IV last", "CCL + IV written", "CCL + IV last",
+                          "collage written", "collage last"}
     for role, label in roles.items():
         assert label in demo["metrics"], role
-    for name in ("IV", "CCL + IV"):
+    for name in ("IV", "CCL + IV", "collage"):
         summary = demo["validation"][name]
         # the labelled validation scenes (the stand-in for annotated frames) select by AUC
         assert summary["score"] == "auc"
@@ -118,15 +120,16 @@ def test_tiny_demo_reports_start_written_and_last_with_the_selection(tiny_run):
         assert all(h["decision"]["reason"] in text for h in summary["history"])
     # paired intervals: each written model against the start and against its last step
     compared = {(c["a"], c["b"]) for c in demo["comparisons"]}
-    for name in ("IV", "CCL + IV"):
+    for name in ("IV", "CCL + IV", "collage"):
         assert (roles[f"{name} written"], roles["start"]) in compared
         assert (roles[f"{name} written"], roles[f"{name} last"]) in compared
+    assert (roles["collage written"], roles["IV written"]) in compared
     for c in demo["comparisons"]:
         low, high = c["interval"]
         assert low <= c["auc_difference"] <= high
         assert f"{c['a']} is {c['verdict']} {c['b']}" in text
-    rows = [line for line in text.splitlines() if line.startswith("| IV |") or line.startswith("| CCL + IV |")]
-    assert len(rows) == 2 and all(line.count("|") == 10 for line in rows)
+    rows = [line for line in text.splitlines() if line.split("|")[1:2] in ([" IV "], [" CCL + IV "], [" collage "])]
+    assert len(rows) == 3 and all(line.count("|") == 10 for line in rows)
 
 
 def test_tiny_demo_table_has_a_finite_row_per_method(tiny_run):
@@ -137,7 +140,8 @@ def test_tiny_demo_table_has_a_finite_row_per_method(tiny_run):
     assert names[:2] == [conf["eval"]["baseline"], "start (untrained, PCA head)"]
     assert names[2].startswith("IV written (") and names[3] == f"IV last (step {steps[0]})"
     assert names[4].startswith("CCL + IV written (") and names[5] == f"CCL + IV last (step +{steps[1]})"
-    assert len(rows) == 6
+    assert names[6].startswith("collage written (") and names[7] == f"collage last (step +{conf['train']['steps_collage']})"
+    assert len(rows) == 8
     for row in rows:
         assert len(row) == 8  # method + the paper's seven columns
         for cell in row[1:]:
@@ -148,7 +152,7 @@ def test_tiny_demo_table_has_a_finite_row_per_method(tiny_run):
     for metrics in summary["metrics"].values():
         assert 0.0 <= metrics["pck@3"]["mean"] <= metrics["pck@50"]["mean"] <= 1.0  # PCK rises with k
     assert set(summary["timings"]) >= {"recipe (camera test, masks)", "identical-view training", "CCL training",
-                                       "evaluation"}
+                                       "collage training", "evaluation"}
     assert all(s["wall_s"] > 0 and s["cpu_s"] >= 0 for s in summary["timings"].values())
 
 
@@ -161,6 +165,12 @@ def test_tiny_demo_ccl_keeps_the_paper_settings_and_starts_from_identical_view(t
     assert ccl["loss"]["variance_scaling"] is True and ccl["loss"]["temperature"] == 0.03
     assert ccl["init"] == str(report.parent / "models" / "identical" / "model.safetensors")
     assert ccl["model"]["backbone"] == "efficientnet_lite0"  # the cpu preset
+    collage = yaml.safe_load((report.parent / "configs" / "collage.yaml").read_text())
+    assert collage["data"]["kind"] == "collage" and collage["loss"]["name"] == "distributional"
+    assert collage["init"] == ccl["init"]  # from IV's written model too
+    demo = json.loads((report.parent / "demo.json").read_text())
+    assert collage["data"]["collage"]["conf"]["mask_dir"] == demo["recipe"]["masks"]  # the recipe's masks
+    assert collage["data"]["root"] == demo["data"]["train"]
 
 
 def test_second_run_reuses_the_cached_data(tiny_run):

@@ -71,6 +71,11 @@ def test_a_written_start_is_evaluated_once():
     assert report.same_weights(runs, rows) == {"C written (its start)": "IV written (its start)"}
     runs["C"]["summary"]["written"] = "step 4"
     assert report.same_weights(runs, rows) == {}
+    # a third run from IV (not from the run before it): its start is IV's written model
+    rows.update({"K written (its start)": ("K written", Path("e")), "K last": ("K last", Path("f"))})
+    runs["K"] = {"summary": {"written": "start"}, "start_from": "IV"}
+    assert report.same_weights(runs, rows) == {"K written (its start)": "IV written (its start)"}
+    assert report.start_role(runs, "K") == "IV written" and report.start_role(runs, "IV") == "start"
 
 
 def test_paired_comparison_is_the_library_interval_clustered_by_pair():
@@ -102,7 +107,8 @@ def test_selection_is_said_in_words():
 
 def test_configs_and_summary_files(tmp_path):
     conf = tiny_conf({"out": str(tmp_path)})
-    configs = report.write_configs(tmp_path, conf, {"loss": {"name": "identical"}}, {"loss": {"name": "cycle"}})
+    configs = report.write_configs(tmp_path, conf, {"identical-view training": ("identical", {"loss": {"name": "identical"}}),
+                                                    "CCL training": ("ccl", {"loss": {"name": "cycle"}})})
     assert [p.name for p in configs.values()] == ["demo.yaml", "identical.yaml", "ccl.yaml"]
     assert yaml.safe_load(configs["CCL training"].read_text()) == {"loss": {"name": "cycle"}}
     assert yaml.safe_load(configs["demo"].read_text())["train"] == conf["train"]

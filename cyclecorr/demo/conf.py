@@ -28,6 +28,9 @@ default_conf: dict[str, Any] = {
         "steps_identical": 100,
         "steps_cycle": 100,
         "ccl_loss": "cycle+identical",  # the second run's loss, from the first run's written model
+        # the third run: collage-supervised training from IV's written model, on crops of the frames cut
+        # out by the recipe's masks (no labels; README's fixed-camera step). 0, or no masks: not run
+        "steps_collage": 100,
         "batch_size": 4,
         "num_points": 500,
         "num_workers": 1,
@@ -53,8 +56,8 @@ default_conf: dict[str, Any] = {
 # Tiny: the whole pipeline in well under a minute of CPU (tests, a quick smoke run).
 TINY: dict[str, Any] = {
     "sim": {"train_frames": 10, "bench_scenes": 4, "size": [96, 128], "val_scenes": 3},
-    "train": {"size": [64, 96], "steps_identical": 2, "steps_cycle": 2, "batch_size": 2, "num_points": 64,
-              "num_workers": 0, "validations": 1},
+    "train": {"size": [64, 96], "steps_identical": 2, "steps_cycle": 2, "steps_collage": 2, "batch_size": 2,
+              "num_points": 64, "num_workers": 0, "validations": 1},
     "eval": {"max_pairs": 4},
     "heatmaps": {"queries": 1},
 }

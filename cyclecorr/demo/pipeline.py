@@ -1,4 +1,4 @@
-"""The demo's pipeline: simulate (cached), train identical view then CCL, evaluate.
+"""The demo's pipeline: simulate (cached), train identical view, then CCL and collage from it, evaluate.
 
 The data are cached under ``cache`` in folders named by their settings and a hash of them
 (:func:`cache_key`), so a changed setting regenerates and a second run reuses them. A folder
@@ -240,22 +240,26 @@ def recipe_record(conf: dict[str, Any], recipe: Recipe | None) -> dict[str, Any]
 
 
 def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init: Path | None,
-                  recipe: Recipe | None = None, keypoints: Path | None = None) -> dict[str, Any]:
+                  recipe: Recipe | None = None, keypoints: Path | None = None, kind: str = "unordered") -> dict[str, Any]:
     """The ``cyclecorr.train`` configuration of one demo run.
 
     As ``cyclecorr train`` layers them: the demo's preset, then the recipe's presets (e.g.
     ``fixed-camera``), then the demo's own settings and ``train.overrides``; the recipe sets
     ``data.root`` and ``data.masks``. ``keypoints``: a COCO file of labelled validation scenes
     (``validation.keypoints``, as ``cyclecorr train --val-keypoints``): the run keeps its best model
-    by their AUC.
+    by their AUC. ``kind="collage"``: collage-supervised training (``loss`` ``distributional``) on
+    crops of ``frames`` cut out by the recipe's masks (``train.steps_collage`` steps).
     """
     from cyclecorr.train.config import build_config
     from cyclecorr.utils import nested, parse_override
 
     t = conf["train"]
-    steps = t["steps_identical"] if loss == "identical" else t["steps_cycle"]
+    steps_key = "steps_collage" if kind == "collage" else "steps_identical" if loss == "identical" else "steps_cycle"
+    steps = t[steps_key]
     if steps < 1:
-        raise DemoError(f"train.steps_{'identical' if loss == 'identical' else 'cycle'} must be at least 1, got {steps}")
+        raise DemoError(f"train.{steps_key} must be at least 1, got {steps}")
+    if kind == "collage" and (recipe is None or not recipe.masks):
+        raise DemoError("collage training needs the recipe's foreground masks (a fixed camera, train.recipe on)")
     every = max(1, steps // max(1, t["validations"]))
     values = {
         "data.root": str(frames), "data.size": list(t["size"]), "data.num_workers": t["num_workers"],
@@ -270,7 +274,10 @@ def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init
         "validation.keypoints": str(keypoints) if keypoints else None,
     }
     presets = run_presets(conf, recipe)
-    if recipe is not None:
+    if kind == "collage":  # the crops: the frames cut out by the recipe's masks
+        values.update({"data.kind": "collage", "data.root": str(frames),
+                       "data.collage.conf.mask_dir": str(recipe.masks)})
+    elif recipe is not None:
         values.update({"data.root": recipe.root, "data.masks": recipe.masks})
     overrides = [nested(k, v) for k, v in values.items()] + [parse_override(o) for o in t["overrides"]]
     resolved = build_config(presets, overrides)
@@ -306,7 +313,8 @@ def _quiet_lightning() -> Iterator[None]:
         lg.setLevel(logging.WARNING)
     with warnings.catch_warnings():
         for text in (".*does not have many workers.*", ".*weights_only.*", ".*TensorBoard.*", ".*LeafSpec.*",
-                     ".*is smaller than the logging interval.*", ".*Checkpoint directory.*"):
+                     ".*is smaller than the logging interval.*", ".*Checkpoint directory.*",
+                     ".*collage: skipped.*"):  # small mask components; counted in the dataset
             warnings.filterwarnings("ignore", message=text)
         try:
             yield
@@ -361,14 +369,15 @@ def load_benchmark(conf: dict[str, Any], bench: Path) -> EvalDataset:
     return dataset
 
 
-def run_record(run: Path, steps: int) -> dict[str, Any]:
+def run_record(run: Path, steps: int, start_from: str | None = None) -> dict[str, Any]:
     """What a demo training run's validation says (``summary.json``) and its models: ``written``
-    (``model.safetensors``, the kept one), ``last`` (``last.safetensors``) and ``start_model`` (the
-    network at step 0, ``validation/step=0.safetensors``; None when missing)."""
+    (``model.safetensors``, the kept one), ``last`` (``last.safetensors``), ``start_model`` (the
+    network at step 0, ``validation/step=0.safetensors``; None when missing) and ``start_from``:
+    the run whose written model it started from (None: the untrained start)."""
     summary = json.loads((run / "summary.json").read_text())
     start = run / "validation" / "step=0.safetensors"
     return {"summary": summary, "steps": steps, "written": run / "model.safetensors", "last": run / "last.safetensors",
-            "start_model": start if start.is_file() else None}
+            "start_model": start if start.is_file() else None, "start_from": start_from}
 
 
 def evaluate_methods(conf: dict[str, Any], dataset: EvalDataset, models: dict[str, Path], console: Console,

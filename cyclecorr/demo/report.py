@@ -134,14 +134,21 @@ def same_weights(runs: dict[str, dict[str, Any]], rows: dict[str, tuple[str, Pat
     is the model the run before it wrote."""
     label = {role: lab for lab, (role, _) in rows.items()}
     same: dict[str, str] = {}
-    previous = "start"
     for name, run in runs.items():
-        mine = f"{name} written"
-        if run["summary"].get("written") == "start" and previous in label and mine in label:
-            twin = label[previous]
+        mine, origin = f"{name} written", start_role(runs, name)
+        if run["summary"].get("written") == "start" and origin in label and mine in label:
+            twin = label[origin]
             same[label[mine]] = same.get(twin, twin)
-        previous = mine
     return same
+
+
+def start_role(runs: dict[str, dict[str, Any]], name: str) -> str:
+    """The role of the model run ``name`` started from: ``start`` for the first run, else the
+    written model of its ``start_from`` run (by default the run before it)."""
+    names = list(runs)
+    k = names.index(name)
+    origin = runs[name].get("start_from") or (names[k - 1] if k > 0 else None)
+    return f"{origin} written" if k > 0 and origin else "start"
 
 
 def compare(a: EvalResult, b: EvalResult, confidence: float = 0.95) -> tuple[float, float, float] | None:
@@ -176,8 +183,7 @@ def comparisons(roles: dict[str, str]) -> list[tuple[str, str]]:
     pairs = []
     for run in runs:
         pairs += [(f"{run} written", "start"), (f"{run} written", f"{run} last"), (f"{run} last", "start")]
-    if len(runs) > 1:
-        pairs.append((f"{runs[-1]} written", f"{runs[0]} written"))
+    pairs += [(f"{run} written", f"{runs[0]} written") for run in runs[1:]]
     pairs += [("start", "baseline"), (f"{runs[-1]} written", "baseline")] if runs else []
     return [(a, b) for a, b in pairs if a in roles and b in roles]
 
@@ -247,7 +253,9 @@ def findings(results: list[EvalResult], heat: list[dict[str, Any]], conf: dict[s
     t = conf["train"]
     lines.append(
         f"These are short CPU runs ({t['steps_identical']} identical-view and {t['steps_cycle']} "
-        f"{ccl_name(t['ccl_loss'])} steps of batch {t['batch_size']} at {t['size'][0]}x{t['size'][1]}, against the "
+        f"{ccl_name(t['ccl_loss'])} steps"
+        + (f", {t['steps_collage']} collage steps" if runs and "collage" in runs else "")
+        + f" of batch {t['batch_size']} at {t['size'][0]}x{t['size'][1]}, against the "
         "paper's 10 epochs of 2000 steps at 480x640 on a GPU), on simulated scenes, with one seed and one "
         "test set: an interval here covers the test keypoints, not the seeds. benchmarks/README.md (paper "
         "regime) repeats the comparison over three seeds at 300 steps."
@@ -326,18 +334,17 @@ def validation_lines(runs: dict[str, dict[str, Any]], results: list[EvalResult],
              "right. The start of the second run is the model the first run wrote.", "",
              f"| run | {'validation' if labelled_scenes else 'label-free'} score | start | best (step) | last (step) | "
              "model written | test AUC: start | written | last |", "|---|---|---|---|---|---|---|---|---|"]
-    names = list(runs)
-    for k, (name, run) in enumerate(runs.items()):
+    for name, run in runs.items():
         s = run["summary"]
-        start_role = "start" if k == 0 else f"{names[k - 1]} written"
+        origin = start_role(runs, name)
         if not s.get("score") or s["score"] == "start":
-            lines.append(f"| {name} | (none: {s['sentence']}) | | | | {s['written']} | {true(start_role)} | "
+            lines.append(f"| {name} | (none: {s['sentence']}) | | | | {s['written']} | {true(origin)} | "
                          f"{true(f'{name} written')} | {true(f'{name} last')} |")
             continue
         cells = [f(v) if v is not None else "n/a" for v in (s["start"], s["best"]["value"], s["last"]["value"])]
         lines.append(
             f"| {name} | {s['score']} | {cells[0]} | {cells[1]} ({s['best']['step']}) | {cells[2]} ({s['last']['step']}) "
-            f"| {s['written']} | {true(start_role)} | {true(f'{name} written')} | {true(f'{name} last')} |")
+            f"| {s['written']} | {true(origin)} | {true(f'{name} written')} | {true(f'{name} last')} |")
     lines += ["", "What each run selected and why:", ""] + selection_lines(runs) + [""]
     return lines
 
@@ -355,7 +362,9 @@ def write_report(conf: dict[str, Any], out: Path, data: dict[str, Any], dataset:
     lines += [
         "The simulator's paper mode (one fixed top-down camera, the 12 objects shuffled every frame), the "
         f"recipe chosen from the frames, identical-view (IV) training, {ccl} training from the model IV wrote, "
-        "and keypoint matching on the cross-scene pairs of the paper mode's test set (other scenes). Errors are "
+        + ("collage-supervised training from it on crops of the frames cut out by the recipe's masks (no labels), "
+           if runs and "collage" in runs else "")
+        + "and keypoint matching on the cross-scene pairs of the paper mode's test set (other scenes). Errors are "
         f"in test-image pixels ({s['size'][0]}x{s['size'][1]}); the methods ran on images with long side "
         f"{conf['eval']['resize'] or max(t['size'])}. Rows: the untrained ImageNet features, the untrained start "
         "every run begins from (PCA head), and for each run the model it wrote (chosen by its validation) and its "
@@ -429,13 +438,13 @@ def write_heatmaps(conf: dict[str, Any], out: Path, bench: Path, dataset: EvalDa
     return heatmap_figures(conf, bench, queries, models, out)
 
 
-def write_configs(out: Path, conf: dict[str, Any], iv_conf: dict[str, Any], ccl_conf: dict[str, Any]) -> dict[str, Path]:
-    """``configs/{demo,identical,ccl}.yaml``; returns ``{label in the report: path}``."""
+def write_configs(out: Path, conf: dict[str, Any], runs: dict[str, tuple[str, dict[str, Any]]]) -> dict[str, Path]:
+    """``configs/demo.yaml`` and ``configs/<file>.yaml`` for each ``{label: (file, training conf)}`` of
+    ``runs`` (``identical``, ``ccl``, ``collage``); returns ``{label in the report: path}``."""
     config_dir = out / "configs"
     config_dir.mkdir(exist_ok=True)
-    configs = {"demo": config_dir / "demo.yaml", "identical-view training": config_dir / "identical.yaml",
-               "CCL training": config_dir / "ccl.yaml"}
-    for p, c in zip(configs.values(), (conf, iv_conf, ccl_conf)):
+    configs = {"demo": config_dir / "demo.yaml", **{label: config_dir / f"{file}.yaml" for label, (file, _) in runs.items()}}
+    for p, c in zip(configs.values(), (conf, *(c for _, c in runs.values()))):
         p.write_text(yaml.safe_dump(json.loads(json.dumps(c, default=str)), sort_keys=False))
     return configs
 

@@ -52,13 +52,13 @@ def run_demo(conf: dict[str, Any] | None = None, console: Console | None = None)
     t = conf["train"]
     ccl = ccl_name(t["ccl_loss"])
 
-    console.rule("[bold]1/5 data: simulator, paper mode (fixed top-down camera)")
+    console.rule("[bold]1/6 data: simulator, paper mode (fixed top-down camera)")
     with timer.stage("data (simulator)"):
         data = simulate(conf, console)
     with timer.stage("recipe (camera test, masks)"):
         recipe = choose_recipe(conf, data, console)
 
-    console.rule(f"[bold]2/5 identical-view training ({t['steps_identical']} steps)")
+    console.rule(f"[bold]2/6 identical-view training ({t['steps_identical']} steps)")
     iv_conf = training_conf(conf, "identical", data["train"], out / "models" / "identical", None, recipe,
                             data["val"])
     with timer.stage("identical-view training"):
@@ -66,14 +66,30 @@ def run_demo(conf: dict[str, Any] | None = None, console: Console | None = None)
     runs = {"IV": run_record(iv.parent, t["steps_identical"])}
     console.print(f"  IV: {runs['IV']['summary']['sentence']}")
 
-    console.rule(f"[bold]3/5 {ccl} training from IV's written model ({t['steps_cycle']} steps)")
+    console.rule(f"[bold]3/6 {ccl} training from IV's written model ({t['steps_cycle']} steps)")
     ccl_conf = training_conf(conf, t["ccl_loss"], data["train"], out / "models" / "ccl", iv, recipe, data["val"])
     with timer.stage("CCL training"):
         ccl_path = train_model(conf, ccl_conf, ccl, console)
-    runs[ccl] = run_record(ccl_path.parent, t["steps_cycle"])
+    runs[ccl] = run_record(ccl_path.parent, t["steps_cycle"], start_from="IV")
     console.print(f"  {ccl}: {runs[ccl]['summary']['sentence']}")
+    confs = {"identical-view training": ("identical", iv_conf), "CCL training": ("ccl", ccl_conf)}
 
-    console.rule("[bold]4/5 evaluation: the test set's cross-scene keypoint pairs")
+    # the README's fixed-camera step: collage-supervised from IV on crops cut out by the recipe's masks
+    if t["steps_collage"] and recipe is not None and recipe.masks:
+        console.rule(f"[bold]4/6 collage training from IV's written model ({t['steps_collage']} steps)")
+        collage_conf = training_conf(conf, "distributional", data["train"], out / "models" / "collage", iv, recipe,
+                                     data["val"], kind="collage")
+        with timer.stage("collage training"):
+            collage_path = train_model(conf, collage_conf, "collage", console)
+        runs["collage"] = run_record(collage_path.parent, t["steps_collage"], start_from="IV")
+        console.print(f"  collage: {runs['collage']['summary']['sentence']}")
+        confs["collage training"] = ("collage", collage_conf)
+    else:
+        console.rule("[bold]4/6 collage training: skipped")
+        console.print("  no collage run: " + ("train.steps_collage is 0" if not t["steps_collage"] else
+                                              "it needs the recipe's foreground masks (a fixed camera)"))
+
+    console.rule("[bold]5/6 evaluation: the test set's cross-scene keypoint pairs")
     rows = model_rows(runs)  # the start (what --steps 0 writes), then each run's written and last model
     same = same_weights(runs, rows)  # a written model that is its run's start: evaluated once
     with timer.stage("evaluation"):
@@ -86,12 +102,12 @@ def run_demo(conf: dict[str, Any] | None = None, console: Console | None = None)
         results = [evaluated[label] if label in evaluated else replace(evaluated[same[label]], method=label)
                    for label in [conf["eval"]["baseline"], *rows]]
 
-    console.rule("[bold]5/5 report")
+    console.rule("[bold]6/6 report")
     written = {label: path for label, (role, path) in rows.items() if role.endswith("written")}
     with timer.stage("report (heatmaps, files)"):
         write_evaluation(conf, out, results)
         heat = write_heatmaps(conf, out, data["bench"], dataset, written)
-        configs = write_configs(out, conf, iv_conf, ccl_conf)
+        configs = write_configs(out, conf, confs)
     roles = {"baseline": conf["eval"]["baseline"], **{role: label for label, (role, _) in rows.items()}}
     recipe_info = recipe_record(conf, recipe)
     report = write_report(conf, out, data, dataset, results, heat, timer, configs,
