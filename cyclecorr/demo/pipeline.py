@@ -306,11 +306,13 @@ def _rich_steps(progress: Progress, description: str, total: int) -> pl.Callback
 
 @contextmanager
 def _quiet_lightning() -> Iterator[None]:
-    """Lightning's banner lines and hints would drown the demo's own output."""
-    loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric", "lightning")]
+    """Lightning's banner lines and hints and the evaluation's per-pair skips would drown the demo's own output."""
+    loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric", "lightning", "cyclecorr.eval")]
     levels = [lg.level for lg in loggers]
     for lg in loggers:
         lg.setLevel(logging.WARNING)
+    # the validation scenes' "no common visible keypoint" skips: normal in a sim benchmark (load_benchmark)
+    loggers[-1].setLevel(logging.ERROR)
     with warnings.catch_warnings():
         for text in (".*does not have many workers.*", ".*weights_only.*", ".*TensorBoard.*", ".*LeafSpec.*",
                      ".*is smaller than the logging interval.*", ".*Checkpoint directory.*",
