@@ -23,7 +23,7 @@ the estimated masks' IoU with the truth, and the camera test's numbers for the m
 
     python benchmarks/camera_motion.py --amplitudes 0 0.25 0.5 1 2 --steps 150
 
-Runs and data are reused (``compare.train_model`` keys runs by their configuration); results in
+Runs and data are reused (``compare.train_or_reuse`` keys runs by their configuration); results in
 ``benchmarks/results/camera_motion[-seedN]/``.
 """
 

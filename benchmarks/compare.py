@@ -319,7 +319,7 @@ def pca_start(run_dir: Path, train_dir: Path, a: argparse.Namespace) -> dict[str
     overrides = [*base_overrides(a, a.steps), unordered(train_dir, "identical"), {"trainer": {"max_steps": 0}}]
     if build_config("cpu", overrides)["model"]["head_init"] != "pca":
         return None
-    return train_model(run_dir, overrides)
+    return train_or_reuse(run_dir, overrides)
 
 
 def run_key(conf: dict[str, Any], section: Path) -> str:
@@ -337,8 +337,8 @@ def run_key(conf: dict[str, Any], section: Path) -> str:
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
-def train_model(run_dir: Path, overrides: Overrides, dataset: torch.utils.data.Dataset | None = None,
-                keep_checkpoints: bool = False) -> dict[str, Any]:
+def train_or_reuse(run_dir: Path, overrides: Overrides, dataset: torch.utils.data.Dataset | None = None,
+                   keep_checkpoints: bool = False) -> dict[str, Any]:
     """Train once (a finished run with the same configuration is reused); returns a record with the
     model path, time and a summary of the logged diagnostics.
 
@@ -403,11 +403,11 @@ def unordered_suite(runs: Path, train_dir: Path, a: argparse.Namespace, extra: d
         return [*base_overrides(a, steps), unordered(train_dir, loss, init), *([extra] if extra else [])]
 
     keep = a.keep_checkpoints
-    iv = train_model(runs / f"iv{suffix}", conf("identical", a.steps), keep_checkpoints=keep)
-    out = {f"identical view{label}": iv, f"CCL{label}": train_model(runs / f"ccl{suffix}", conf("cycle", a.ccl_steps, iv["model"]), keep_checkpoints=keep)}
+    iv = train_or_reuse(runs / f"iv{suffix}", conf("identical", a.steps), keep_checkpoints=keep)
+    out = {f"identical view{label}": iv, f"CCL{label}": train_or_reuse(runs / f"ccl{suffix}", conf("cycle", a.ccl_steps, iv["model"]), keep_checkpoints=keep)}
     if getattr(a, "combined", True):
-        out[f"CCL + identical view{label}"] = train_model(runs / f"ccl_iv{suffix}", conf("cycle+identical", a.ccl_steps, iv["model"]),
-                                                             keep_checkpoints=keep)
+        out[f"CCL + identical view{label}"] = train_or_reuse(runs / f"ccl_iv{suffix}", conf("cycle+identical", a.ccl_steps, iv["model"]),
+                                                                keep_checkpoints=keep)
     return out
 
 
@@ -429,7 +429,7 @@ def supervised(run_dir: Path, a: argparse.Namespace, data: dict[str, Any],
                dataset: torch.utils.data.Dataset | None = None) -> dict[str, Any]:
     """Distributional-loss training on ``data`` (a ``data`` section), or on ``dataset`` when given."""
     c = [*base_overrides(a, a.steps), {"data": data, "loss": {"name": "distributional"}}]
-    return train_model(run_dir, c, dataset, keep_checkpoints=a.keep_checkpoints)
+    return train_or_reuse(run_dir, c, dataset, keep_checkpoints=a.keep_checkpoints)
 
 
 # -- evaluation and report ----------------------------------------------------------------------
@@ -677,8 +677,8 @@ def run_ablation(a: argparse.Namespace) -> str:
             c = [*base_overrides(a, a.ccl_steps), unordered(train_dir, "cycle", iv["model"]),
                  {"loss": {"quantile": q, "variance_scaling": scaling}}]
             label = f"CCL q={q:g}, " + ("1/(1+X) scaling" if scaling else "no scaling")
-            records[label] = train_model(out / "runs" / f"q{q:g}_{'s' if scaling else 'n'}", c,
-                                         keep_checkpoints=a.keep_checkpoints)
+            records[label] = train_or_reuse(out / "runs" / f"q{q:g}_{'s' if scaling else 'n'}", c,
+                                            keep_checkpoints=a.keep_checkpoints)
     test = cross_scene_coco(Path(json.loads((sim_out / "summary.json").read_text())["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
     c = clock()
@@ -718,8 +718,8 @@ def run_variants(a: argparse.Namespace) -> str:
         label, steps, over = parse_variant(text)
         c = [*base_overrides(a, steps or a.ccl_steps), unordered(summary["sets"]["train"]["out"], "cycle", iv["model"]),
              *over]
-        records[label] = train_model(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), c,
-                                     keep_checkpoints=a.keep_checkpoints)
+        records[label] = train_or_reuse(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), c,
+                                        keep_checkpoints=a.keep_checkpoints)
     test = cross_scene_coco(Path(summary["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
     c = clock()

@@ -235,13 +235,23 @@ class DescriptorModel:
         return torch.autocast(self.device.type, dtype=PRECISIONS[self.precision])
 
     @torch.no_grad()
-    def describe_coarse(self, images: Any) -> tuple[torch.Tensor, tuple[int, int]]:
-        """Stride-8 unit descriptors ``(1, D, h, w)`` float32 of one image, and its size ``(H, W)``."""
+    def describe_coarse_with_size(self, images: Any) -> tuple[torch.Tensor, tuple[int, int]]:
+        """Stride-8 unit descriptors ``(1, D, h, w)`` float32 of one image, and the image's size
+        ``(H, W)`` in pixels (what upsampling the map back to the image needs)."""
         x = as_image_tensor(images).to(self.device)
         _check_size(x, self.stride)
         with self._autocast():
             desc = self.net(x)
         return desc.float(), tuple(x.shape[-2:])
+
+    def describe_coarse(self, images: Any) -> tuple[torch.Tensor, tuple[int, int]]:
+        """Deprecated name of :meth:`describe_coarse_with_size` (the same result). The evaluation
+        describers' ``describe_coarse`` returns the stride as its second value, this one the image size."""
+        import warnings
+
+        warnings.warn("DescriptorModel.describe_coarse is deprecated: use describe_coarse_with_size "
+                      "(same result: the stride-8 map and the image size (H, W))", DeprecationWarning, stacklevel=2)
+        return self.describe_coarse_with_size(images)
 
     @torch.no_grad()
     def describe(self, images: Any, upsample: bool = True) -> torch.Tensor:
@@ -325,14 +335,14 @@ def track(
     target_images = check_image_list(target_images, "target_images")
     pts = check_points(reference_points, tuple(ref.shape[-2:]), "reference_points")
     pts = pts.to(model.device).unsqueeze(0)
-    ref_coarse, _ = model.describe_coarse(ref)
+    ref_coarse, _ = model.describe_coarse_with_size(ref)
     # Bilinear sampling of the stride-8 map equals the upsampled map's value at the point.
     queries = reference_descriptors(ref_coarse, pts, model.stride)
     results = []
     for i, target in enumerate(target_images):  # one forward per target image, never per point
         tgt = as_image_tensor(target, f"target_images[{i}]")
         _check_size(tgt, model.stride, f"target_images[{i}]")
-        coarse, size = model.describe_coarse(tgt)
+        coarse, size = model.describe_coarse_with_size(tgt)
         best, variance, score = match_queries(queries, coarse, size, model.stride, temperature)
         results.append((best[0], variance[0], score[0]))
     if not results:

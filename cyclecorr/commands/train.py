@@ -152,9 +152,9 @@ def run(args: argparse.Namespace) -> int:
 
         check_weights_file(conf["init"])
     if conf["model"].get("weights"):  # the backbone's own weights file: read now, named when broken
-        from cyclecorr.models.weights import load_state_dict_file
+        from cyclecorr.models.weights import read_weights_file
 
-        load_state_dict_file(conf["model"]["weights"])
+        read_weights_file(conf["model"]["weights"])
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     from cyclecorr.train.callbacks import quiet_lightning
 

@@ -315,8 +315,9 @@ def _quiet_lightning() -> Iterator[None]:
                 lg.setLevel(level)
 
 
-def train_model(conf: dict[str, Any], train_conf: dict[str, Any], description: str, console: Console) -> Path:
-    """One training run with a rich progress bar; an earlier demo's run in the same folder is removed first."""
+def train_with_progress(conf: dict[str, Any], train_conf: dict[str, Any], description: str, console: Console) -> Path:
+    """One fresh training run with a rich progress bar; returns the written model's path. An earlier
+    demo's run in the same folder is removed first (never resumed or reused)."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,

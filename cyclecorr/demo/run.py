@@ -16,7 +16,7 @@ from cyclecorr.demo.pipeline import (
     recipe_record,
     run_record,
     simulate,
-    train_model,
+    train_with_progress,
     training_conf,
 )
 from cyclecorr.demo.report import (
@@ -62,14 +62,14 @@ def run_demo(conf: dict[str, Any] | None = None, console: Console | None = None)
     iv_conf = training_conf(conf, "identical", data["train"], out / "models" / "identical", None, recipe,
                             data["val"])
     with timer.stage("identical-view training"):
-        iv = train_model(conf, iv_conf, "identical view", console)
+        iv = train_with_progress(conf, iv_conf, "identical view", console)
     runs = {"IV": run_record(iv.parent, t["steps_identical"])}
     console.print(f"  IV: {runs['IV']['summary']['sentence']}")
 
     console.rule(f"[bold]3/5 {ccl} training from IV's written model ({t['steps_cycle']} steps)")
     ccl_conf = training_conf(conf, t["ccl_loss"], data["train"], out / "models" / "ccl", iv, recipe, data["val"])
     with timer.stage("CCL training"):
-        ccl_path = train_model(conf, ccl_conf, ccl, console)
+        ccl_path = train_with_progress(conf, ccl_conf, ccl, console)
     runs[ccl] = run_record(ccl_path.parent, t["steps_cycle"])
     console.print(f"  {ccl}: {runs[ccl]['summary']['sentence']}")
 

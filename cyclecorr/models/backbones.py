@@ -31,7 +31,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from cyclecorr.models.weights import load_state_dict_file, load_strict, short_list, state_dict_differences
+from cyclecorr.models.weights import load_strict, read_weights_file, short_list, state_dict_differences
 from cyclecorr.utils import Registry
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -226,7 +226,7 @@ def resnet50(pretrained: bool | str = True, weights: str | Path | None = None) -
     net = tv_resnet50(weights=None, replace_stride_with_dilation=[False, True, True])
     source = None
     if weights is not None:
-        load_strict(net, load_state_dict_file(weights), str(weights))
+        load_strict(net, read_weights_file(weights), str(weights))
         source = str(weights)
     elif pretrained:
         tag = "IMAGENET1K_V2" if pretrained is True else str(pretrained)
@@ -306,7 +306,7 @@ def timm_backbone(
     if weights is not None:
         # read by cyclecorr first: a broken file or a pickle of code is named in cyclecorr's words
         # (timm's loader would pass on torch's advice to unpickle it with weights_only=False)
-        load_state_dict_file(weights)
+        read_weights_file(weights)
     try:
         if weights is not None:
             weights = Path(weights)
@@ -393,7 +393,7 @@ def efficientnet_lite0_classifier(weights: str | Path | None = None) -> nn.Modul
 
     net = timm.create_model("tf_efficientnet_lite0", pretrained=False)
     path = Path(weights) if weights is not None else efficientnet_lite0_weights_path()
-    load_strict(net, convert_efficientnet_lite_keys(load_state_dict_file(path), net), str(path))
+    load_strict(net, convert_efficientnet_lite_keys(read_weights_file(path), net), str(path))
     return net.eval()
 
 
@@ -416,7 +416,7 @@ def efficientnet_lite0(pretrained: bool = True, weights: str | Path | None = Non
     source = None
     path = Path(weights) if weights is not None else (efficientnet_lite0_weights_path() if pretrained else None)
     if path is not None:
-        sd = convert_efficientnet_lite_keys(load_state_dict_file(path), net)
+        sd = convert_efficientnet_lite_keys(read_weights_file(path), net)
         # Strict on everything else: a missing or extra backbone key is an error, never ignored.
         load_strict(net, {k: v for k, v in sd.items() if not k.startswith(_LITE0_HEAD_PREFIXES)}, str(path))
         source = str(path)
@@ -435,7 +435,7 @@ __all__ = [
     "create_backbone",
     "efficientnet_lite0_classifier",
     "list_backbones",
-    "load_state_dict_file",
+    "read_weights_file",
     "load_strict",
     "register_backbone",
     "short_list",

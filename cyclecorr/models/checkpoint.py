@@ -164,7 +164,7 @@ def check_model_file(path: str | Path) -> dict[str, Any]:
     return info
 
 
-def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
+def load_network_weights(path: str | Path) -> dict[str, torch.Tensor]:
     """The network weights in ``path`` (as :func:`check_weights_file` accepts), without the
     ``model.`` prefix of training checkpoints; errors as there."""
     p = Path(path)

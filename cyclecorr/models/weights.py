@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 
-def load_state_dict_file(path: str | Path) -> dict[str, torch.Tensor]:
+def read_weights_file(path: str | Path) -> dict[str, torch.Tensor]:
     """Read a state dict from ``.safetensors`` or a ``torch.save`` file (never unpickling code).
 
     A checkpoint dictionary holding the weights under ``state_dict`` or ``model`` is unwrapped.

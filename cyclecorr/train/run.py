@@ -99,11 +99,11 @@ def report_camera(dataset, conf: dict[str, Any]) -> dict[str, Any] | None:
 
 def load_initial_weights(module: DescriptorTrainer, path: str) -> None:
     """Initialise the network from an earlier model: weights only, the optimizer starts fresh."""
-    from cyclecorr.models.checkpoint import load_state_dict_file
+    from cyclecorr.models.checkpoint import load_network_weights
     from cyclecorr.models.weights import short_list, state_dict_differences
 
     p = Path(path)
-    state = load_state_dict_file(p)  # model, run folder or training checkpoint; clear errors naming the file
+    state = load_network_weights(p)  # model, run folder or training checkpoint; clear errors naming the file
     missing, unexpected, shapes = state_dict_differences(module.model.state_dict(), state)
     if missing or unexpected or shapes:
         detail = "; ".join(part for part in (f"tensors of other shapes: {short_list(shapes, 3)}" if shapes else "",

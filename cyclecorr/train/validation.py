@@ -377,7 +377,7 @@ class Validation(Callback):
         """Score ``model.safetensors`` (the kept model) by the current score: the new reference."""
         import copy
 
-        from cyclecorr.models.checkpoint import load_state_dict_file, read_checkpoint_info
+        from cyclecorr.models.checkpoint import load_network_weights, read_checkpoint_info
 
         self.rescore = False
         path = self.out / "model.safetensors"
@@ -386,7 +386,7 @@ class Validation(Callback):
             self.best = None
             return
         model = copy.deepcopy(module.model)
-        model.load_state_dict(load_state_dict_file(path))
+        model.load_state_dict(load_network_weights(path))
         points = self.point_scores(model)[self.score]
         extra = read_checkpoint_info(path).get("extra") or {}
         step = int(extra.get("step", (self.best or {}).get("step", 0)))

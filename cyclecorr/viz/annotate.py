@@ -67,7 +67,7 @@ def global_descriptors(model: DescriptorModel, images: Sequence[np.ndarray], max
     out = []
     for img in images:
         small, _ = _scaled(np.asarray(img), max_side)
-        coarse, _ = model.describe_coarse(small)
+        coarse, _ = model.describe_coarse_with_size(small)
         out.append(F.normalize(coarse.mean(dim=(2, 3)), dim=1)[0].cpu())
     return torch.stack(out)
 
@@ -210,7 +210,7 @@ class AnnotationSession:
         self.coarse, self.scale = [], []
         for img in self.images:  # each frame described once
             small, s = _scaled(img, max_side)
-            self.coarse.append(model.describe_coarse(small)[0])
+            self.coarse.append(model.describe_coarse_with_size(small)[0])
             self.scale.append((s, small.shape[:2]))
         self.lock = threading.RLock()
         self.history: list[tuple[list, int, list]] = []

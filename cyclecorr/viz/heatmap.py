@@ -34,12 +34,12 @@ def matching_heatmaps(
     ref = as_image_tensor(reference_image, "reference_image")
     pts = check_points(points, tuple(ref.shape[-2:]), "points").to(model.device)[None]
     target_images = check_image_list(target_images, "target_images")
-    ref_coarse, size = model.describe_coarse(ref)
+    ref_coarse, size = model.describe_coarse_with_size(ref)
     queries = sample_descriptors(upsample_descriptors(ref_coarse, size, model.stride), pts, stride=1)
     out = []
     for i, target in enumerate(target_images):
         tgt = as_image_tensor(target, f"target_images[{i}]")
-        coarse, (h, w) = model.describe_coarse(tgt)
+        coarse, (h, w) = model.describe_coarse_with_size(tgt)
         dist = match_distribution(queries, coarse, stride=model.stride, temperature=temperature)
         prob = F.interpolate(dist.prob, scale_factor=model.stride, mode="bilinear", align_corners=False)[..., :h, :w]
         out.append({"image": tgt, "prob": prob[0].cpu(), "mean": dist.mean[0].cpu(), "variance": dist.var[0].sum(-1).cpu()})
@@ -90,8 +90,8 @@ def confidence_map(model: DescriptorModel, image: Any, reference_image: Any,
     model's own temperature unless ``temperature`` is given."""
     temperature = model.matching_temperature(temperature)
     img = as_image_tensor(image, "image")
-    coarse, (h, w) = model.describe_coarse(img)
-    ref_coarse, _ = model.describe_coarse(reference_image)
+    coarse, (h, w) = model.describe_coarse_with_size(img)
+    ref_coarse, _ = model.describe_coarse_with_size(reference_image)
     d, hh, ww = coarse.shape[1:]
     queries = coarse.reshape(1, d, hh * ww).transpose(1, 2)
     dist = match_distribution(queries, ref_coarse, stride=model.stride, temperature=temperature)

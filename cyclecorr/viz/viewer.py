@@ -97,7 +97,7 @@ class ViewerState:
             raise ValueError("the viewer needs at least two images")
         self.model, self.temperature = model, model.matching_temperature(temperature)  # None: the model's
         self.images = [np.asarray(img)[..., :3].astype(np.uint8) for img in images]
-        self.coarse = [model.describe_coarse(img)[0] for img in self.images]
+        self.coarse = [model.describe_coarse_with_size(img)[0] for img in self.images]
         self.full = [upsample_descriptors(c, img.shape[:2], model.stride) for c, img in zip(self.coarse, self.images)]
         self.pngs = [_png_bytes(img) for img in self.images]
         self.lock = threading.Lock()  # one model query at a time

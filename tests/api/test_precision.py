@@ -46,7 +46,7 @@ def test_reduced_precision_is_close_to_fp32(net, photo, precision, device):
     cosine = (got * expected).sum(1).mean().item()
     print(f"{precision} on {device}: max abs diff {diff:.2e}, mean cosine {cosine:.5f}")
     assert diff < TOLERANCE[precision] and cosine > 0.995
-    coarse, size = model.describe_coarse(photo)
+    coarse, size = model.describe_coarse_with_size(photo)
     assert coarse.dtype == torch.float32 and size == (72, 96)
 
     points = [[20.0, 15.0], [50.0, 40.0], [80.0, 60.0]]

@@ -115,3 +115,12 @@ def test_images_smaller_than_one_cell_are_refused(model):
         track(model, photo(), [[1.0, 1.0]], [np.zeros((4, 4, 3), np.uint8)])
     with pytest.raises(ValueError, match="smaller than one descriptor cell"):
         model.describe(torch.rand(2, 3, 4, 64))
+
+
+def test_describe_coarse_with_size_returns_the_image_size_and_the_old_name_warns(model):
+    img = photo(size=(100, 130))
+    coarse, size = model.describe_coarse_with_size(img)
+    assert size == (100, 130) and coarse.shape[-2:] == (13, 17)  # ceil(H/8), ceil(W/8)
+    with pytest.warns(DeprecationWarning, match="describe_coarse_with_size"):
+        old, old_size = model.describe_coarse(img)
+    assert old_size == size and torch.equal(old, coarse)

@@ -15,7 +15,7 @@ from cyclecorr.models.checkpoint import (
     check_model_file,
     check_weights_file,
     load_model,
-    load_state_dict_file,
+    load_network_weights,
     read_training_checkpoint,
 )
 
@@ -55,8 +55,8 @@ def test_good_files_pass(files):
     assert check_weights_file(files / "good.safetensors") == "model"
     assert check_weights_file(files / "good.ckpt") == "training"
     assert check_model_file(files / "good.safetensors")["format"] == "cyclecorr-descriptor"
-    state = load_state_dict_file(files / "good.ckpt")
-    assert state.keys() == load_state_dict_file(files / "good.safetensors").keys()
+    state = load_network_weights(files / "good.ckpt")
+    assert state.keys() == load_network_weights(files / "good.safetensors").keys()
 
 
 @pytest.mark.parametrize(

@@ -174,9 +174,9 @@ def test_descriptor_model_load_refuses_non_finite_weights(broken_weights, which)
 def test_backbone_weights_files_must_be_finite(tmp_path):
     from safetensors.torch import save_file
 
-    from cyclecorr.models.weights import load_state_dict_file
+    from cyclecorr.models.weights import read_weights_file
 
     path = tmp_path / "backbone.safetensors"
     save_file({"conv.weight": torch.tensor([1.0, math.nan]), "bn.num_batches_tracked": torch.tensor(3)}, str(path))
     with pytest.raises(ValueError, match=r"backbone\.safetensors: weights with NaN or infinite values \(conv\.weight\)"):
-        load_state_dict_file(path)
+        read_weights_file(path)

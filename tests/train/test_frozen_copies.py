@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from cyclecorr.models import create_model, load_model
-from cyclecorr.models.checkpoint import load_state_dict_file
+from cyclecorr.models.checkpoint import load_network_weights
 from cyclecorr.train.config import build_config
 from cyclecorr.train.frozen import ema_update, frozen_copy, mirrored_forward
 from cyclecorr.train.module import DescriptorTrainer, anchor_distance
@@ -209,7 +209,7 @@ def test_copies_are_in_checkpoints_and_never_in_exported_models(photo_set, tmp_p
     state = torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]
     for prefix in ("model.", "anchor_net.", "teacher_net."):
         assert {k[len(prefix):] for k in state if k.startswith(prefix)} == keys, prefix
-    assert set(load_state_dict_file(ckpt)) == keys  # --init from a checkpoint takes the network alone
+    assert set(load_network_weights(ckpt)) == keys  # --init from a checkpoint takes the network alone
     # the start copy is the start after the PCA head (model.safetensors: the start, by the "start" rule)
     start = load_model(tmp_path / "model.safetensors").state_dict()
     assert all(torch.equal(state[f"anchor_net.{k}"], v) for k, v in start.items())
