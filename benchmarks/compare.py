@@ -328,13 +328,33 @@ def run_key(conf: dict[str, Any], section: Path) -> str:
     settings, so a copied run folder is reused in another section with equal settings), and the
     initial weights named by the key of the run that made them (and, for a loss whose meaning
     changed in the code, ``reuse.LOSS_SEMANTICS``)."""
-    c = {k: v for k, v in conf.items() if k != "out"}
+    c = with_former_key_names({k: v for k, v in conf.items() if k != "out"})
     init = c.get("init")
     if init and (Path(init).parent / "done.json").exists():
         c["init"] = "run:" + json.loads((Path(init).parent / "done.json").read_text())["key"]
     c = with_loss_semantics(c, (c.get("loss") or {}).get("name"))  # a loss whose meaning changed in the code
     text = json.dumps(c, sort_keys=True, default=str).replace(str(section), "<section>")
     return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+# Configuration keys renamed without a change of meaning (new -> former name, per section): a
+# run's key is computed with the former names, so that runs finished before the rename are reused.
+FORMER_KEY_NAMES = {("data", "rgbd"): {"gap_range": "gaps", "num_points": "points"},
+                    ("data", "collage"): {"num_points": "points"}}
+
+
+def with_former_key_names(conf: dict[str, Any]) -> dict[str, Any]:
+    """``conf`` with the keys of ``FORMER_KEY_NAMES`` under their former names (a copy)."""
+    out = json.loads(json.dumps(conf, default=str))
+    for path, names in FORMER_KEY_NAMES.items():
+        section = out
+        for part in path:
+            section = section.get(part) if isinstance(section, dict) else None
+        if isinstance(section, dict):
+            for new, old in names.items():
+                if new in section:
+                    section[old] = section.pop(new)
+    return out
 
 
 def train_or_reuse(run_dir: Path, overrides: Overrides, dataset: torch.utils.data.Dataset | None = None,
@@ -554,7 +574,7 @@ def run_sim(a: argparse.Namespace) -> str:
         if a.collage:
             try:
                 records["collage-supervised"] = supervised(
-                    runs / "collage", a, {"root": str(dd / "rgbd"), "kind": "collage", "collage": {"points": a.points}})
+                    runs / "collage", a, {"root": str(dd / "rgbd"), "kind": "collage", "collage": {"num_points": a.points}})
             except Exception as exc:  # the baseline is optional: report why it is missing
                 notes.append(f"collage-supervised not run: {type(exc).__name__}: {exc}")
     test = cross_scene_coco(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)

@@ -167,3 +167,18 @@ def test_configs_are_override_lists_merged_strictly_by_build_config():
         build_config("cpu", overrides + compare.parse_variant("x:loss.tau=0.1")[2])
     with pytest.raises(ValueError, match="--variant 'loss.temperature' must look like key.sub=value"):
         compare.parse_variant("x:loss.temperature")
+
+
+def test_run_key_of_renamed_keys_is_the_key_under_their_former_names(tmp_path):
+    """data.rgbd.gap_range / num_points and data.collage.num_points were data.rgbd.gaps / points
+    and data.collage.points: a run finished before the rename keeps its key (and is reused)."""
+    import hashlib
+
+    compare = load_compare()
+    new = {"data": {"root": "x", "rgbd": {"gap_range": [1, 10], "num_points": 500},
+                    "collage": {"num_points": 500, "backgrounds": None}}, "out": "o"}
+    former = {"data": {"root": "x", "rgbd": {"gaps": [1, 10], "points": 500},
+                       "collage": {"points": 500, "backgrounds": None}}}
+    text = json.dumps(former, sort_keys=True, default=str)
+    assert compare.run_key(new, tmp_path) == hashlib.sha1(text.encode()).hexdigest()[:12]
+    assert new["data"]["rgbd"] == {"gap_range": [1, 10], "num_points": 500}  # the configuration is not changed

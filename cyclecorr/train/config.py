@@ -86,9 +86,11 @@ DEFAULT_CONF: dict[str, Any] = {
         "pattern": None,  # only files whose name matches this shell pattern, e.g. "*.color.jpg"
         "verify": True,  # decode every image at start: unreadable files are skipped and counted
         "num_workers": 2,
-        "rgbd": {"gaps": [1, 10], "points": 500},
+        # gap_range: [min, max] frame gaps, inclusive (RGBDCorrespondenceDataset's gap_range);
+        # num_points: correspondences per frame pair (the datasets' num_points)
+        "rgbd": {"gap_range": [1, 10], "num_points": 500},
         # conf: CollageDataset.default_conf overrides as one mapping (None: its defaults)
-        "collage": {"points": 500, "backgrounds": None, "conf": None},
+        "collage": {"num_points": 500, "backgrounds": None, "conf": None},
     },
     # PairAugmentation.default_conf (cyclecorr/geometry/augment.py), e.g. augment.affine.degrees=180
     # for top-down recordings, where objects turn freely in the image plane.
@@ -235,9 +237,10 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = 
                   f"between descriptor cells of 8 pixels, and a smaller image has fewer than "
                   f"{MIN_TRAINING_SIDE // 8}x{MIN_TRAINING_SIDE // 8} of them"),
     "data.num_workers": _interval(0),
-    "data.rgbd.points": _POSITIVE,
-    "data.rgbd.gaps": ((lambda v: len(v) > 0 and all(x >= 1 for x in v)), "a non-empty list of positive frame gaps"),
-    "data.collage.points": _POSITIVE,
+    "data.rgbd.num_points": _POSITIVE,
+    "data.rgbd.gap_range": ((lambda v: len(v) == 2 and 1 <= v[0] <= v[1]),
+                            "two frame gaps [min, max] with 1 <= min <= max (inclusive)"),
+    "data.collage.num_points": _POSITIVE,
     "sampling.num_points": _POSITIVE,
     "sampling.foreground_fraction": _FRACTION,
     "background.randomize": _FRACTION,
@@ -268,6 +271,25 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = 
     "validation.patience": _interval(0),
     "validation.score": _one_of(*SCORE_CHOICES),
 }
+
+
+# Dotted keys that were renamed -> (new key, what changed): a configuration that sets an old key
+# fails with a message naming the new one (build_config, on every preset and override).
+RENAMED_KEYS: dict[str, tuple[str, str]] = {
+    "data.rgbd.gaps": ("data.rgbd.gap_range", "the same [min, max] frame gaps, inclusive"),
+    "data.rgbd.points": ("data.rgbd.num_points", "the same correspondences per frame pair"),
+    "data.collage.points": ("data.collage.num_points", "the same correspondences per pair"),
+}
+
+
+def check_renamed_keys(conf: Any) -> None:
+    """``ConfigKeyError`` naming the new key when ``conf`` (a preset or an override) sets a key of
+    ``RENAMED_KEYS``."""
+    for old, (new, same) in RENAMED_KEYS.items():
+        section, _, last = old.rpartition(".")
+        parent = _get(conf, section) if isinstance(conf, dict) else None
+        if isinstance(parent, dict) and last in parent:
+            raise ConfigKeyError(f"config key {old!r} was renamed to {new!r} ({same}): set {new} instead")
 
 
 def _get(conf: dict[str, Any], key: str) -> Any:
@@ -359,6 +381,7 @@ def build_config(
     for name in presets:
         try:
             layer = load_preset(name)
+            check_renamed_keys(layer)
             conf = merge_conf(conf, layer, check_types=True, types=CONF_TYPES)
             check_ranges(layer)  # the values this file sets, so that the message can name it
         except ConfigValueError as err:  # name the file the bad value came from
@@ -366,6 +389,7 @@ def build_config(
         except ConfigKeyError as err:
             raise ConfigKeyError(f"{name}: {err}") from None
     for override in overrides or []:
+        check_renamed_keys(override)
         conf = merge_conf(conf, override, check_types=True, types=CONF_TYPES)
     check_ranges(conf)
     check_option_combinations(conf)

@@ -53,10 +53,10 @@ def data_kind_names() -> list[str]:
 def _unordered(conf: dict[str, Any], size: tuple[int, int], length: int, scanned=None):
     from cyclecorr.data.folder import UnorderedImageDataset
 
-    d, t = conf["data"], conf["trainer"]
+    data = conf["data"]
     return UnorderedImageDataset(
-        d["root"], size=size, pairs=d["pairs"], length=length, seed=t["seed"], masks=d["masks"], verify=d["verify"],
-        pattern=d["pattern"], scanned=scanned,
+        data["root"], size=size, pairs=data["pairs"], length=length, seed=conf["trainer"]["seed"], masks=data["masks"],
+        verify=data["verify"], pattern=data["pattern"], scanned=scanned,
     )
 
 
@@ -70,9 +70,9 @@ def _correspondences(conf: dict[str, Any], size: tuple[int, int], length: int):
 def _rgbd(conf: dict[str, Any], size: tuple[int, int], length: int):
     from cyclecorr.data.rgbd import RGBDCorrespondenceDataset
 
-    d = conf["data"]
+    data, rgbd = conf["data"], conf["data"]["rgbd"]
     return RGBDCorrespondenceDataset(
-        d["root"], size=size, gap_range=tuple(d["rgbd"]["gaps"]), num_points=d["rgbd"]["points"], length=length,
+        data["root"], size=size, gap_range=tuple(rgbd["gap_range"]), num_points=rgbd["num_points"], length=length,
         seed=conf["trainer"]["seed"],
     )
 
@@ -80,10 +80,10 @@ def _rgbd(conf: dict[str, Any], size: tuple[int, int], length: int):
 def _collage(conf: dict[str, Any], size: tuple[int, int], length: int):
     from cyclecorr.data.collage import CollageDataset
 
-    c = conf["data"]["collage"]
+    collage = conf["data"]["collage"]
     return CollageDataset(
-        conf["data"]["root"], size=size, num_points=c["points"], length=length, seed=conf["trainer"]["seed"],
-        backgrounds=c["backgrounds"], conf=c["conf"],
+        conf["data"]["root"], size=size, num_points=collage["num_points"], length=length, seed=conf["trainer"]["seed"],
+        backgrounds=collage["backgrounds"], conf=collage["conf"],
     )
 
 
@@ -104,11 +104,11 @@ def build_dataset(conf: dict[str, Any], images=None):
     ``images``: the :func:`cyclecorr.data.folder.scan_images` of ``data.root`` already made
     (``cyclecorr train`` scans once, before the fixed-camera test): the unordered dataset takes
     its readable images instead of scanning again."""
-    d, t = conf["data"], conf["trainer"]
-    if d["root"] is None:
+    data, trainer = conf["data"], conf["trainer"]
+    if data["root"] is None:
         raise ValueError("no training data: set data.root (cyclecorr train --data DIR)")
-    kind = DATA_KINDS.get(d["kind"])  # an unknown name lists the registered ones
-    size, length = tuple(d["size"]), t["batches_per_epoch"] * t["batch_size"]
+    kind = DATA_KINDS.get(data["kind"])  # an unknown name lists the registered ones
+    size, length = tuple(data["size"]), trainer["batches_per_epoch"] * trainer["batch_size"]
     if images is not None and kind.image_folder and kind.build is _unordered:
         return _unordered(conf, size, length, scanned=images)
     return kind.build(conf, size, length)

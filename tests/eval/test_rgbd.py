@@ -47,7 +47,7 @@ def folder(tmp_path_factory):
 
 
 def test_pairs_match_the_plane_homography(folder):
-    data = RGBDPairs(folder, gaps=(2, 4), points_per_pair=50, frames=range(9), photometric_check=False)
+    data = RGBDPairs(folder, gaps=(2, 4), num_points=50, frames=range(9), photometric_check=False)
     # gap 2: (0,2)..(6,8) = 7 pairs, gap 4: (0,4)..(4,8) = 5 pairs.
     assert len(data.pairs) == 12 and {p.gap for p in data.pairs} == {2, 4}
     assert len(data.skipped) == 0
@@ -73,7 +73,7 @@ def test_pairs_match_the_plane_homography(folder):
         ix, iy = np.floor(pair.points_target + 0.5).astype(int).T
         assert not ((iy >= 30) & (iy < 70) & (ix >= 50) & (ix < 100)).any()
     # Same seed, same points; points of a pair do not depend on the other pairs.
-    again = RGBDPairs(folder, gaps=(4,), points_per_pair=50, frames=range(9), photometric_check=False)
+    again = RGBDPairs(folder, gaps=(4,), num_points=50, frames=range(9), photometric_check=False)
     first = {p.name: p for p in data.pairs}
     for pair in again.pairs:
         assert np.array_equal(first[pair.name].points_source, pair.points_source)
@@ -81,7 +81,7 @@ def test_pairs_match_the_plane_homography(folder):
 
 def test_occluded_points_would_be_there_without_the_box(folder):
     """Control for the previous test: the box region does receive points when it is not in front."""
-    data = RGBDPairs(folder, gaps=(2,), points_per_pair=400, frames=[6, 8], photometric_check=False,
+    data = RGBDPairs(folder, gaps=(2,), num_points=400, frames=[6, 8], photometric_check=False,
                      occlusion_tolerance=1.0, occlusion_relative=0.0)  # 0.8 m box within 1 m tolerance
     (pair,) = data.pairs
     ix, iy = np.floor(pair.points_target + 0.5).astype(int).T
@@ -93,7 +93,7 @@ def test_photometric_check_drops_the_stain(folder):
         ix, iy = np.floor(pair.points_target + 0.5).astype(int).T
         return (iy >= 21) & (iy < 59) & (ix >= 21) & (ix < 59)  # inner part, clear of the blur
 
-    kwargs = dict(gaps=(1,), points_per_pair=300, frames=[9, 10])
+    kwargs = dict(gaps=(1,), num_points=300, frames=[9, 10])
     (plain,) = RGBDPairs(folder, photometric_check=False, **kwargs).pairs
     (checked,) = RGBDPairs(folder, photometric_check=True, photometric_threshold=0.15, **kwargs).pairs
     assert on_stain(plain).sum() > 20 and on_stain(checked).sum() == 0
@@ -101,7 +101,7 @@ def test_photometric_check_drops_the_stain(folder):
 
 
 def test_bad_frames_are_skipped_and_counted(folder):
-    data = load_dataset("rgbd", folder, gaps=(1,), points_per_pair=20, frames=range(10, 16))
+    data = load_dataset("rgbd", folder, gaps=(1,), num_points=20, frames=range(10, 16))
     # 10-11 is the only good pair; 12 (no pose), 13 (inf pose), 14 (depth size) and 15 (absent) are out.
     assert [p.label for p in data.pairs] == ["frame-000010 -> frame-000011 (gap 1)"]
     items = {item["item"]: item["message"] for item in data.skipped.items}
@@ -111,7 +111,7 @@ def test_bad_frames_are_skipped_and_counted(folder):
     assert "frame-000015" in items
     assert data.skipped.counts["unusable frame"] == 4
     # Files that fail only when decoded: the pairs using them are skipped, the frame named.
-    data = RGBDPairs(folder, gaps=(1,), points_per_pair=20, frames=range(16, 20))
+    data = RGBDPairs(folder, gaps=(1,), num_points=20, frames=range(16, 20))
     assert data.pairs == []
     items = {item["item"]: item["message"] for item in data.skipped.items}
     assert "frame-000017.color.png" in items["frame-000017"]
@@ -124,7 +124,7 @@ def test_bad_frames_are_skipped_and_counted(folder):
 
 
 def test_max_pairs_split_over_gaps(folder):
-    data = RGBDPairs(folder, gaps=(1, 3), max_pairs=5, points_per_pair=5, frames=range(12), photometric_check=False)
+    data = RGBDPairs(folder, gaps=(1, 3), max_pairs=5, num_points=5, frames=range(12), photometric_check=False)
     gaps = [p.gap for p in data.pairs]
     assert len(gaps) == 5 and gaps.count(1) == 3 and gaps.count(3) == 2
 
@@ -138,7 +138,7 @@ def test_sevenscenes_reprojection_is_photometrically_consistent():
     assert len(folder) == 600 and folder.skipped == []
     results = {}
     for gap in (5, 10, 20):
-        data = RGBDPairs(root, gaps=(gap,), max_pairs=40, points_per_pair=200, photometric_check=False, seed=1)
+        data = RGBDPairs(root, gaps=(gap,), max_pairs=40, num_points=200, photometric_check=False, seed=1)
         assert len(data.pairs) == 40 and len(data.skipped) == 0
         valid = data.stats["geometric"] / data.stats["candidates"]
         errors, random_errors = [], []
@@ -150,7 +150,7 @@ def test_sevenscenes_reprojection_is_photometrically_consistent():
             shuffled = np.c_[rng.uniform(0, 639, len(pair)), rng.uniform(0, 479, len(pair))]
             random_errors.append(photometric_error(ca, cb, pair.points_source, shuffled))
         err, rnd = np.median(np.concatenate(errors)), np.median(np.concatenate(random_errors))
-        checked = RGBDPairs(root, gaps=(gap,), max_pairs=40, points_per_pair=200, seed=1)
+        checked = RGBDPairs(root, gaps=(gap,), max_pairs=40, num_points=200, seed=1)
         kept = checked.stats["photometric"] / max(1, checked.stats["geometric"])
         results[gap] = (valid, err, rnd, kept, np.mean([len(p) for p in checked.pairs]))
         print(f"gap {gap}: valid {valid:.3f}, photometric median {err:.4f} vs random {rnd:.4f}, "
@@ -167,11 +167,11 @@ def test_budget_goes_to_the_gaps_that_have_pairs(tmp_path):
     for i in range(0, 16, 2):
         depth, color = render(camera(i))
         write_rgbd_frame(tmp_path, i, color, depth, camera(i), K=K)
-    data = RGBDPairs(tmp_path, gaps=(1, 2), max_pairs=6, points_per_pair=5, photometric_check=False)
+    data = RGBDPairs(tmp_path, gaps=(1, 2), max_pairs=6, num_points=5, photometric_check=False)
     assert [p.gap for p in data.pairs] == [2] * 6
     assert data.skipped.counts["gap without frame pairs"] == 1
     assert "no two usable frames are 1 apart (8 usable frame(s), numbers 0..14, spacing 2)" in data.skipped.items[0]["message"]
-    empty = RGBDPairs(tmp_path, gaps=(3,), points_per_pair=5, photometric_check=False)
+    empty = RGBDPairs(tmp_path, gaps=(3,), num_points=5, photometric_check=False)
     assert empty.pairs == [] and "gap 3: 0 frame pair(s)" in empty.why_no_pairs()
 
 
@@ -180,3 +180,8 @@ def test_split_budget_passes_what_a_small_gap_cannot_use_on():
     assert RGBDPairs.split_budget({1: 2, 5: 100, 10: 100}, 12) == {1: 2, 5: 5, 10: 5}
     assert RGBDPairs.split_budget({1: 3, 2: 4}, 100) == {1: 3, 2: 4}
     assert RGBDPairs.split_budget({1: 10, 2: 10}, 5) == {1: 3, 2: 2}
+
+
+def test_the_former_points_per_pair_option_names_num_points(tmp_path):
+    with pytest.raises(KeyError, match="'points_per_pair' was renamed to 'num_points'"):
+        RGBDPairs(tmp_path, gaps=(1,), points_per_pair=5)

@@ -242,3 +242,26 @@ def test_the_code_reading_an_option_refuses_a_bad_value_with_the_configs_own_mes
     # loss.variance_unit: the loss itself, built without a configuration, names the unit and the choices
     with pytest.raises(ValueError, match="unknown variance unit 'metres'; choose one of cells, pixels, normalized"):
         CycleLoss({"variance_unit": "metres"})
+
+
+@pytest.mark.parametrize("old, new, value", [("data.rgbd.gaps", "data.rgbd.gap_range", "[1, 5]"),
+                                             ("data.rgbd.points", "data.rgbd.num_points", "200"),
+                                             ("data.collage.points", "data.collage.num_points", "200")])
+def test_renamed_keys_are_errors_naming_the_new_key(tmp_path, old, new, value):
+    with pytest.raises(KeyError, match=f"'{old}' was renamed to '{new}'"):
+        build_config(None, [parse_override(f"{old}={value}")])
+    path = tmp_path / "old.yaml"  # a preset file with the old key: the file is named too
+    section, _, last = old.rpartition(".")
+    path.write_text(f"{section.split('.')[0]}: {{{section.split('.')[1]}: {{{last}: {value}}}}}\n")
+    with pytest.raises(KeyError, match=f"old.yaml: config key '{old}' was renamed to '{new}'"):
+        build_config(str(path))
+    value_back = build_config(None, [parse_override(f"{new}={value}")])
+    section_conf = value_back["data"][section.split(".")[1]]
+    assert section_conf[new.rpartition(".")[2]] == load_yaml(value, "t") and last not in section_conf
+
+
+def test_rgbd_gap_range_is_a_min_max_pair():
+    assert build_config(None, [parse_override("data.rgbd.gap_range=[2, 2]")])["data"]["rgbd"]["gap_range"] == [2, 2]
+    for bad in ("[5, 1]", "[0, 3]", "[1, 2, 3]"):
+        with pytest.raises(ValueError, match=r"data.rgbd.gap_range: .* must be two frame gaps \[min, max\]"):
+            build_config(None, [parse_override(f"data.rgbd.gap_range={bad}")])

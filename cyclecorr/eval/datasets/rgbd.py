@@ -1,6 +1,6 @@
 """RGB-D frames with camera poses (7-Scenes layout): correspondences by depth reprojection.
 
-Frame pairs ``(i, i + gap)`` for each gap in ``gaps``; in each pair ``points_per_pair`` query
+Frame pairs ``(i, i + gap)`` for each gap in ``gaps``; in each pair ``num_points`` query
 points are drawn (seeded) among the source pixels with a valid depth and carried into the target
 frame by reprojection (``cyclecorr.geometry.reproject``), keeping those in front of the target
 camera, inside the target image and agreeing with the target's own depth (the occlusion test).
@@ -22,7 +22,7 @@ import numpy as np
 
 from cyclecorr.data.rgbd import RGBDFolder, RGBDFrameError, pair_correspondences
 from cyclecorr.eval.datasets.base import EvalDataset, ImageRecord, PairRecord
-from cyclecorr.utils import LRUCache, merge_conf
+from cyclecorr.utils import ConfigKeyError, LRUCache, merge_conf
 
 __all__ = ["RGBDPairs", "RGBDPairRecord"]
 
@@ -46,7 +46,8 @@ class RGBDPairs(EvalDataset):
             frame pairs (a gap with fewer pairs than its share passes the rest on to the others)
             and drawn (seeded) at random within each gap before any correspondence is computed;
             a gap without any frame pair is reported in ``skipped`` ("gap without frame pairs");
-            ``points_per_pair``: wanted correspondences per pair (fewer when fewer pass the tests);
+            ``num_points``: wanted correspondences per pair (fewer when fewer pass the tests; the
+            training datasets' and ``data.rgbd.num_points``' name; formerly ``points_per_pair``);
             ``frames``: subset of frame numbers (e.g. ``range(400, 600)`` for a test split);
             ``depth_scale``: depth-file units per metre; ``invalid_depth``: raw "no data" values;
             ``occlusion_tolerance`` (metres) and ``occlusion_relative``: a point is visible in the
@@ -65,7 +66,7 @@ class RGBDPairs(EvalDataset):
     default_conf = {
         "gaps": (5, 10),
         "max_pairs": None,
-        "points_per_pair": 200,
+        "num_points": 200,  # per pair (the dataset's num_points property counts all pairs' points)
         "frames": None,
         "depth_scale": 1000.0,
         "invalid_depth": (0, 65535),
@@ -79,14 +80,18 @@ class RGBDPairs(EvalDataset):
 
     def __init__(self, root: str | Path, conf: dict | None = None, **kwargs) -> None:
         super().__init__()
-        self.conf = conf = merge_conf(self.default_conf, {**(conf or {}), **kwargs})
+        given = {**(conf or {}), **kwargs}
+        if "points_per_pair" in given:
+            raise ConfigKeyError("rgbd option 'points_per_pair' was renamed to 'num_points' (the same "
+                                 "correspondences per pair): pass num_points instead")
+        self.conf = conf = merge_conf(self.default_conf, given)
         gaps = [int(g) for g in (conf["gaps"] if np.iterable(conf["gaps"]) else [conf["gaps"]])]
         if not gaps or min(gaps) < 1:
             raise ValueError(f"gaps must be positive frame offsets, got {conf['gaps']!r}")
         if conf["max_pairs"] is not None and conf["max_pairs"] < 1:
             raise ValueError(f"max_pairs must be positive, got {conf['max_pairs']}")
-        if conf["points_per_pair"] < 1:
-            raise ValueError(f"points_per_pair must be positive, got {conf['points_per_pair']}")
+        if conf["num_points"] < 1:
+            raise ValueError(f"num_points must be positive, got {conf['num_points']}")
         self.folder = folder = RGBDFolder(root, conf["frames"], conf["depth_scale"], conf["invalid_depth"])
         self.root = folder.root
         self.name = f"rgbd:{folder.root.name}"
@@ -124,7 +129,7 @@ class RGBDPairs(EvalDataset):
             try:
                 colors = (color(source), color(target)) if threshold is not None else None
                 pa, pb, stats = pair_correspondences(
-                    folder, source, target, int(conf["points_per_pair"]), rng, depth(source), depth(target),
+                    folder, source, target, int(conf["num_points"]), rng, depth(source), depth(target),
                     conf["occlusion_tolerance"], conf["occlusion_relative"], threshold, colors,
                 )
             except RGBDFrameError as err:
