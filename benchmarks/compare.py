@@ -328,12 +328,13 @@ def run_key(conf: dict[str, Any], section: Path) -> str:
     settings, so a copied run folder is reused in another section with equal settings), and the
     initial weights named by the key of the run that made them (and, for a loss whose meaning
     changed in the code, ``reuse.LOSS_SEMANTICS``)."""
-    c = with_former_key_names({k: v for k, v in conf.items() if k != "out"})
-    init = c.get("init")
+    settings = with_former_key_names({k: v for k, v in conf.items() if k != "out"})
+    init = settings.get("init")
     if init and (Path(init).parent / "done.json").exists():
-        c["init"] = "run:" + json.loads((Path(init).parent / "done.json").read_text())["key"]
-    c = with_loss_semantics(c, (c.get("loss") or {}).get("name"))  # a loss whose meaning changed in the code
-    text = json.dumps(c, sort_keys=True, default=str).replace(str(section), "<section>")
+        settings["init"] = "run:" + json.loads((Path(init).parent / "done.json").read_text())["key"]
+    # a loss whose meaning changed in the code
+    settings = with_loss_semantics(settings, (settings.get("loss") or {}).get("name"))
+    text = json.dumps(settings, sort_keys=True, default=str).replace(str(section), "<section>")
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
@@ -448,8 +449,8 @@ def rgbd_dataset(roots: list[Path], a: argparse.Namespace, frames: range | None 
 def supervised(run_dir: Path, a: argparse.Namespace, data: dict[str, Any],
                dataset: torch.utils.data.Dataset | None = None) -> dict[str, Any]:
     """Distributional-loss training on ``data`` (a ``data`` section), or on ``dataset`` when given."""
-    c = [*base_overrides(a, a.steps), {"data": data, "loss": {"name": "distributional"}}]
-    return train_or_reuse(run_dir, c, dataset, keep_checkpoints=a.keep_checkpoints)
+    overrides = [*base_overrides(a, a.steps), {"data": data, "loss": {"name": "distributional"}}]
+    return train_or_reuse(run_dir, overrides, dataset, keep_checkpoints=a.keep_checkpoints)
 
 
 # -- evaluation and report ----------------------------------------------------------------------
@@ -694,10 +695,10 @@ def run_ablation(a: argparse.Namespace) -> str:
     records: dict[str, dict[str, Any]] = {}
     for q in a.quantiles:
         for scaling in (True, False):
-            c = [*base_overrides(a, a.ccl_steps), unordered(train_dir, "cycle", iv["model"]),
-                 {"loss": {"quantile": q, "variance_scaling": scaling}}]
+            overrides = [*base_overrides(a, a.ccl_steps), unordered(train_dir, "cycle", iv["model"]),
+                         {"loss": {"quantile": q, "variance_scaling": scaling}}]
             label = f"CCL q={q:g}, " + ("1/(1+X) scaling" if scaling else "no scaling")
-            records[label] = train_or_reuse(out / "runs" / f"q{q:g}_{'s' if scaling else 'n'}", c,
+            records[label] = train_or_reuse(out / "runs" / f"q{q:g}_{'s' if scaling else 'n'}", overrides,
                                             keep_checkpoints=a.keep_checkpoints)
     test = cross_scene_coco(Path(json.loads((sim_out / "summary.json").read_text())["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
@@ -736,9 +737,9 @@ def run_variants(a: argparse.Namespace) -> str:
     records: dict[str, dict[str, Any]] = {}
     for text in a.variant:
         label, steps, over = parse_variant(text)
-        c = [*base_overrides(a, steps or a.ccl_steps), unordered(summary["sets"]["train"]["out"], "cycle", iv["model"]),
-             *over]
-        records[label] = train_or_reuse(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), c,
+        train_dir = summary["sets"]["train"]["out"]
+        overrides = [*base_overrides(a, steps or a.ccl_steps), unordered(train_dir, "cycle", iv["model"]), *over]
+        records[label] = train_or_reuse(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), overrides,
                                         keep_checkpoints=a.keep_checkpoints)
     test = cross_scene_coco(Path(summary["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)

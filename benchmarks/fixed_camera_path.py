@@ -195,10 +195,10 @@ def replay_labelled(run: Path, val_json: Path, steps: list[int], cache: Path, co
     if cache.is_file():
         return json.loads(cache.read_text())
     conf = yaml.safe_load((run / "config.yaml").read_text())
-    v = conf["validation"]
+    validation = conf["validation"]
     data = load_dataset("coco", val_json)
-    data.limit_pairs(int(v["max_pairs"]), seed=0)  # as build_validation does
-    resize = v["resize"] or max(conf["data"]["size"])
+    data.limit_pairs(int(validation["max_pairs"]), seed=0)  # as build_validation does
+    resize = validation["resize"] or max(conf["data"]["size"])
     kept: dict[str, Any] = {name: (None, None) for name in LABELLED_SCORES}
     means: dict[int, dict[str, float]] = {}
     for step in steps:

@@ -148,11 +148,11 @@ def network_flops_per_image(conf: dict[str, Any], device: str) -> float:
 
     from cyclecorr.models import create_model
 
-    m = conf["model"]
-    model = create_model(m["backbone"], dim=m["dim"], pretrained=False, weights=None).to(device).train()
-    b = int(conf["trainer"]["batch_size"])
+    model_conf = conf["model"]
+    model = create_model(model_conf["backbone"], dim=model_conf["dim"], pretrained=False, weights=None).to(device).train()
+    batch = int(conf["trainer"]["batch_size"])
     h, w = conf["data"]["size"]
-    x = torch.rand(b, 3, h, w, device=device)
+    x = torch.rand(batch, 3, h, w, device=device)
     dtype = torch.bfloat16 if device.startswith("cuda") else None
     with torch.no_grad(), FlopCounterMode(display=False) as counter:
         with torch.autocast(device_type="cuda", dtype=dtype, enabled=dtype is not None):
@@ -160,7 +160,7 @@ def network_flops_per_image(conf: dict[str, Any], device: str) -> float:
     del model, x
     if device.startswith("cuda"):
         torch.cuda.empty_cache()
-    return 3.0 * counter.get_total_flops() / b
+    return 3.0 * counter.get_total_flops() / batch
 
 
 def run_conf(a: argparse.Namespace, data: dict[str, Any], out: Path, loss: str, steps: int,

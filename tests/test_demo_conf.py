@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 
 import cyclecorr.demo as demo
+import cyclecorr.losses as demo_losses
 from cyclecorr.cli import main
 
 
@@ -49,3 +50,41 @@ def test_bad_set_is_one_line_naming_the_key(captured, capsys, item, message):
     err = capsys.readouterr().err
     assert message in err and err.count("\n") == 1 and "Traceback" not in err
     assert captured == []
+
+
+class RenamedCycleLoss(demo_losses.CycleLoss):
+    """The cycle loss under a name that does not start with "cycle" (registered by the test)."""
+
+
+class RenamedIdenticalLoss(demo_losses.IdenticalViewLoss):
+    """The identical-view loss under a name that starts with "cycle" (registered by the test)."""
+
+
+@pytest.fixture
+def renamed_losses(monkeypatch):
+    monkeypatch.setitem(demo_losses.LOSSES._entries, "loop", RenamedCycleLoss)
+    monkeypatch.setitem(demo_losses.LOSSES._entries, "cycle-free", RenamedIdenticalLoss)
+
+
+def test_the_demo_runs_go_by_what_the_losses_declare_not_by_their_names(renamed_losses, tmp_path, caplog):
+    """Which steps a run takes and whether the paper's CCL settings are checked follow the loss's
+    ``required_data_keys`` (reads B, no given correspondences), whatever the loss is called."""
+    from cyclecorr.demo.pipeline import is_cycle_loss
+
+    assert [is_cycle_loss(n) for n in ("cycle", "cycle+identical", "identical", "distributional")] == [
+        True, True, False, False]
+    assert is_cycle_loss("loop") and not is_cycle_loss("cycle-free")
+    conf = demo.build_conf([{"train": {"steps_identical": 3, "steps_cycle": 5,
+                                       "overrides": ["loss.quantile=0.5"]}}], tiny=True)
+    frames = tmp_path / "frames"
+    with caplog.at_level("WARNING", logger="cyclecorr.demo"):
+        loop = demo.training_conf(conf, "loop", frames, tmp_path / "a", None)
+    assert loop["trainer"]["max_steps"] == 5 and "non-paper loss settings" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="cyclecorr.demo"):
+        free = demo.training_conf(conf, "cycle-free", frames, tmp_path / "b", None)
+    assert free["trainer"]["max_steps"] == 3 and "non-paper" not in caplog.text
+    assert demo.training_conf(conf, "identical", frames, tmp_path / "c", None)["trainer"]["max_steps"] == 3
+    assert demo.training_conf(conf, "cycle+identical", frames, tmp_path / "d", None)["trainer"]["max_steps"] == 5
+    with pytest.raises(ValueError, match="loss.name: 'nope' is not allowed"):
+        demo.training_conf(conf, "nope", frames, tmp_path / "e", None)

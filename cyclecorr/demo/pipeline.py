@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from cyclecorr.demo.conf import DemoError
+from cyclecorr.losses import needs_correspondences, uses_image_b
 from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE
 from cyclecorr.utils import check_output_dir
 
@@ -239,6 +240,14 @@ def recipe_record(conf: dict[str, Any], recipe: Recipe | None) -> dict[str, Any]
             "masks_computed": bool(masks) and (Path(masks) / "masks.json").is_file()}
 
 
+def is_cycle_loss(loss: str) -> bool:
+    """Whether the loss registered as ``loss`` is a cycle loss, as it declares itself: it reads B's
+    descriptors (``desc_b`` in its ``required_data_keys``) and trains on augmented views of
+    unordered images, not on given correspondences (``points_b``). The paper's CCL settings
+    (``PAPER_CCL``) are checked for those."""
+    return uses_image_b(loss) and not needs_correspondences(loss)
+
+
 def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init: Path | None,
                   recipe: Recipe | None = None, keypoints: Path | None = None) -> dict[str, Any]:
     """The ``cyclecorr.train`` configuration of one demo run.
@@ -249,22 +258,24 @@ def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init
     (``validation.keypoints``, as ``cyclecorr train --val-keypoints``): the run keeps its best model
     by their AUC.
     """
-    from cyclecorr.train.config import build_config
+    from cyclecorr.train.config import build_config, check_value
     from cyclecorr.utils import nested, parse_override
 
-    t = conf["train"]
-    steps = t["steps_identical"] if loss == "identical" else t["steps_cycle"]
+    demo_train = conf["train"]
+    check_value("loss.name", loss)  # a registered loss (the configuration's own check and message)
+    stage = "cycle" if uses_image_b(loss) else "identical"  # the identical-view run never looks at B
+    steps = demo_train[f"steps_{stage}"]
     if steps < 1:
-        raise DemoError(f"train.steps_{'identical' if loss == 'identical' else 'cycle'} must be at least 1, got {steps}")
-    every = max(1, steps // max(1, t["validations"]))
+        raise DemoError(f"train.steps_{stage} must be at least 1, got {steps}")
+    every = max(1, steps // max(1, demo_train["validations"]))
     values = {
-        "data.root": str(frames), "data.size": list(t["size"]), "data.num_workers": t["num_workers"],
-        "loss.name": loss, "sampling.num_points": t["num_points"],
-        "trainer.batch_size": t["batch_size"], "trainer.max_steps": steps, "trainer.batches_per_epoch": steps,
+        "data.root": str(frames), "data.size": list(demo_train["size"]), "data.num_workers": demo_train["num_workers"],
+        "loss.name": loss, "sampling.num_points": demo_train["num_points"],
+        "trainer.batch_size": demo_train["batch_size"], "trainer.max_steps": steps, "trainer.batches_per_epoch": steps,
         "trainer.epochs": 1, "trainer.checkpoint_every": steps,
         "trainer.log_every": max(1, min(5, steps)), "trainer.progress_bar": False, "trainer.seed": conf["seed"],
         "out": str(out), "init": str(init) if init else None,
-        "model.head_init": t["head_init"], "model.freeze_batchnorm": t["freeze_batchnorm"],
+        "model.head_init": demo_train["head_init"], "model.freeze_batchnorm": demo_train["freeze_batchnorm"],
         "validation.every": every,
         "validation.save_models": True,  # the report evaluates the start too (validation/step=0.safetensors)
         "validation.keypoints": str(keypoints) if keypoints else None,
@@ -272,9 +283,9 @@ def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init
     presets = run_presets(conf, recipe)
     if recipe is not None:
         values.update({"data.root": recipe.root, "data.masks": recipe.masks})
-    overrides = [nested(k, v) for k, v in values.items()] + [parse_override(o) for o in t["overrides"]]
+    overrides = [nested(k, v) for k, v in values.items()] + [parse_override(o) for o in demo_train["overrides"]]
     resolved = build_config(presets, overrides)
-    if loss.startswith("cycle"):
+    if is_cycle_loss(loss):
         changed = {k: resolved["loss"][k] for k, v in PAPER_CCL.items() if resolved["loss"][k] != v}
         if changed:
             logging.getLogger("cyclecorr.demo").warning("CCL runs with non-paper loss settings: %s", changed)

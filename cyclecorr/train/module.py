@@ -58,13 +58,13 @@ def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
     A nested default is a sub-loss's settings (cycle+identical: ``cycle``, ``identical``, which name
     no reduction: the combined loss owns it, losses/combined.py), filled from the same flat keys.
     An unknown name lists the registered ones."""
-    c = conf["loss"]
+    section = conf["loss"]
 
     def fill(defaults: dict[str, Any]) -> dict[str, Any]:
-        return {key: fill(default) if isinstance(default, dict) else c[key]
-                for key, default in defaults.items() if isinstance(default, dict) or (key in c and key != "name")}
+        return {key: fill(default) if isinstance(default, dict) else section[key]
+                for key, default in defaults.items() if isinstance(default, dict) or (key in section and key != "name")}
 
-    return fill(getattr(LOSSES.get(c["name"]), "default_conf", {}))
+    return fill(getattr(LOSSES.get(section["name"]), "default_conf", {}))
 
 
 def anchor_distance(desc: torch.Tensor, desc_start: torch.Tensor) -> torch.Tensor:
@@ -89,17 +89,17 @@ class DescriptorTrainer(pl.LightningModule):
         super().__init__()
         self.save_hyperparameters({"conf": conf})
         self.conf = conf
-        m = conf["model"]
+        model_conf = conf["model"]
         # head: absent from configurations saved before it was a training key (their default)
-        head = dict(m.get("head") or DescriptorNet.default_conf["head"])
-        self.model = create_model(m["backbone"], dim=m["dim"], pretrained=m["pretrained"], weights=m["weights"],
-                                  head=head)
+        head = dict(model_conf.get("head") or DescriptorNet.default_conf["head"])
+        self.model = create_model(model_conf["backbone"], dim=model_conf["dim"], pretrained=model_conf["pretrained"],
+                                  weights=model_conf["weights"], head=head)
         # the model file carries the loss's temperature: tracking and viewing match at it
         self.model.temperature = float(conf["loss"].get("temperature", DEFAULT_TEMPERATURE))
         if conf["trainer"].get("channels_last"):
             self.model.to(memory_format=torch.channels_last)  # saved weights stay in the standard order
-        if m.get("frozen_fraction"):
-            freeze_early_layers(self.model, float(m["frozen_fraction"]))
+        if model_conf.get("frozen_fraction"):
+            freeze_early_layers(self.model, float(model_conf["frozen_fraction"]))
         self.loss_name = conf["loss"]["name"]
         self.loss = create_loss(self.loss_name, loss_conf(conf), stride=self.model.stride)
         self.supervised = needs_correspondences(self.loss_name)
@@ -194,11 +194,11 @@ class DescriptorTrainer(pl.LightningModule):
             view_ahat = self.augment(image_a, mask_a)
             view_b = self.augment(image_b, mask_b)
             ahat, b = view_ahat.image, view_b.image
-            p = self.conf["background"]["randomize"]
-            if p > 0 and mask_a is not None and mask_b is not None:
+            randomize = self.conf["background"]["randomize"]
+            if randomize > 0 and mask_a is not None and mask_b is not None:
                 # Position in a static scene must stop being a shortcut: new backgrounds for A^, B.
-                ahat = self.new_background(ahat, view_ahat.mask, p)
-                b = self.new_background(b, view_b.mask, p)
+                ahat = self.new_background(ahat, view_ahat.mask, randomize)
+                b = self.new_background(b, view_b.mask, randomize)
             sample = sample_keypoints(
                 view_ahat,
                 self.conf["sampling"]["num_points"],
@@ -332,7 +332,7 @@ class DescriptorTrainer(pl.LightningModule):
         return logs
 
     def configure_optimizers(self):
-        o = self.conf["optim"]
+        optim = self.conf["optim"]
         params = [p for p in self.model.parameters() if p.requires_grad]
         # The fused kernel (CPU and CUDA) is several times faster than the per-tensor loop.
-        return torch.optim.AdamW(params, lr=o["lr"], weight_decay=o["weight_decay"], fused=True)
+        return torch.optim.AdamW(params, lr=optim["lr"], weight_decay=optim["weight_decay"], fused=True)
