@@ -40,6 +40,12 @@ class MatchDistribution(NamedTuple):
     var: torch.Tensor
 
 
+def _at_least_float32(dtype: torch.dtype) -> torch.dtype:
+    """float32 for half precision and float32, float64 for float64: what the softmax and the
+    re-normalisation of the expected descriptor compute in."""
+    return torch.promote_types(dtype, torch.float32)
+
+
 def cell_to_pixel(cells: torch.Tensor, stride: int) -> torch.Tensor:
     """Map coordinates in units of a stride-``stride`` map's cells to input pixels."""
     return cells * stride + (stride - 1) / 2.0
@@ -104,7 +110,8 @@ def similarity_heatmap(queries: torch.Tensor, desc: torch.Tensor) -> torch.Tenso
 def heatmap_softmax(
     similarity: torch.Tensor, temperature: float = DEFAULT_TEMPERATURE, allowed: torch.Tensor | None = None
 ) -> torch.Tensor:
-    """Temperature softmax over the cells: ``(B, N, h, w) -> (B, N, h, w)``, computed in float32.
+    """Temperature softmax over the cells: ``(B, N, h, w) -> (B, N, h, w)``, computed in float32
+    (half-precision similarities included), or in float64 for float64 similarities.
 
     Args:
         similarity: ``(B, N, h, w)`` similarities.
@@ -115,7 +122,7 @@ def heatmap_softmax(
     if temperature <= 0:
         raise ValueError(f"temperature must be positive, got {temperature}")
     b, n, h, w = similarity.shape
-    logits = similarity.float().reshape(b, n, h * w) / temperature
+    logits = similarity.to(_at_least_float32(similarity.dtype)).reshape(b, n, h * w) / temperature
     if allowed is not None:
         if allowed.dtype != torch.bool:
             raise TypeError(f"allowed must be a bool tensor, got {allowed.dtype}")
@@ -150,7 +157,8 @@ def spatial_expectation(prob: torch.Tensor, stride: int = 1) -> tuple[torch.Tens
 
 
 def expected_descriptor(prob: torch.Tensor, desc: torch.Tensor, normalize: bool = True) -> torch.Tensor:
-    """Probability-weighted mean descriptor of a map, re-normalised to unit length.
+    """Probability-weighted mean descriptor of a map, re-normalised to unit length (in float32, or
+    float64 for a float64 map).
 
     Args:
         prob: ``(B, N, h, w)`` probabilities.
@@ -163,7 +171,7 @@ def expected_descriptor(prob: torch.Tensor, desc: torch.Tensor, normalize: bool 
     check_shape("desc", desc, (prob.shape[0], None, prob.shape[2], prob.shape[3]))
     b, d, h, w = desc.shape
     out = torch.bmm(prob.reshape(b, -1, h * w).to(desc.dtype), desc.reshape(b, d, h * w).transpose(1, 2))
-    return F.normalize(out.float(), dim=-1) if normalize else out
+    return F.normalize(out.to(_at_least_float32(out.dtype)), dim=-1) if normalize else out
 
 
 def match_distribution(
