@@ -6,7 +6,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from cyclecorr.losses import CombinedLoss, CycleLoss, DistributionalLoss, IdenticalViewLoss, create_loss
+from cyclecorr.losses import LOSSES, CombinedLoss, CycleLoss, DistributionalLoss, IdenticalViewLoss, create_loss
 from cyclecorr.losses.cycle import quantile_keep_mask
 from cyclecorr.ops import correspondence as C
 
@@ -523,3 +523,52 @@ def test_random_b_in_the_same_space_still_carries_the_query():
             "desc_b": F.normalize(torch.randn(a.shape, generator=g), dim=1)}
     out = CycleLoss({"quantile": 1.0})(data)
     assert out.diagnostics["error"] < 10  # pixels, against > 20 for an unrelated subspace above
+
+
+# -- every registered loss, over the dtype and device fixtures of the ops tests ------------------
+def registered_loss_data(seed=3, batch=2, n=30):
+    """float64 inputs every registered loss can read: random unit maps of A, A^ and B (16-D,
+    6 x 8 cells), points of A at cell centres, their known places in A^ and in B."""
+    g = torch.Generator().manual_seed(seed)
+    a, ahat, b = (F.normalize(torch.randn(batch, 16, 6, 8, generator=g, dtype=torch.float64), dim=1) for _ in range(3))
+    cells = torch.stack([torch.randint(0, 8, (batch, n), generator=g), torch.randint(0, 6, (batch, n), generator=g)], -1)
+    size = torch.tensor([63.0, 47.0], dtype=torch.float64)
+    valid = torch.ones(batch, n, dtype=torch.bool)
+    valid[1, -5:] = False  # padded points, as the datasets give them
+    return {"desc_a": a, "desc_ahat": ahat, "desc_b": b, "points_a": C.cell_to_pixel(cells.double(), S),
+            "points_ahat": torch.rand(batch, n, 2, generator=g, dtype=torch.float64) * size,
+            "points_b": torch.rand(batch, n, 2, generator=g, dtype=torch.float64) * size, "valid": valid}
+
+
+def registered_loss_value(name, dtype, device):
+    """The loss ``name`` (its registered defaults) on ``registered_loss_data`` in ``dtype`` on
+    ``device``, and the gradients of the descriptor maps it reads."""
+    loss = create_loss(name, stride=S)
+    data = {k: v.to(device=device, dtype=dtype if v.is_floating_point() else v.dtype)
+            for k, v in registered_loss_data().items()}
+    maps = [k for k in loss.required_data_keys if k.startswith("desc_")]
+    for key in maps:
+        data[key].requires_grad_(True)
+    out = loss(data)
+    grads = torch.autograd.grad(out.loss, [data[k] for k in maps])
+    return out, dict(zip(maps, grads))
+
+
+@pytest.mark.parametrize("name", LOSSES.list())
+def test_every_registered_loss_over_dtypes_and_devices(name, dtype, device):
+    """Finite, with a gradient on every descriptor map the loss reads, and the value the float64
+    CPU computation gives."""
+    out, grads = registered_loss_value(name, dtype, device)
+    assert out.loss.dim() == 0 and out.loss.device.type == device.type
+    value = float(out.loss.detach())
+    assert math.isfinite(value) and value > 0
+    assert set(grads) >= {"desc_a"} and len(grads) >= 2  # A and the map its points are matched in
+    for key, grad in grads.items():
+        assert grad.dtype == dtype and torch.isfinite(grad).all(), key
+        assert grad.abs().max() > 1e-6, f"{name}: no gradient reaches {key}"
+    reference, reference_grads = registered_loss_value(name, torch.float64, torch.device("cpu"))
+    tolerance = {torch.float32: 1e-5, torch.float64: 1e-9}[dtype]  # float32 measured: 1e-7 (values), 1e-5 (gradients)
+    assert math.isclose(value, float(reference.loss.detach()), rel_tol=tolerance), (value, float(reference.loss.detach()))
+    for key, grad in grads.items():
+        torch.testing.assert_close(grad.cpu().double(), reference_grads[key], rtol=1e2 * tolerance,
+                                   atol=1e2 * tolerance * float(reference_grads[key].abs().max()), msg=key)
