@@ -55,7 +55,7 @@ if str(ROOT) not in sys.path:
 if str(ROOT / "benchmarks") not in sys.path:
     sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from reuse import with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
+from reuse import with_former_key_names, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
 
 DATA = Path(os.environ.get("CYCLECORR_DATA", ROOT.parent / "shared" / "data"))
 RESULTS = ROOT / "benchmarks" / "results"
@@ -336,26 +336,6 @@ def run_key(conf: dict[str, Any], section: Path) -> str:
     settings = with_loss_semantics(settings, (settings.get("loss") or {}).get("name"))
     text = json.dumps(settings, sort_keys=True, default=str).replace(str(section), "<section>")
     return hashlib.sha1(text.encode()).hexdigest()[:12]
-
-
-# Configuration keys renamed without a change of meaning (new -> former name, per section): a
-# run's key is computed with the former names, so that runs finished before the rename are reused.
-FORMER_KEY_NAMES = {("data", "rgbd"): {"gap_range": "gaps", "num_points": "points"},
-                    ("data", "collage"): {"num_points": "points"}}
-
-
-def with_former_key_names(conf: dict[str, Any]) -> dict[str, Any]:
-    """``conf`` with the keys of ``FORMER_KEY_NAMES`` under their former names (a copy)."""
-    out = json.loads(json.dumps(conf, default=str))
-    for path, names in FORMER_KEY_NAMES.items():
-        section = out
-        for part in path:
-            section = section.get(part) if isinstance(section, dict) else None
-        if isinstance(section, dict):
-            for new, old in names.items():
-                if new in section:
-                    section[old] = section.pop(new)
-    return out
 
 
 def train_or_reuse(run_dir: Path, overrides: Overrides, dataset: torch.utils.data.Dataset | None = None,

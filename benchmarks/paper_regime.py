@@ -59,7 +59,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from reuse import claim, config_key, matching_record, set_aside, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
+from reuse import (  # noqa: E402  (benchmarks/reuse.py)
+    claim,
+    config_key,
+    matching_record,
+    set_aside,
+    with_former_key_names,
+    with_loss_semantics,
+)
 
 RESULTS = ROOT / "benchmarks" / "results"
 BEGIN, END = "<!-- paper:begin -->", "<!-- paper:end -->"
@@ -193,13 +200,14 @@ def run_keys(specs, confs: dict[str, dict[str, Any]], root: Path) -> dict[str, s
 
     def key(name: str) -> str:
         if name not in keys:
-            c = json.loads(json.dumps(confs[name], default=str).replace(str(root), "<root>"))
-            c.pop("out", None)
-            c["trainer"].pop("max_steps", None)
+            settings = json.loads(json.dumps(confs[name], default=str).replace(str(root), "<root>"))
+            settings = with_former_key_names(settings)  # renamed keys: the runs made before are reused
+            settings.pop("out", None)
+            settings["trainer"].pop("max_steps", None)
             init = specs[name][2]
             if init is not None:
-                c["init"] = f"run:{key(init)}:{specs[init][3]}"
-            keys[name] = config_key(with_loss_semantics(c, c["loss"]["name"]))
+                settings["init"] = f"run:{key(init)}:{specs[init][3]}"
+            keys[name] = config_key(with_loss_semantics(settings, settings["loss"]["name"]))
         return keys[name]
 
     for name in specs:

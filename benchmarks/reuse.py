@@ -29,6 +29,28 @@ def with_loss_semantics(settings: dict[str, Any], loss: str) -> dict[str, Any]:
     return {**settings, "loss_semantics": LOSS_SEMANTICS[loss]} if loss in LOSS_SEMANTICS else settings
 
 
+# Training configuration keys renamed without a change of meaning (new -> former name, per
+# section): keys of settings are computed with the former names (``with_former_key_names``), so
+# that work finished before the rename is reused.
+FORMER_KEY_NAMES = {("data", "rgbd"): {"gap_range": "gaps", "num_points": "points"},
+                    ("data", "collage"): {"num_points": "points"}}
+
+
+def with_former_key_names(conf: dict[str, Any]) -> dict[str, Any]:
+    """A copy of the training configuration ``conf`` (JSON-able: paths and other objects by their
+    ``str``) with the keys of ``FORMER_KEY_NAMES`` under their former names."""
+    out = json.loads(json.dumps(conf, default=str))
+    for path, names in FORMER_KEY_NAMES.items():
+        section = out
+        for part in path:
+            section = section.get(part) if isinstance(section, dict) else None
+        if isinstance(section, dict):
+            for new, old in names.items():
+                if new in section:
+                    section[old] = section.pop(new)
+    return out
+
+
 def config_key(settings: Any) -> str:
     """A short hash of JSON-able ``settings`` (key order does not matter; paths and other objects by
     their ``str``)."""

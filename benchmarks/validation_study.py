@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT))
 
-from reuse import claim, config_key, matching_record, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
+from reuse import claim, config_key, matching_record, with_former_key_names, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
 
 import compare  # noqa: E402  (the data sets of the comparison: same generators, same test sets)
 
@@ -131,7 +131,9 @@ def train_run(run_dir: Path, data: dict[str, Any], loss: str, lr: float, seed: i
     # Reused only with the same settings: the configuration (paths inside the study's folder relative
     # to it) and the test set, whose evaluations (eval.json) the run folder keeps.
     study = run_dir.parents[2]
-    settings = {"conf": {k: v for k, v in conf.items() if k != "out"}, "test": repr(data["test"]), "resize": data["resize"]}
+    # renamed configuration keys under their former names: the runs made before are reused
+    settings = {"conf": with_former_key_names({k: v for k, v in conf.items() if k != "out"}), "test": repr(data["test"]),
+                "resize": data["resize"]}
     settings = json.loads(json.dumps(settings, default=str).replace(str(study), "<study>"))
     key = config_key(with_loss_semantics(settings, loss))
     done = run_dir / "done.json"

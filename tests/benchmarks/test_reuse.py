@@ -81,3 +81,17 @@ def test_fixed_camera_path_trains_a_set_again_when_its_settings_change(tmp_path,
     fcp.train_runs(folder, a, [])
     assert calls.count("train") == len(fcp.RUNS)
     assert (tmp_path / "runs" / "paper-0.old-1" / "iv" / "summary.json").is_file()
+
+
+def test_renamed_configuration_keys_keep_the_key_of_their_former_names():
+    """data.rgbd.gap_range / num_points and data.collage.num_points were data.rgbd.gaps / points and
+    data.collage.points: the same settings, so work keyed before the rename is reused."""
+    from cyclecorr.train.config import DEFAULT_CONF
+
+    conf = json.loads(json.dumps(DEFAULT_CONF))
+    former = json.loads(json.dumps(conf))
+    former["data"]["rgbd"] = {"gaps": conf["data"]["rgbd"]["gap_range"], "points": conf["data"]["rgbd"]["num_points"]}
+    former["data"]["collage"] = {("points" if k == "num_points" else k): v for k, v in conf["data"]["collage"].items()}
+    assert reuse.config_key(reuse.with_former_key_names(conf)) == reuse.config_key(former)
+    assert conf["data"]["rgbd"] == {"gap_range": [1, 10], "num_points": 500}  # a copy: conf is not changed
+    assert reuse.with_former_key_names({"loss": {"name": "cycle"}}) == {"loss": {"name": "cycle"}}
