@@ -55,7 +55,7 @@ if str(ROOT) not in sys.path:
 if str(ROOT / "benchmarks") not in sys.path:
     sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from reuse import with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
+from reuse import with_former_key_names, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
 
 DATA = Path(os.environ.get("CYCLECORR_DATA", ROOT.parent / "shared" / "data"))
 RESULTS = ROOT / "benchmarks" / "results"
@@ -319,7 +319,7 @@ def pca_start(run_dir: Path, train_dir: Path, a: argparse.Namespace) -> dict[str
     overrides = [*base_overrides(a, a.steps), unordered(train_dir, "identical"), {"trainer": {"max_steps": 0}}]
     if build_config("cpu", overrides)["model"]["head_init"] != "pca":
         return None
-    return train_model(run_dir, overrides)
+    return train_or_reuse(run_dir, overrides)
 
 
 def run_key(conf: dict[str, Any], section: Path) -> str:
@@ -328,17 +328,18 @@ def run_key(conf: dict[str, Any], section: Path) -> str:
     settings, so a copied run folder is reused in another section with equal settings), and the
     initial weights named by the key of the run that made them (and, for a loss whose meaning
     changed in the code, ``reuse.LOSS_SEMANTICS``)."""
-    c = {k: v for k, v in conf.items() if k != "out"}
-    init = c.get("init")
+    settings = with_former_key_names({k: v for k, v in conf.items() if k != "out"})
+    init = settings.get("init")
     if init and (Path(init).parent / "done.json").exists():
-        c["init"] = "run:" + json.loads((Path(init).parent / "done.json").read_text())["key"]
-    c = with_loss_semantics(c, (c.get("loss") or {}).get("name"))  # a loss whose meaning changed in the code
-    text = json.dumps(c, sort_keys=True, default=str).replace(str(section), "<section>")
+        settings["init"] = "run:" + json.loads((Path(init).parent / "done.json").read_text())["key"]
+    # a loss whose meaning changed in the code
+    settings = with_loss_semantics(settings, (settings.get("loss") or {}).get("name"))
+    text = json.dumps(settings, sort_keys=True, default=str).replace(str(section), "<section>")
     return hashlib.sha1(text.encode()).hexdigest()[:12]
 
 
-def train_model(run_dir: Path, overrides: Overrides, dataset: torch.utils.data.Dataset | None = None,
-                keep_checkpoints: bool = False) -> dict[str, Any]:
+def train_or_reuse(run_dir: Path, overrides: Overrides, dataset: torch.utils.data.Dataset | None = None,
+                   keep_checkpoints: bool = False) -> dict[str, Any]:
     """Train once (a finished run with the same configuration is reused); returns a record with the
     model path, time and a summary of the logged diagnostics.
 
@@ -403,11 +404,11 @@ def unordered_suite(runs: Path, train_dir: Path, a: argparse.Namespace, extra: d
         return [*base_overrides(a, steps), unordered(train_dir, loss, init), *([extra] if extra else [])]
 
     keep = a.keep_checkpoints
-    iv = train_model(runs / f"iv{suffix}", conf("identical", a.steps), keep_checkpoints=keep)
-    out = {f"identical view{label}": iv, f"CCL{label}": train_model(runs / f"ccl{suffix}", conf("cycle", a.ccl_steps, iv["model"]), keep_checkpoints=keep)}
+    iv = train_or_reuse(runs / f"iv{suffix}", conf("identical", a.steps), keep_checkpoints=keep)
+    out = {f"identical view{label}": iv, f"CCL{label}": train_or_reuse(runs / f"ccl{suffix}", conf("cycle", a.ccl_steps, iv["model"]), keep_checkpoints=keep)}
     if getattr(a, "combined", True):
-        out[f"CCL + identical view{label}"] = train_model(runs / f"ccl_iv{suffix}", conf("cycle+identical", a.ccl_steps, iv["model"]),
-                                                             keep_checkpoints=keep)
+        out[f"CCL + identical view{label}"] = train_or_reuse(runs / f"ccl_iv{suffix}", conf("cycle+identical", a.ccl_steps, iv["model"]),
+                                                                keep_checkpoints=keep)
     return out
 
 
@@ -428,8 +429,8 @@ def rgbd_dataset(roots: list[Path], a: argparse.Namespace, frames: range | None 
 def supervised(run_dir: Path, a: argparse.Namespace, data: dict[str, Any],
                dataset: torch.utils.data.Dataset | None = None) -> dict[str, Any]:
     """Distributional-loss training on ``data`` (a ``data`` section), or on ``dataset`` when given."""
-    c = [*base_overrides(a, a.steps), {"data": data, "loss": {"name": "distributional"}}]
-    return train_model(run_dir, c, dataset, keep_checkpoints=a.keep_checkpoints)
+    overrides = [*base_overrides(a, a.steps), {"data": data, "loss": {"name": "distributional"}}]
+    return train_or_reuse(run_dir, overrides, dataset, keep_checkpoints=a.keep_checkpoints)
 
 
 # -- evaluation and report ----------------------------------------------------------------------
@@ -554,7 +555,7 @@ def run_sim(a: argparse.Namespace) -> str:
         if a.collage:
             try:
                 records["collage-supervised"] = supervised(
-                    runs / "collage", a, {"root": str(dd / "rgbd"), "kind": "collage", "collage": {"points": a.points}})
+                    runs / "collage", a, {"root": str(dd / "rgbd"), "kind": "collage", "collage": {"num_points": a.points}})
             except Exception as exc:  # the baseline is optional: report why it is missing
                 notes.append(f"collage-supervised not run: {type(exc).__name__}: {exc}")
     test = cross_scene_coco(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
@@ -674,11 +675,11 @@ def run_ablation(a: argparse.Namespace) -> str:
     records: dict[str, dict[str, Any]] = {}
     for q in a.quantiles:
         for scaling in (True, False):
-            c = [*base_overrides(a, a.ccl_steps), unordered(train_dir, "cycle", iv["model"]),
-                 {"loss": {"quantile": q, "variance_scaling": scaling}}]
+            overrides = [*base_overrides(a, a.ccl_steps), unordered(train_dir, "cycle", iv["model"]),
+                         {"loss": {"quantile": q, "variance_scaling": scaling}}]
             label = f"CCL q={q:g}, " + ("1/(1+X) scaling" if scaling else "no scaling")
-            records[label] = train_model(out / "runs" / f"q{q:g}_{'s' if scaling else 'n'}", c,
-                                         keep_checkpoints=a.keep_checkpoints)
+            records[label] = train_or_reuse(out / "runs" / f"q{q:g}_{'s' if scaling else 'n'}", overrides,
+                                            keep_checkpoints=a.keep_checkpoints)
     test = cross_scene_coco(Path(json.loads((sim_out / "summary.json").read_text())["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
     c = clock()
@@ -716,10 +717,10 @@ def run_variants(a: argparse.Namespace) -> str:
     records: dict[str, dict[str, Any]] = {}
     for text in a.variant:
         label, steps, over = parse_variant(text)
-        c = [*base_overrides(a, steps or a.ccl_steps), unordered(summary["sets"]["train"]["out"], "cycle", iv["model"]),
-             *over]
-        records[label] = train_model(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), c,
-                                     keep_checkpoints=a.keep_checkpoints)
+        train_dir = summary["sets"]["train"]["out"]
+        overrides = [*base_overrides(a, steps or a.ccl_steps), unordered(train_dir, "cycle", iv["model"]), *over]
+        records[label] = train_or_reuse(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), overrides,
+                                        keep_checkpoints=a.keep_checkpoints)
     test = cross_scene_coco(Path(summary["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
     c = clock()

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from cyclecorr.demo.conf import DemoError
+from cyclecorr.losses import needs_correspondences, uses_image_b
 from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE
 from cyclecorr.utils import check_output_dir
 
@@ -239,6 +240,14 @@ def recipe_record(conf: dict[str, Any], recipe: Recipe | None) -> dict[str, Any]
             "masks_computed": bool(masks) and (Path(masks) / "masks.json").is_file()}
 
 
+def is_cycle_loss(loss: str) -> bool:
+    """Whether the loss registered as ``loss`` is a cycle loss, as it declares itself: it reads B's
+    descriptors (``desc_b`` in its ``required_data_keys``) and trains on augmented views of
+    unordered images, not on given correspondences (``points_b``). The paper's CCL settings
+    (``PAPER_CCL``) are checked for those."""
+    return uses_image_b(loss) and not needs_correspondences(loss)
+
+
 def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init: Path | None,
                   recipe: Recipe | None = None, keypoints: Path | None = None, kind: str = "unordered") -> dict[str, Any]:
     """The ``cyclecorr.train`` configuration of one demo run.
@@ -250,25 +259,29 @@ def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init
     by their AUC. ``kind="collage"``: collage-supervised training (``loss`` ``distributional``) on
     crops of ``frames`` cut out by the recipe's masks (``train.steps_collage`` steps).
     """
-    from cyclecorr.train.config import build_config
+    from cyclecorr.train.config import build_config, check_value
     from cyclecorr.utils import nested, parse_override
 
-    t = conf["train"]
-    steps_key = "steps_collage" if kind == "collage" else "steps_identical" if loss == "identical" else "steps_cycle"
-    steps = t[steps_key]
+    demo_train = conf["train"]
+    check_value("loss.name", loss)  # a registered loss (the configuration's own check and message)
+    if kind == "collage":
+        steps_key = "steps_collage"
+    else:  # the identical-view run is the one whose loss never looks at B
+        steps_key = "steps_cycle" if uses_image_b(loss) else "steps_identical"
+    steps = demo_train[steps_key]
     if steps < 1:
         raise DemoError(f"train.{steps_key} must be at least 1, got {steps}")
     if kind == "collage" and (recipe is None or not recipe.masks):
         raise DemoError("collage training needs the recipe's foreground masks (a fixed camera, train.recipe on)")
-    every = max(1, steps // max(1, t["validations"]))
+    every = max(1, steps // max(1, demo_train["validations"]))
     values = {
-        "data.root": str(frames), "data.size": list(t["size"]), "data.num_workers": t["num_workers"],
-        "loss.name": loss, "sampling.num_points": t["num_points"],
-        "trainer.batch_size": t["batch_size"], "trainer.max_steps": steps, "trainer.batches_per_epoch": steps,
+        "data.root": str(frames), "data.size": list(demo_train["size"]), "data.num_workers": demo_train["num_workers"],
+        "loss.name": loss, "sampling.num_points": demo_train["num_points"],
+        "trainer.batch_size": demo_train["batch_size"], "trainer.max_steps": steps, "trainer.batches_per_epoch": steps,
         "trainer.epochs": 1, "trainer.checkpoint_every": steps,
         "trainer.log_every": max(1, min(5, steps)), "trainer.progress_bar": False, "trainer.seed": conf["seed"],
         "out": str(out), "init": str(init) if init else None,
-        "model.head_init": t["head_init"], "model.freeze_batchnorm": t["freeze_batchnorm"],
+        "model.head_init": demo_train["head_init"], "model.freeze_batchnorm": demo_train["freeze_batchnorm"],
         "validation.every": every,
         "validation.save_models": True,  # the report evaluates the start too (validation/step=0.safetensors)
         "validation.keypoints": str(keypoints) if keypoints else None,
@@ -279,9 +292,9 @@ def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init
                        "data.collage.conf.mask_dir": str(recipe.masks)})
     elif recipe is not None:
         values.update({"data.root": recipe.root, "data.masks": recipe.masks})
-    overrides = [nested(k, v) for k, v in values.items()] + [parse_override(o) for o in t["overrides"]]
+    overrides = [nested(k, v) for k, v in values.items()] + [parse_override(o) for o in demo_train["overrides"]]
     resolved = build_config(presets, overrides)
-    if loss.startswith("cycle"):
+    if is_cycle_loss(loss):
         changed = {k: resolved["loss"][k] for k, v in PAPER_CCL.items() if resolved["loss"][k] != v}
         if changed:
             logging.getLogger("cyclecorr.demo").warning("CCL runs with non-paper loss settings: %s", changed)
@@ -325,8 +338,9 @@ def _quiet_lightning() -> Iterator[None]:
                 lg.setLevel(level)
 
 
-def train_model(conf: dict[str, Any], train_conf: dict[str, Any], description: str, console: Console) -> Path:
-    """One training run with a rich progress bar; an earlier demo's run in the same folder is removed first."""
+def train_with_progress(conf: dict[str, Any], train_conf: dict[str, Any], description: str, console: Console) -> Path:
+    """One fresh training run with a rich progress bar; returns the written model's path. An earlier
+    demo's run in the same folder is removed first (never resumed or reused)."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
