@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import json
+import logging
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -38,6 +39,8 @@ from cyclecorr.utils import (  # noqa: F401 - nested and parse_override are re-e
     parse_override,
     range_text,
 )
+
+log = logging.getLogger(__name__)
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
@@ -274,7 +277,8 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = 
 
 
 # Dotted keys that were renamed -> (new key, what changed): a configuration that sets an old key
-# fails with a message naming the new one (build_config, on every preset and override).
+# (an earlier run's config.yaml, say) is read under the new name with a warning naming both
+# (build_config, on every preset and override); one that sets both to different values is an error.
 RENAMED_KEYS: dict[str, tuple[str, str]] = {
     "data.rgbd.gaps": ("data.rgbd.gap_range", "the same [min, max] frame gaps, inclusive"),
     "data.rgbd.points": ("data.rgbd.num_points", "the same correspondences per frame pair"),
@@ -282,14 +286,25 @@ RENAMED_KEYS: dict[str, tuple[str, str]] = {
 }
 
 
-def check_renamed_keys(conf: Any) -> None:
-    """``ConfigKeyError`` naming the new key when ``conf`` (a preset or an override) sets a key of
-    ``RENAMED_KEYS``."""
+def upgrade_renamed_keys(conf: Any) -> Any:
+    """``conf`` (a preset or an override) with each key of ``RENAMED_KEYS`` it sets moved to its
+    new name (a copy; a warning names both). ``ConfigKeyError`` when it sets the old and the new
+    key to different values."""
+    if not isinstance(conf, dict):
+        return conf
+    conf = copy.deepcopy(conf)
     for old, (new, same) in RENAMED_KEYS.items():
         section, _, last = old.rpartition(".")
-        parent = _get(conf, section) if isinstance(conf, dict) else None
-        if isinstance(parent, dict) and last in parent:
-            raise ConfigKeyError(f"config key {old!r} was renamed to {new!r} ({same}): set {new} instead")
+        parent = _get(conf, section)
+        if not isinstance(parent, dict) or last not in parent:
+            continue
+        value, new_last = parent.pop(last), new.rpartition(".")[2]
+        if new_last in parent and parent[new_last] != value:
+            raise ConfigKeyError(f"config key {old!r} was renamed to {new!r} ({same}), and both are set to different "
+                                 f"values ({value!r}, {parent[new_last]!r}): keep only {new}")
+        parent[new_last] = value
+        log.warning("config key %s is now %s (%s): read as %s", old, new, same, new)
+    return conf
 
 
 def _get(conf: dict[str, Any], key: str) -> Any:
@@ -380,8 +395,7 @@ def build_config(
     conf = merge_conf(DEFAULT_CONF, None)
     for name in presets:
         try:
-            layer = load_preset(name)
-            check_renamed_keys(layer)
+            layer = upgrade_renamed_keys(load_preset(name))
             conf = merge_conf(conf, layer, check_types=True, types=CONF_TYPES)
             check_ranges(layer)  # the values this file sets, so that the message can name it
         except ConfigValueError as err:  # name the file the bad value came from
@@ -389,8 +403,7 @@ def build_config(
         except ConfigKeyError as err:
             raise ConfigKeyError(f"{name}: {err}") from None
     for override in overrides or []:
-        check_renamed_keys(override)
-        conf = merge_conf(conf, override, check_types=True, types=CONF_TYPES)
+        conf = merge_conf(conf, upgrade_renamed_keys(override), check_types=True, types=CONF_TYPES)
     check_ranges(conf)
     check_option_combinations(conf)
     if conf["model"]["head_init"] == "pca" and conf["model"]["head"]["hidden_dim"]:

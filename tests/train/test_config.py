@@ -247,13 +247,22 @@ def test_the_code_reading_an_option_refuses_a_bad_value_with_the_configs_own_mes
 @pytest.mark.parametrize("old, new, value", [("data.rgbd.gaps", "data.rgbd.gap_range", "[1, 5]"),
                                              ("data.rgbd.points", "data.rgbd.num_points", "200"),
                                              ("data.collage.points", "data.collage.num_points", "200")])
-def test_renamed_keys_are_errors_naming_the_new_key(tmp_path, old, new, value):
-    with pytest.raises(KeyError, match=f"'{old}' was renamed to '{new}'"):
-        build_config(None, [parse_override(f"{old}={value}")])
-    path = tmp_path / "old.yaml"  # a preset file with the old key: the file is named too
+def test_renamed_keys_are_read_under_the_new_name_with_a_warning(tmp_path, caplog, old, new, value):
+    """An earlier run's config.yaml (or --set) with a renamed key still works: read as the new key,
+    a warning naming both; the old and the new key set to different values is an error."""
     section, _, last = old.rpartition(".")
+    new_last = new.rpartition(".")[2]
+    with caplog.at_level("WARNING", logger="cyclecorr.train.config"):
+        conf = build_config(None, [parse_override(f"{old}={value}")])
+    assert conf["data"][section.split(".")[1]][new_last] == load_yaml(value, "t")
+    assert last not in conf["data"][section.split(".")[1]]
+    assert f"config key {old} is now {new}" in caplog.text
+    path = tmp_path / "old.yaml"  # a preset file with the old key
     path.write_text(f"{section.split('.')[0]}: {{{section.split('.')[1]}: {{{last}: {value}}}}}\n")
-    with pytest.raises(KeyError, match=f"old.yaml: config key '{old}' was renamed to '{new}'"):
+    assert build_config(str(path))["data"][section.split(".")[1]][new_last] == load_yaml(value, "t")
+    both = f"{section.split('.')[0]}: {{{section.split('.')[1]}: {{{last}: {value}, {new_last}: [7, 8]}}}}\n"
+    path.write_text(both)
+    with pytest.raises(KeyError, match=f"old.yaml: config key '{old}' was renamed to '{new}'.*keep only {new}"):
         build_config(str(path))
     value_back = build_config(None, [parse_override(f"{new}={value}")])
     section_conf = value_back["data"][section.split(".")[1]]
