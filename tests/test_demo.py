@@ -109,7 +109,9 @@ def test_tiny_demo_reports_start_written_and_last_with_the_selection(tiny_run):
                           "collage written", "collage last"}
     for role, label in roles.items():
         assert label in demo["metrics"], role
-    for name in ("IV", "CCL + IV", "collage"):
+    # collage writes its last model (train.collage_validation false: no labels, as the README's step)
+    assert demo["validation"]["collage"]["written"] == "last" and demo["validation"]["collage"]["score"] is None
+    for name in ("IV", "CCL + IV"):
         summary = demo["validation"][name]
         # the labelled validation scenes (the stand-in for annotated frames) select by AUC
         assert summary["score"] == "auc"

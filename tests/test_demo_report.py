@@ -43,7 +43,7 @@ def test_findings_are_written_from_the_numbers():
     assert any(line.startswith("CCL + IV written (its start) is not distinguishable from ImageNet: AUC difference "
                                "+0.000 [+0.000, +0.000]") for line in lines)
     assert any(line.startswith("start is worse than ImageNet") for line in lines)
-    assert any(line.startswith("So training gave a measured gain over the untrained start, and validation kept it: IV written")
+    assert any(line.startswith("So training gave a measured gain over the untrained start, and the run wrote it: IV written")
                for line in lines)
     assert "for 1 of 2 query point(s)" in lines[-1]
     # a gain in the last step that validation did not keep: said so, with what the validation saw
@@ -76,6 +76,8 @@ def test_a_written_start_is_evaluated_once():
     runs["K"] = {"summary": {"written": "start"}, "start_from": "IV"}
     assert report.same_weights(runs, rows) == {"K written (its start)": "IV written (its start)"}
     assert report.start_role(runs, "K") == "IV written" and report.start_role(runs, "IV") == "start"
+    runs["K"]["summary"]["written"] = "last"  # no validation: its written model is its last step
+    assert report.same_weights(runs, rows) == {"K written (its start)": "K last"}
 
 
 def test_paired_comparison_is_the_library_interval_clustered_by_pair():

@@ -31,6 +31,10 @@ default_conf: dict[str, Any] = {
         # the third run: collage-supervised training from IV's written model, on crops of the frames cut
         # out by the recipe's masks (no labels; README's fixed-camera step). 0, or no masks: not run
         "steps_collage": 100,
+        # whether the collage run also selects by the labelled validation scenes; false: it writes its
+        # last model, as `train --kind collage` does without --val-keypoints (8 scenes did not see its
+        # gain, docs/demo.md)
+        "collage_validation": False,
         "batch_size": 4,
         "num_points": 500,
         "num_workers": 1,

@@ -130,8 +130,8 @@ def model_rows(runs: dict[str, dict[str, Any]]) -> dict[str, tuple[str, Path]]:
 
 def same_weights(runs: dict[str, dict[str, Any]], rows: dict[str, tuple[str, Path]]) -> dict[str, str]:
     """``{label: label of the row with the same weights}`` for each written model that is its run's
-    start (summary.json ``written: start``): IV's start is the untrained start, a later run's start
-    is the model the run before it wrote."""
+    start (summary.json ``written: start``: IV's start is the untrained start, a later run's start
+    the model its ``start_from`` run wrote) or its last step (``written: last``: no validation)."""
     label = {role: lab for lab, (role, _) in rows.items()}
     same: dict[str, str] = {}
     for name, run in runs.items():
@@ -139,6 +139,8 @@ def same_weights(runs: dict[str, dict[str, Any]], rows: dict[str, tuple[str, Pat
         if run["summary"].get("written") == "start" and origin in label and mine in label:
             twin = label[origin]
             same[label[mine]] = same.get(twin, twin)
+        elif run["summary"].get("written") == "last" and mine in label and f"{name} last" in label:
+            same[label[mine]] = label[f"{name} last"]  # a run without validation writes its last step
     return same
 
 
@@ -220,8 +222,8 @@ def findings(results: list[EvalResult], heat: list[dict[str, Any]], conf: dict[s
             continue
         if b != "baseline" and a.endswith(" written") and _same_errors(by[roles[a]], by[roles[b]]):
             gains[(a, b)] = (0.0, 0.0, 0.0)
-            kept = "its last step" if b.endswith(" last") else "its start"
-            lines.append(f"{roles[a]} is {SAME} {roles[b]} (validation kept {kept}).")
+            kept = "the run wrote its last step" if b.endswith(" last") else "validation kept its start"
+            lines.append(f"{roles[a]} is {SAME} {roles[b]} ({kept}).")
             continue
         d = compare(by[roles[a]], by[roles[b]])
         if d is None:
@@ -233,7 +235,7 @@ def findings(results: list[EvalResult], heat: list[dict[str, Any]], conf: dict[s
     won = [roles[a] for a in written if gains[(a, "start")][1] > 0]
     trained = [a for (a, b), d in gains.items() if b == "start" and a.endswith(" last") and d[1] > 0]
     if won:
-        lines.append(f"So training gave a measured gain over the untrained start, and validation kept it: "
+        lines.append(f"So training gave a measured gain over the untrained start, and the run wrote it: "
                      f"{', '.join(won)}.")
     elif written:
         lines.append("So no written model is measurably above the untrained start in this run.")

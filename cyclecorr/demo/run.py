@@ -78,7 +78,7 @@ def run_demo(conf: dict[str, Any] | None = None, console: Console | None = None)
     if t["steps_collage"] and recipe is not None and recipe.masks:
         console.rule(f"[bold]4/6 collage training from IV's written model ({t['steps_collage']} steps)")
         collage_conf = training_conf(conf, "distributional", data["train"], out / "models" / "collage", iv, recipe,
-                                     data["val"], kind="collage")
+                                     data["val"] if t["collage_validation"] else None, kind="collage")
         with timer.stage("collage training"):
             collage_path = train_with_progress(conf, collage_conf, "collage", console)
         runs["collage"] = run_record(collage_path.parent, t["steps_collage"], start_from="IV")
