@@ -291,7 +291,7 @@ def base_overrides(a: argparse.Namespace, steps: int) -> Overrides:
 
 def global_sets(a: argparse.Namespace) -> Overrides:
     """``--set key.sub=value`` options (the syntax of ``cyclecorr train --set``): every training."""
-    from cyclecorr.utils import parse_override
+    from cyclecorr.conf import parse_override
 
     return [parse_override(item) for item in a.set]
 
@@ -693,7 +693,7 @@ def run_ablation(a: argparse.Namespace) -> str:
 def parse_variant(text: str) -> tuple[str, int | None, Overrides]:
     """``LABEL:key.sub=value,...`` (``steps=N`` sets the training length) -> (label, steps, overrides);
     each item is read as ``cyclecorr train --set`` reads it."""
-    from cyclecorr.utils import nested, parse_key_value
+    from cyclecorr.conf import nested, parse_key_value
 
     label, _, items = text.partition(":")
     steps, over = None, []

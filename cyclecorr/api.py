@@ -140,7 +140,7 @@ def _positive_number(value: Any, name: str, allow_zero: bool = False) -> float:
     naming ``name`` otherwise (NaN compares false with everything and would pass a plain test)."""
     import numbers
 
-    from cyclecorr.utils import check_range
+    from cyclecorr.checks import check_range
 
     if isinstance(value, torch.Tensor) and value.numel() == 1:
         value = value.item()

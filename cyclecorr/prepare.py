@@ -45,6 +45,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from cyclecorr.conf import merge_conf
 from cyclecorr.data.images import (
     IMAGE_EXTENSIONS,
     ImageReadError,
@@ -55,7 +56,6 @@ from cyclecorr.data.images import (
     tile_images,
 )
 from cyclecorr.foreground.io import format_sizes, main_size
-from cyclecorr.utils import merge_conf
 
 default_conf: dict[str, Any] = {
     "stride": 1,  # use every stride-th frame (videos) / image (folders)
@@ -214,7 +214,7 @@ class _Sheet:
 
 
 def _check_conf(conf: dict[str, Any]) -> None:
-    from cyclecorr.utils import check_range
+    from cyclecorr.checks import check_range
 
     if conf["blur_threshold"] is not None:
         check_range(conf["blur_threshold"], "blur_threshold", 0)

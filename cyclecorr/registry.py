@@ -5,6 +5,9 @@ training data kinds.
 library already has (``cyclecorr.eval.methods``, ``cyclecorr.eval.datasets.FORMATS``,
 ``cyclecorr.models.list_backbones``, ``cyclecorr.train.config.PRESETS``, ``cyclecorr.losses.LOSSES``,
 ``cyclecorr.train.datasets.DATA_KINDS``); ``cyclecorr list`` prints them.
+
+Not to be confused with :mod:`cyclecorr.names`, the lowest layer's ``Registry`` class those tables
+are made of; this module only reads the tables (and sits high, above ``train``, to reach them all).
 """
 
 from __future__ import annotations

@@ -147,8 +147,8 @@ def test_configs_are_override_lists_merged_strictly_by_build_config():
     """compare.py merges nothing itself: each training is a list of override mappings that
     ``build_config`` merges in turn, so one mapping may add keys the others lack (all known to the
     defaults), later ones win, and an unknown key is an error naming it."""
+    from cyclecorr.conf import ConfigKeyError
     from cyclecorr.train.config import build_config
-    from cyclecorr.utils import ConfigKeyError
 
     compare = load_compare()
     a = compare.parser().parse_args(["smoke", "--set", "data.size=[64, 96]", "--set", "optim.lr=1e-4"])

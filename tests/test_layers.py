@@ -17,7 +17,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "cyclecorr"
 # Lowest first. A module may import its own part and the parts of lower layers, never a higher
 # layer and never another part of its own layer.
 LAYERS: list[tuple[str, ...]] = [
-    ("cyclecorr", "utils"),
+    ("cyclecorr", "cache", "checks", "conf", "files", "names"),  # the small helpers, one job each
     ("ops",),
     ("geometry",),
     ("models",),
@@ -67,7 +67,7 @@ def imports_in(source: str, package: str) -> set[str]:
             else:
                 target = node.module or ""
             found.add(target)
-            # ``from cyclecorr import utils`` imports a part, not just the package root
+            # ``from cyclecorr import conf`` imports a part, not just the package root
             if target == "cyclecorr":
                 found.update(f"cyclecorr.{alias.name}" for alias in node.names if (PACKAGE / alias.name).exists()
                              or (PACKAGE / f"{alias.name}.py").exists())
@@ -119,9 +119,9 @@ def test_the_checker_sees_deferred_and_relative_imports():
         "def f():\n"
         "    from cyclecorr.foreground import compute_masks\n"
         "    import cyclecorr.train.run\n"
-        "    from ..utils import merge_conf\n"
+        "    from ..conf import merge_conf\n"
         "    from . import images\n"
     )
     found = imports_in(source, "cyclecorr.data")
-    assert found == {"cyclecorr.foreground", "cyclecorr.train.run", "cyclecorr.utils", "cyclecorr.data"}
-    assert {part_of(m) for m in found} - {"data", "utils"} == {"foreground", "train"}
+    assert found == {"cyclecorr.foreground", "cyclecorr.train.run", "cyclecorr.conf", "cyclecorr.data"}
+    assert {part_of(m) for m in found} - {"data", "conf"} == {"foreground", "train"}

@@ -9,7 +9,7 @@ import torch
 from cyclecorr.eval import datasets as ds
 from cyclecorr.eval import methods as em
 from cyclecorr.models import backbones as bb
-from cyclecorr.utils import Registry, UnknownNameError
+from cyclecorr.names import Registry, UnknownNameError
 
 
 @pytest.mark.parametrize("name", bb.list_backbones())
@@ -69,9 +69,9 @@ def test_public_entry_points_keep_their_errors(monkeypatch):
 
 def test_every_loss_is_built_and_names_behave_as_in_the_other_registries():
     from cyclecorr.losses import LOSSES, create_loss, list_losses
+    from cyclecorr.names import UnknownNameError
     from cyclecorr.train.config import build_config
     from cyclecorr.train.module import loss_conf
-    from cyclecorr.utils import UnknownNameError
 
     for name in list_losses():
         conf = build_config(None, [{"loss": {"name": name}}])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from cyclecorr.utils import nested, parse_key_value, parse_override
+from cyclecorr.conf import nested, parse_key_value, parse_override
 
 
 def test_parse_key_value_uses_the_config_yaml_loader():
@@ -33,7 +33,7 @@ def test_nested_rejects_empty_parts():
 
 
 def test_registry_register_get_list():
-    from cyclecorr.utils import Registry, UnknownNameError
+    from cyclecorr.names import Registry, UnknownNameError
 
     reg = Registry("widget", hint="(or a path)")
     assert reg.register("b", 2) == 2
@@ -57,7 +57,7 @@ def test_registry_register_get_list():
 
 
 def test_lru_cache_by_count_and_by_bytes():
-    from cyclecorr.utils import LRUCache
+    from cyclecorr.cache import LRUCache
 
     by_count = LRUCache(max_items=2)
     loads = []

@@ -34,11 +34,11 @@ def registered(names: Callable[[], Iterable[str]], what: str) -> Callable[[str],
 def number(kind: type = float, low: float | None = None, high: float | None = None, low_open: bool = False,
            high_open: bool = False) -> Callable[[str], float]:
     """An argparse ``type``: a finite number of ``kind`` (``int`` or ``float``) in the interval
-    (``cyclecorr.utils.in_range``, the range check of the configs too). NaN, infinities and values
+    (``cyclecorr.checks.in_range``, the range check of the configs too). NaN, infinities and values
     outside are one error line naming the option, the value and the range."""
 
     def parse(text: str) -> float:
-        from cyclecorr.utils import check_range
+        from cyclecorr.checks import check_range
 
         try:
             value = kind(text)

@@ -69,8 +69,8 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from cyclecorr.api import DescriptorModel
+    from cyclecorr.checks import check_output_file
     from cyclecorr.commands import check_device
-    from cyclecorr.utils import check_output_file
     from cyclecorr.viz.annotate import open_session, parse_names, read_labels
     from cyclecorr.viz.viewer import check_port, make_server, serve_until_interrupted
 

@@ -70,8 +70,8 @@ FLAG_KEYS = {
 
 
 def run(args: argparse.Namespace) -> int:
+    from cyclecorr.conf import nested, parse_override
     from cyclecorr.demo import build_conf, run_demo
-    from cyclecorr.utils import nested, parse_override
 
     overrides = []
     for dest, key in FLAG_KEYS.items():

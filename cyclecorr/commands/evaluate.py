@@ -12,7 +12,7 @@ HELP = "evaluate descriptor methods on annotated keypoints (PCK, AUC, normalised
 
 def _key_values(items: list[str], option: str) -> list[tuple[str, object]]:
     """``KEY=VALUE`` items parsed like ``cyclecorr train --set`` (values by the config's YAML loader)."""
-    from cyclecorr.utils import parse_key_value
+    from cyclecorr.conf import parse_key_value
 
     return [parse_key_value(item, option) for item in items]
 
@@ -101,10 +101,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
+    from cyclecorr.checks import check_output_dir
     from cyclecorr.commands import check_device
     from cyclecorr.eval.benchmark import check_model_files, load_benchmark_dataset, run_benchmark
     from cyclecorr.eval.report import FILES, rich_table, write_report
-    from cyclecorr.utils import check_output_dir
 
     if args.list:
         from cyclecorr.registry import format_listing

@@ -45,9 +45,9 @@ def _default_out(model: str, fmt: str, upsample: bool, fp16: bool) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     from cyclecorr.api import as_image_tensor
+    from cyclecorr.checks import check_output_file
     from cyclecorr.export import export_and_check, sample_photo
     from cyclecorr.models import load_any
-    from cyclecorr.utils import check_output_file
 
     # the output first: a bad --out should not cost a model load, a trace and a parity check
     out = check_output_file(args.out or _default_out(args.model, args.format, args.upsample, args.fp16),

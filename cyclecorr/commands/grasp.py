@@ -29,10 +29,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from cyclecorr.api import DescriptorModel
+    from cyclecorr.checks import check_output_file
     from cyclecorr.commands import check_device
     from cyclecorr.data.images import load_image
     from cyclecorr.grasp import predict_grasps, read_depth, read_intrinsics, read_reference
-    from cyclecorr.utils import check_output_file
 
     check_device(args.device)
     if args.out:  # before the model and the images: a bad --out costs nothing

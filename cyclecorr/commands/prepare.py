@@ -32,8 +32,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from cyclecorr.checks import check_output_dir
     from cyclecorr.prepare import prepare
-    from cyclecorr.utils import check_output_dir
 
     # before reading the video: the output must be a folder, and its parent must take the
     # temporary folder that is renamed to it at the end

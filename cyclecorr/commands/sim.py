@@ -122,9 +122,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
 
+    from cyclecorr.checks import check_output_dir
     from cyclecorr.sim import assets as sim_assets
     from cyclecorr.sim import writers
-    from cyclecorr.utils import check_output_dir
 
     console = Console()
     if args.mode != "unordered":

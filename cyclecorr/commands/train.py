@@ -99,8 +99,9 @@ def run(args: argparse.Namespace) -> int:
         return 0
     import yaml
 
+    from cyclecorr.checks import check_output_dir
+    from cyclecorr.conf import ConfigValueError
     from cyclecorr.train.config import build_config, nested, parse_override
-    from cyclecorr.utils import ConfigValueError, check_output_dir
 
     shortcuts = {
         "data.root": args.data,

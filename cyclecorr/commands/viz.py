@@ -47,9 +47,9 @@ def run(args: argparse.Namespace) -> int:
     from PIL import Image
 
     from cyclecorr.api import DescriptorModel
+    from cyclecorr.checks import check_output_dir, check_output_file
     from cyclecorr.commands import check_device
     from cyclecorr.data.images import load_image
-    from cyclecorr.utils import check_output_dir, check_output_file
     from cyclecorr.viz.heatmap import figure_path
 
     check_device(args.device)

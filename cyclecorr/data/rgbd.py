@@ -33,9 +33,10 @@ import torch
 import torch.nn.functional as F
 from PIL import Image
 
+from cyclecorr.cache import LRUCache
+from cyclecorr.conf import merge_conf
 from cyclecorr.data.images import ImageReadError, load_image, read_raw
 from cyclecorr.geometry.reproject import reproject_points
-from cyclecorr.utils import LRUCache, merge_conf
 
 __all__ = [
     "RGBDFrameError",

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from cyclecorr.utils import merge_conf
+from cyclecorr.conf import merge_conf
 
 default_conf: dict[str, Any] = {
     "out": "cyclecorr-demo",

@@ -20,9 +20,9 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from cyclecorr.checks import check_output_dir
 from cyclecorr.demo.conf import DemoError
 from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE
-from cyclecorr.utils import check_output_dir
 
 if TYPE_CHECKING:
     import lightning.pytorch as pl
@@ -249,8 +249,8 @@ def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init
     (``validation.keypoints``, as ``cyclecorr train --val-keypoints``): the run keeps its best model
     by their AUC.
     """
+    from cyclecorr.conf import nested, parse_override
     from cyclecorr.train.config import build_config
-    from cyclecorr.utils import nested, parse_override
 
     t = conf["train"]
     steps = t["steps_identical"] if loss == "identical" else t["steps_cycle"]

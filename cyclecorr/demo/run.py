@@ -6,6 +6,7 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from cyclecorr.conf import merge_conf
 from cyclecorr.demo.conf import default_conf
 from cyclecorr.demo.pipeline import (
     Timer,
@@ -31,7 +32,6 @@ from cyclecorr.demo.report import (
     write_report,
     write_summary,
 )
-from cyclecorr.utils import merge_conf
 
 if TYPE_CHECKING:
     from rich.console import Console

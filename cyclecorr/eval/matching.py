@@ -38,13 +38,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from cyclecorr.cache import LRUCache
+from cyclecorr.conf import merge_conf
 from cyclecorr.data.images import long_side_size, resize_long_side
 from cyclecorr.eval.datasets.base import EvalDataset, SkipLog, image_read_errors
 from cyclecorr.eval.methods import is_dense
 from cyclecorr.eval.metrics import pixel_errors, summarize
 from cyclecorr.ops.coarse_to_fine import CellBounds, argmax_match_coarse_to_fine, cell_bounds
 from cyclecorr.ops.correspondence import argmax_match, argmax_match_upsampled, sample_descriptors
-from cyclecorr.utils import LRUCache, merge_conf
 
 SEARCHES = ("coarse_to_fine", "implicit", "explicit")
 

@@ -35,7 +35,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from cyclecorr.utils import Registry, check_shape, merge_conf
+from cyclecorr.checks import check_shape
+from cyclecorr.conf import merge_conf
+from cyclecorr.names import Registry
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -22,6 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from cyclecorr.conf import merge_conf
 from cyclecorr.data.images import match_masks, read_mask, stretch_to
 from cyclecorr.foreground.background import camera_report, estimate_background
 from cyclecorr.foreground.io import (
@@ -32,7 +33,6 @@ from cyclecorr.foreground.io import (
     size_label,
     to_uint8_rgb,
 )
-from cyclecorr.utils import merge_conf
 
 default_conf: dict[str, Any] = {
     "threshold": "auto",  # "auto", or a fixed colour distance (Lab units, ~2.3 = just noticeable)

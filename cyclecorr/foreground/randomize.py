@@ -17,8 +17,8 @@ import math
 
 import torch
 
+from cyclecorr.checks import check_shape
 from cyclecorr.data.textures import _rand, random_textures
-from cyclecorr.utils import check_shape
 
 # background.replacement: random textures, or shifted copies of other images of the batch
 BACKGROUND_REPLACEMENTS = ("textures", "shifted")

@@ -29,8 +29,9 @@ import torch.nn.functional as F
 from kornia.constants import DataKey, Resample
 from kornia.geometry.transform import warp_perspective
 
+from cyclecorr.checks import check_shape
+from cyclecorr.conf import merge_conf
 from cyclecorr.geometry.homography import inside_image, transform_points
-from cyclecorr.utils import check_shape, merge_conf
 
 
 class AugmentedView(NamedTuple):

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from cyclecorr.utils import check_shape
+from cyclecorr.checks import check_shape
 
 W_EPS = 1e-8
 """``|w| <= W_EPS``: the point maps to infinity (the line at infinity of the target image)."""

@@ -26,8 +26,8 @@ import torch
 from kornia.geometry.camera import project_points, unproject_points
 from kornia.geometry.linalg import transform_points
 
+from cyclecorr.checks import check_shape
 from cyclecorr.geometry.homography import inside_image
-from cyclecorr.utils import check_shape
 
 __all__ = [
     "sample_depth_nearest",

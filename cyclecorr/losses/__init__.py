@@ -5,7 +5,7 @@ from cyclecorr.losses.combined import CombinedLoss
 from cyclecorr.losses.cycle import CycleLoss, quantile_keep_mask
 from cyclecorr.losses.distributional import DistributionalLoss, distributional_errors
 from cyclecorr.losses.identical import IdenticalViewLoss
-from cyclecorr.utils import Registry
+from cyclecorr.names import Registry
 
 LOSSES = Registry("loss")
 LOSSES.register("identical", IdenticalViewLoss)

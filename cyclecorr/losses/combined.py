@@ -28,10 +28,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from cyclecorr.conf import merge_conf
 from cyclecorr.losses.base import LossOutput
 from cyclecorr.losses.cycle import CycleLoss
 from cyclecorr.losses.identical import IdenticalViewLoss
-from cyclecorr.utils import merge_conf
 
 REDUCTIONS = ("mean", "sum", "per_term_mean")
 

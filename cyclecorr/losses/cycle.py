@@ -32,6 +32,8 @@ import math
 import torch
 from torch import nn
 
+from cyclecorr.checks import check_shape
+from cyclecorr.conf import merge_conf
 from cyclecorr.losses.base import LossOutput, check_data_keys, masked_mean, reduce_errors
 from cyclecorr.ops.correspondence import (
     DEFAULT_TEMPERATURE,
@@ -41,7 +43,6 @@ from cyclecorr.ops.correspondence import (
     sample_descriptors,
     variance_in_unit,
 )
-from cyclecorr.utils import check_shape, merge_conf
 
 
 def quantile_keep_mask(x: torch.Tensor, valid: torch.Tensor, quantile: float) -> torch.Tensor:

@@ -10,9 +10,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from cyclecorr.checks import check_shape
+from cyclecorr.conf import merge_conf
 from cyclecorr.losses.base import LossOutput, check_data_keys, masked_mean, reduce_errors
 from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE, match_distribution, sample_descriptors
-from cyclecorr.utils import check_shape, merge_conf
 
 
 def distributional_errors(

@@ -32,7 +32,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from cyclecorr.models.weights import load_state_dict_file, load_strict, short_list, state_dict_differences
-from cyclecorr.utils import Registry
+from cyclecorr.names import Registry
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

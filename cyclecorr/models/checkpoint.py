@@ -23,8 +23,8 @@ from typing import Any
 
 import torch
 
+from cyclecorr.files import atomic_path, atomic_write_text
 from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE
-from cyclecorr.utils import atomic_path, atomic_write_text
 
 FORMAT_NAME = "cyclecorr-descriptor"
 FORMAT_VERSION = 1

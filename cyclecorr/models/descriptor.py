@@ -16,9 +16,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from cyclecorr.conf import merge_conf
 from cyclecorr.models.backbones import Backbone, check_images, create_backbone
 from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE, upsample_bilinear
-from cyclecorr.utils import merge_conf
 
 
 def l2_normalize(x: torch.Tensor, dim: int = 1) -> torch.Tensor:

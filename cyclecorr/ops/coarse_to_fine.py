@@ -37,8 +37,8 @@ from functools import lru_cache
 import torch
 import torch.nn.functional as F
 
+from cyclecorr.checks import check_shape
 from cyclecorr.ops.correspondence import argmax_match_upsampled, bilinear_cell_keys, upsampled_inverse_norm
-from cyclecorr.utils import check_shape
 
 #: slack on the certificate: bounds and exact values are computed with float32 rounding.
 CERTIFY_TOLERANCE = 1e-5

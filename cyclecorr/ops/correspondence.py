@@ -18,7 +18,7 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
-from cyclecorr.utils import check_shape
+from cyclecorr.checks import check_shape
 
 VARIANCE_UNITS = ("cells", "pixels", "normalized")
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cyclecorr.conf import merge_conf
 from cyclecorr.data.sim_layout import FIRST_DISTRACTOR_ID
 from cyclecorr.sim.assets import (
     ObjectAsset,
@@ -24,7 +25,6 @@ from cyclecorr.sim.assets import (
     texture_images,
 )
 from cyclecorr.sim.render import Camera, Light, import_pybullet, intrinsics, look_at, render
-from cyclecorr.utils import merge_conf
 
 default_conf = {
     "width": 320,

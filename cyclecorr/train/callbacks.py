@@ -13,8 +13,8 @@ import torch
 from lightning.pytorch.callbacks import Callback, ModelCheckpoint, TQDMProgressBar
 from lightning.pytorch.plugins.io.torch_plugin import TorchCheckpointIO
 
+from cyclecorr.files import atomic_path
 from cyclecorr.models import save_model
-from cyclecorr.utils import atomic_path
 
 
 class ExportModel(Callback):

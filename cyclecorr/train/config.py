@@ -18,26 +18,25 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from cyclecorr.checks import in_range, range_text
+from cyclecorr.conf import (  # noqa: F401 - nested and parse_override are re-exported
+    ConfigKeyError,
+    ConfigValueError,
+    load_yaml,
+    merge_conf,
+    nested,
+    parse_override,
+)
 from cyclecorr.foreground.randomize import BACKGROUND_REPLACEMENTS
 from cyclecorr.geometry.augment import PairAugmentation
 from cyclecorr.losses import LOSSES, teacher_losses
 from cyclecorr.losses.combined import REDUCTIONS
 from cyclecorr.models.descriptor import DescriptorNet
 from cyclecorr.models.head_init import HEAD_INITS
+from cyclecorr.names import Registry
 from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE, VARIANCE_UNITS
 from cyclecorr.train.datasets import DATA_KINDS, is_image_folder
 from cyclecorr.train.selection import SCORE_CHOICES
-from cyclecorr.utils import (  # noqa: F401 - nested and parse_override are re-exported
-    ConfigKeyError,
-    ConfigValueError,
-    Registry,
-    in_range,
-    load_yaml,
-    merge_conf,
-    nested,
-    parse_override,
-    range_text,
-)
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 
@@ -197,7 +196,7 @@ CONF_TYPES: dict[str, tuple[type, ...]] = {
 def _interval(low: float | None = None, high: float | None = None, low_open: bool = False,
               high_open: bool = False) -> tuple[Callable[[Any], bool], str]:
     """A range rule: (test, description) for finite numbers in the interval (NaN and infinities
-    fail every rule: ``cyclecorr.utils.in_range``)."""
+    fail every rule: ``cyclecorr.checks.in_range``)."""
     return (lambda v: in_range(v, low, high, low_open, high_open)), range_text(low, high, low_open, high_open)
 
 

@@ -26,7 +26,7 @@ from typing import Any
 
 import torch
 
-from cyclecorr.utils import atomic_write_text
+from cyclecorr.files import atomic_write_text
 
 log = logging.getLogger("cyclecorr.train")
 

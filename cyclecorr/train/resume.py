@@ -20,8 +20,8 @@ from pathlib import Path
 import torch
 from torch.utils.data import Sampler
 
+from cyclecorr.files import PARTIAL_GLOB
 from cyclecorr.models.checkpoint import CheckpointError, read_training_checkpoint
-from cyclecorr.utils import PARTIAL_GLOB
 
 log = logging.getLogger("cyclecorr.train")
 
@@ -43,7 +43,7 @@ def newest_valid_checkpoint(ckpt_dir: Path) -> tuple[Path | None, int]:
 
 
 def remove_partial_files(*folders: Path) -> list[Path]:
-    """Delete the hidden ``.NAME.tmp`` files (``cyclecorr.utils.partial_path``) an interrupted
+    """Delete the hidden ``.NAME.tmp`` files (``cyclecorr.files.partial_path``) an interrupted
     atomic write left behind."""
     removed = []
     for folder in folders:

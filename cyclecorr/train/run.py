@@ -35,6 +35,8 @@ import yaml
 from lightning.pytorch.callbacks import Callback
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
+from cyclecorr.conf import ConfigValueError
+from cyclecorr.files import atomic_path, atomic_write_text
 from cyclecorr.losses import LOSSES, needs_correspondences
 from cyclecorr.models.checkpoint import read_training_checkpoint
 from cyclecorr.models.head_init import pca_init_head
@@ -51,7 +53,6 @@ from cyclecorr.train.module import DescriptorTrainer
 from cyclecorr.train.pairing import retrieval_candidates
 from cyclecorr.train.resume import StepSampler, newest_valid_checkpoint, remove_partial_files
 from cyclecorr.train.validation import build_validation, unvalidated_summary, write_summary
-from cyclecorr.utils import ConfigValueError, atomic_path, atomic_write_text
 
 log = logging.getLogger("cyclecorr.train")
 
@@ -126,7 +127,7 @@ def check_trainer_settings(conf: dict[str, Any]) -> None:
     data is read: a trainer is built with them alone (nothing is written, no process started).
 
     ``--accelerator gpu`` on a machine without one, ``--devices 0`` or ``--devices abc`` are a
-    :class:`~cyclecorr.utils.ConfigValueError` naming the key, the value and Lightning's reason.
+    :class:`~cyclecorr.conf.ConfigValueError` naming the key, the value and Lightning's reason.
     """
     from lightning.fabric.utilities.exceptions import MisconfigurationException
 
@@ -232,7 +233,7 @@ def resolve_resume(out: Path, resume: str | None) -> tuple[Path | None, int]:
 
 
 def check_validation_folder(conf: dict[str, Any]) -> None:
-    """:class:`~cyclecorr.utils.ConfigValueError` (key ``validation.root``) when the validation
+    """:class:`~cyclecorr.conf.ConfigValueError` (key ``validation.root``) when the validation
     folder is the training folder, lies inside it or holds it: its images would be trained on and
     then scored as held out."""
     val, data = conf["validation"]["root"], conf["data"]["root"]

@@ -38,6 +38,7 @@ import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback
 
+from cyclecorr.files import atomic_write_text
 from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
 from cyclecorr.models import save_model
 from cyclecorr.ops.correspondence import argmax_match, pixel_to_cell, sample_descriptors
@@ -51,7 +52,6 @@ from cyclecorr.train.selection import (  # noqa: F401 - the score names are re-e
     PointScores,
     decide,
 )
-from cyclecorr.utils import atomic_write_text
 
 log = logging.getLogger("cyclecorr.train")
 

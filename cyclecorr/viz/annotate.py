@@ -177,8 +177,8 @@ def _coco_problem(data: Any) -> str | None:
 
 
 def write_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically (``cyclecorr.utils.atomic_write_text``)."""
-    from cyclecorr.utils import atomic_write_text
+    """Write ``text`` to ``path`` atomically (``cyclecorr.files.atomic_write_text``)."""
+    from cyclecorr.files import atomic_write_text
 
     atomic_write_text(path, text)
 

@@ -11,7 +11,8 @@ import pytest
 import torch
 from test_hostile_inputs import one_error
 
-from cyclecorr.utils import check_range, in_range, load_yaml
+from cyclecorr.checks import check_range, in_range
+from cyclecorr.conf import load_yaml
 
 
 # ----------------------------------------------------------------------- the range helper

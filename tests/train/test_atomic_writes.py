@@ -10,13 +10,13 @@ import pytest
 import torch
 
 import cyclecorr
-from cyclecorr import utils
+from cyclecorr import files
+from cyclecorr.files import atomic_path, atomic_write_bytes, atomic_write_text, partial_path
 from cyclecorr.models import create_model, save_model
 from cyclecorr.train.callbacks import RunFolderCheckpointIO
 from cyclecorr.train.pairing import write_neighbours
 from cyclecorr.train.resume import remove_partial_files
 from cyclecorr.train.validation import unvalidated_summary, write_split, write_summary
-from cyclecorr.utils import atomic_path, atomic_write_bytes, atomic_write_text, partial_path
 
 
 def test_atomic_write_replaces_whole_and_cleans_up_on_error(tmp_path):
@@ -39,7 +39,7 @@ def test_a_kill_mid_write_leaves_nothing_after_the_next_start(tmp_path, monkeypa
     (out / "checkpoints").mkdir(parents=True)
     (out / "validation").mkdir()
     left: list[tuple[Path, Path]] = []
-    monkeypatch.setattr(utils.os, "replace", lambda src, dst: left.append((Path(src), Path(dst))))
+    monkeypatch.setattr(files.os, "replace", lambda src, dst: left.append((Path(src), Path(dst))))
 
     net = create_model("timm:mobilenetv3_small_050", dim=8, pretrained=False)
     write_split(out / "split.json", ["a.png"], ["b.png"], 0, "photos")
@@ -63,7 +63,7 @@ def test_a_kill_mid_write_leaves_nothing_after_the_next_start(tmp_path, monkeypa
 
 def test_the_temporary_name_rule_lives_in_one_place():
     package = Path(cyclecorr.__file__).parent
-    others = [p for p in package.rglob("*.py") if p.name != "utils.py" or p.parent != package]
+    others = [p for p in package.rglob("*.py") if p.name != "files.py" or p.parent != package]
     offenders = [str(p.relative_to(package)) for p in others
                  if re.search(r"""\.tmp["']|mkstemp|NamedTemporaryFile""", p.read_text())]
     assert not offenders, offenders

@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from cyclecorr.cli import main
+from cyclecorr.conf import ConfigValueError, load_yaml, merge_conf
 from cyclecorr.train.config import CONF_TYPES, DEFAULT_CONF, build_config, load_preset, parse_override
-from cyclecorr.utils import ConfigValueError, load_yaml, merge_conf
 
 
 def test_exponent_floats_are_floats_in_files_and_overrides(tmp_path):

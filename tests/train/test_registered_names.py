@@ -11,12 +11,13 @@ import pytest
 
 from cyclecorr.cli import main
 from cyclecorr.commands import train as train_command
+from cyclecorr.conf import ConfigValueError
 from cyclecorr.losses import LOSSES, IdenticalViewLoss, create_loss, needs_correspondences
+from cyclecorr.names import UnknownNameError
 from cyclecorr.train.config import build_config, parse_override
 from cyclecorr.train.datasets import DATA_KINDS, DataKind, build_dataset
 from cyclecorr.train.module import loss_conf
 from cyclecorr.train.run import check_loss_matches_data
-from cyclecorr.utils import ConfigValueError, UnknownNameError
 
 
 class ScaledIdenticalLoss(IdenticalViewLoss):

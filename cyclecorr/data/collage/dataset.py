@@ -12,13 +12,14 @@ import numpy as np
 import torch
 import torch.utils.data
 
+from cyclecorr.cache import LRUCache
+from cyclecorr.conf import merge_conf
 from cyclecorr.data.collage.conf import default_conf
 from cyclecorr.data.collage.scene import Collage, compose
 from cyclecorr.data.collage.sources import ObjectCrop, crops_from_arrays, load_crops, shrink_crop
 from cyclecorr.data.images import ImageReadError, apply_resize, find_images, load_image, plan_resize
 from cyclecorr.geometry.homography import inside_image_np, transform_points_np
 from cyclecorr.geometry.warp import sample_map, similarity_matrix
-from cyclecorr.utils import LRUCache, merge_conf
 
 
 class CollageDataset(torch.utils.data.Dataset):

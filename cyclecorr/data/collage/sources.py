@@ -15,10 +15,10 @@ from typing import Any
 import cv2
 import numpy as np
 
+from cyclecorr.conf import merge_conf
 from cyclecorr.data import sim_layout
 from cyclecorr.data.collage.conf import default_conf
 from cyclecorr.data.images import find_images, load_image, match_masks, read_raw
-from cyclecorr.utils import merge_conf
 
 
 @dataclass

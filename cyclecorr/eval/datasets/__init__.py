@@ -10,7 +10,7 @@ import importlib
 from pathlib import Path
 
 from cyclecorr.eval.datasets.base import EvalDataset, ImageReadError, ImageRecord, PairRecord, SkipLog
-from cyclecorr.utils import Registry
+from cyclecorr.names import Registry
 
 # format -> (module, class, fixed options); the classes are imported on demand
 FORMATS = Registry("dataset format")

@@ -38,6 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cyclecorr.conf import merge_conf
 from cyclecorr.eval.datasets.base import (
     EvalDataset,
     ImageRecord,
@@ -46,7 +47,6 @@ from cyclecorr.eval.datasets.base import (
     read_image_size,
 )
 from cyclecorr.geometry.homography import inside_image_np
-from cyclecorr.utils import merge_conf
 
 IDENTITY_KEYS = ("track_id", "instance_id")
 log = logging.getLogger(__name__)

@@ -23,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cyclecorr.conf import merge_conf
 from cyclecorr.data.images import long_side_size, stretch_to
 from cyclecorr.eval.datasets.base import (
     EvalDataset,
@@ -34,7 +35,6 @@ from cyclecorr.eval.datasets.base import (
     read_image_size,
 )
 from cyclecorr.geometry.homography import inside_image_np, scale_matrix, transform_points_np
-from cyclecorr.utils import merge_conf
 
 LAYOUTS = ("hpatches", "oxford")
 IMAGE_SUFFIXES = (".ppm", ".png", ".jpg", ".jpeg", ".pgm", ".bmp", ".tif", ".tiff")

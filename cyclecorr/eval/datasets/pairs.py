@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from cyclecorr.conf import merge_conf
 from cyclecorr.data.pairs import CorrespondenceFormatError, read_correspondences, read_pair_index
 from cyclecorr.eval.datasets.base import (
     EvalDataset,
@@ -21,7 +22,6 @@ from cyclecorr.eval.datasets.base import (
     read_image_size,
 )
 from cyclecorr.geometry.homography import inside_image_np
-from cyclecorr.utils import merge_conf
 
 INDEX_NAMES = ("pairs.txt", "index.txt")
 

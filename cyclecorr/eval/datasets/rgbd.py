@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from cyclecorr.cache import LRUCache
+from cyclecorr.conf import merge_conf
 from cyclecorr.data.rgbd import RGBDFolder, RGBDFrameError, pair_correspondences
 from cyclecorr.eval.datasets.base import EvalDataset, ImageRecord, PairRecord
-from cyclecorr.utils import LRUCache, merge_conf
 
 __all__ = ["RGBDPairs", "RGBDPairRecord"]
 
