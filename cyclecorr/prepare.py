@@ -275,8 +275,30 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
         raise FileNotFoundError(f"input not found: {source}")
     start = time.time()
     stride = int(conf["stride"])
+    kind, fps, reported, frames, seen = _open_input(source, stride)
+    indices, sources, values, errors, dims = _sharpness_pass(source, kind, frames)
+    frames_read = _frames_read(source, kind, reported, seen, say)
+    size_counts, labels, thresholds, blurry = _blur_test(source, kind, stride, indices, values, dims, conf, say)
+    summary = _write_output(
+        out, conf, lambda tmp: _select_and_write(source, kind, frames, indices, sources, values, thresholds,
+                                                 blurry, errors, conf, tmp, say, labels),
+        {"input": str(source), "kind": kind, "fps": fps, "frames_reported": reported, "frames_read": frames_read,
+         "settings": {k: v for k, v in conf.items() if k != "overwrite"},
+         "sizes": dict(sorted(size_counts.items(), key=lambda kv: -kv[1])),
+         "sharpness": {q: round(float(np.nanpercentile(values, p)), 2)
+                       for q, p in (("p10", 10), ("median", 50), ("p90", 90))}},
+        start,
+    )
+    _report_summary(summary, out, say)
+    return summary
+
+
+def _open_input(source: Path, stride: int) -> tuple[str, float, int, Callable, dict[str, int]]:
+    """``(kind, fps, frames reported, frames(decode), seen)`` of a video or an image folder / list:
+    ``frames(decode)`` streams the candidates (each pass decodes anew), ``seen["frames"]`` counts the
+    frames a video pass actually read. ``ValueError`` for a video OpenCV cannot open."""
+    seen: dict[str, int] = {}
     if _is_video(source):
-        kind, paths = "video", []
         cap = cv2.VideoCapture(str(source))
         opened = cap.isOpened()
         fps = float(cap.get(cv2.CAP_PROP_FPS) or 0.0) if opened else 0.0
@@ -285,19 +307,22 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
         if not opened:
             raise ValueError(f"{source}: cannot open video ({VIDEO_HINT})")
 
-        seen: dict[str, int] = {}
-
         def frames(decode):
             return _video_frames(source, stride, decode, seen)
-    else:
-        kind, fps = "folder", 0.0
-        paths = find_images(source)
-        reported = len(paths)
 
-        def frames(decode):
-            return _folder_frames(paths, source, stride, decode)
+        return "video", fps, reported, frames, seen
+    paths = find_images(source)
 
-    # pass 1: sharpness of every candidate
+    def frames(decode):
+        return _folder_frames(paths, source, stride, decode)
+
+    return "folder", 0.0, len(paths), frames, seen
+
+
+def _sharpness_pass(source: Path, kind: str, frames: Callable) -> tuple[list, list, np.ndarray, dict, list]:
+    """Pass 1: ``(indices, sources, sharpness values, errors, dims)`` of every candidate (NaN and
+    an error for an unreadable one, ``dims`` as ``"WxH"`` or ``None``). ``ValueError`` when there
+    are no candidates or none could be read."""
     indices, sources, sharp, errors, dims = [], [], [], {}, []
     for fr in frames(lambda _i: True):
         indices.append(fr.index)
@@ -316,11 +341,24 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
     if not np.isfinite(values).any():
         raise ValueError(f"{source}: none of the {len(indices)} images could be read "
                          f"(first: {sources[0]}: {errors[indices[0]]})")
+    return indices, sources, values, errors, dims
+
+
+def _frames_read(source: Path, kind: str, reported: int, seen: dict[str, int], say: Callable[[str], None]) -> int:
+    """The frames pass 1 read; a warning when a video ends before the count its header announces."""
     frames_read = seen.get("frames", reported) if kind == "video" else reported
     if kind == "video" and 0 < frames_read < reported:
         say(f"warning: {source}: the video ends after {frames_read} of the {reported} frames its header "
             f"announces (truncated or damaged?); {reported - frames_read} frames are missing, prepared from the "
             f"{frames_read} read")
+    return frames_read
+
+
+def _blur_test(source: Path, kind: str, stride: int, indices: list, values: np.ndarray, dims: list,
+               conf: dict[str, Any], say: Callable[[str], None]) -> tuple[Counter, np.ndarray, np.ndarray, np.ndarray]:
+    """``(size counts, size labels, thresholds, blurry)``: each frame's blur threshold among frames
+    of its own size (unreadable ones count as the main size). ``ValueError`` when every readable
+    frame is blurry; then says what was found."""
     size_counts = Counter(d for d in dims if d is not None)
     main = main_size(size_counts) if size_counts else None
     labels = np.array([d if d is not None else main for d in dims], dtype=object)
@@ -338,18 +376,20 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
         say(f"{source}: frames of {len(size_counts)} different sizes: {format_sizes(size_counts)}; "
             "the blur test compares each frame with frames of its own size, the camera test uses "
             f"the {main} frames only")
+    return size_counts, labels, thresholds, blurry
 
+
+def _write_output(out: Path, conf: dict[str, Any], select_and_write: Callable[[Path], dict[str, Any]],
+                  details: dict[str, Any], start: float) -> dict[str, Any]:
+    """Pass 2 into a hidden temporary folder beside ``out``: ``select_and_write(tmp)`` gives the
+    summary, ``details`` and the time taken are added, ``prepare.json`` is written last, then the
+    folder replaces ``out``. Any failure removes the temporary folder."""
     target = out.resolve()  # "." or "dir/.." must still give a sibling temporary folder
     tmp = _prepare_output(target, conf["overwrite"])
     try:
-        summary = _select_and_write(source, kind, frames, indices, sources, values, thresholds, blurry,
-                                    errors, conf, tmp, say, labels)
+        summary = select_and_write(tmp)
         summary.update({
-            "input": str(source), "kind": kind, "fps": fps, "frames_reported": reported, "frames_read": frames_read,
-            "settings": {k: v for k, v in conf.items() if k != "overwrite"},
-            "sizes": dict(sorted(size_counts.items(), key=lambda kv: -kv[1])),
-            "sharpness": {q: round(float(np.nanpercentile(values, p)), 2)
-                          for q, p in (("p10", 10), ("median", 50), ("p90", 90))},
+            **details,
             "seconds": round(time.time() - start, 2),
             "complete": True,
         })
@@ -364,6 +404,11 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    return summary
+
+
+def _report_summary(summary: dict[str, Any], out: Path, say: Callable[[str], None]) -> None:
+    """The closing lines: counts, the camera test, the masks decision, recording advice, empty masks."""
     c = summary["counts"]
     say(f"kept {c['kept']} of {c['candidates']} frames (blurry {c['blurry']}, duplicate {c['duplicate']}, "
         f"unreadable {c['unreadable']}, after max-frames {c['after_max_frames']}) -> {out / 'images'}")
@@ -381,7 +426,6 @@ def prepare(source: str | Path, out: str | Path, conf: dict[str, Any] | None = N
         empty = summary["empty_masks"]
         shown = ", ".join(empty[:10]) + (f" and {len(empty) - 10} more" if len(empty) > 10 else "")
         say(f"masks: {len(empty)} of {summary['num_images']} masks are empty (no foreground pixel): {shown}")
-    return summary
 
 
 def recording_advice(summary: dict[str, Any]) -> list[str]:
