@@ -135,7 +135,7 @@ def main() -> None:
     import torch
 
     from cyclecorr.api import DescriptorModel
-    from cyclecorr.sim.writers import generate_benchmark
+    from cyclecorr.sim.writers.benchmark import generate_benchmark
 
     torch.set_num_threads(1)
     out = Path(args.out)

@@ -163,7 +163,7 @@ def simulate(conf: dict[str, Any], console: Console) -> dict[str, Any]:
     """
     from cyclecorr.data import sim_layout
     from cyclecorr.sim import generate_paper
-    from cyclecorr.sim.writers import PAPER_VAL, paper_assets
+    from cyclecorr.sim.writers.paper import PAPER_VAL, paper_assets
 
     s, seed = conf["sim"], conf["seed"]
     cache = Path(conf["cache"]) if conf["cache"] else default_cache()

@@ -11,7 +11,7 @@ from cyclecorr.sim.assets import builtin_assets, load_obj  # noqa: E402
 from cyclecorr.sim.keypoints import OCCLUDED, OUTSIDE, VISIBLE, boundary_distance, mesh_keypoints, visibility  # noqa: E402
 from cyclecorr.sim.render import backproject, project  # noqa: E402
 from cyclecorr.sim.scene import TabletopSim, quat_to_matrix  # noqa: E402
-from cyclecorr.sim.writers import KeypointBank, annotate_view  # noqa: E402
+from cyclecorr.sim.writers.benchmark import KeypointBank, annotate_view  # noqa: E402
 
 H, W = 96, 128
 CONF = {"height": H, "width": W, "num_objects": (4, 4), "num_distractors": (0, 0), "camera_distance": (0.4, 0.5)}

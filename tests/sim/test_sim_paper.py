@@ -13,7 +13,7 @@ pytest.importorskip("pybullet")
 
 from cyclecorr.sim.assets import builtin_assets  # noqa: E402
 from cyclecorr.sim.scene import TabletopSim  # noqa: E402
-from cyclecorr.sim.writers import PAPER_TRAIN_CONF, generate_paper, paper_assets  # noqa: E402
+from cyclecorr.sim.writers.paper import PAPER_TRAIN_CONF, generate_paper, paper_assets  # noqa: E402
 
 H, W = 120, 160
 SMALL = {"height": H, "width": W}
@@ -124,14 +124,15 @@ def test_cli_paper_mode_refuses_scene_flags(tmp_path):
 
 
 def _geometry(num: int = 2):
-    from cyclecorr.sim.writers import PAPER_HEIGHT, unordered_frames
+    from cyclecorr.sim.writers.paper import PAPER_HEIGHT
+    from cyclecorr.sim.writers.unordered import unordered_frames
 
     frames = unordered_frames(num, 5, _twelve(), {**PAPER_TRAIN_CONF, **SMALL}, top_down=True, top_down_height=PAPER_HEIGHT)
     return [(cam, frame, poses) for _, cam, frame, poses in frames]
 
 
 def test_object_correspondences_of_a_frame_with_itself_are_the_identity():
-    from cyclecorr.sim.writers import object_correspondences
+    from cyclecorr.sim.writers.paper import object_correspondences
 
     (g,) = _geometry(1)
     corr = object_correspondences(g, g, 300, np.random.default_rng(0))
@@ -143,7 +144,7 @@ def test_object_correspondences_of_a_frame_with_itself_are_the_identity():
 def test_object_correspondences_follow_each_object():
     """B's rendered surface at each predicted pixel, moved back with the object, is A's point."""
     from cyclecorr.sim.render import backproject
-    from cyclecorr.sim.writers import object_correspondences
+    from cyclecorr.sim.writers.paper import object_correspondences
 
     a, b = _geometry(2)
     corr = object_correspondences(a, b, 400, np.random.default_rng(1))
@@ -183,7 +184,7 @@ def test_paper_pairs_are_a_correspondence_training_set(paper):
 def test_paper_pairs_refuse_frames_of_another_seed(paper, tmp_path):
     import shutil
 
-    from cyclecorr.sim.writers import write_paper_pairs
+    from cyclecorr.sim.writers.paper import write_paper_pairs
 
     out, _ = paper
     shutil.copytree(out / "train", tmp_path / "train")
