@@ -2,7 +2,7 @@
 
 Training, evaluation, ``prepare``, the collage sources and the foreground tools decode image and
 mask files through this module (elsewhere only file headers are read: ``data/folder.py``'s
-16-bit and size checks, ``data/rgbd.py``; the simulator loads its own texture files with PIL), and
+16-bit and size checks, ``data/rgbd/``; the simulator loads its own texture files with PIL), and
 arrays become image values here by one rule (:func:`image_to_float`):
 
 * :func:`load_image` reads any common file (grayscale, palette, RGBA, 16-bit, CMYK, EXIF-rotated)
