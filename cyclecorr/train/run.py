@@ -325,31 +325,57 @@ def train(
     if dataset is None:
         check_loss_matches_data(conf)
     check_option_combinations(conf)
-    t = conf["trainer"]
     out = Path(conf["out"])
-    ckpt_dir = out / "checkpoints"
-    pl.seed_everything(t["seed"], workers=True, verbose=False)
-    remove_partial_files(out, ckpt_dir, out / "validation")
+    pl.seed_everything(conf["trainer"]["seed"], workers=True, verbose=False)
+    remove_partial_files(out, out / "checkpoints", out / "validation")
+    ckpt_path, start_step, compared = _resolve_start(conf, out, resume)
 
+    if dataset is None:
+        dataset = build_dataset(conf, images=images)
+    camera = report_camera(dataset, conf)
+    validation = build_validation(conf, dataset, out)  # holds its images out of the dataset
+    per_epoch = _batches_per_epoch(conf, dataset)
+    loader = _training_loader(conf, dataset, per_epoch, start_step)
+    module = _start_module(conf, dataset, ckpt_path, compared)
+    _set_retrieval_candidates(conf, dataset, module, out, resuming=ckpt_path is not None)
+    _write_run_files(conf, out, camera)
+
+    callbacks = _callbacks(conf, out, dataset, validation, extra_callbacks)
+    trainer = _make_trainer(conf, out, per_epoch, callbacks)
+    _fit(trainer, module, loader, ckpt_path, start_step)
+    _finish_run(trainer, module, validation, out)
+    return out / "model.safetensors"
+
+
+def _resolve_start(conf: dict[str, Any], out: Path, resume: str | None) -> tuple[Path | None, int, bool]:
+    """The checkpoint to resume from (or ``None``), its step, and whether :func:`check_run_start`
+    already compared it with this run; ``ValueError`` when it is at or past ``trainer.max_steps``
+    (nothing to train)."""
     ckpt_path, start_step = resolve_resume(out, resume)
     compared = check_run_start(conf, ckpt_path, fresh=not resume)
-    max_steps = int(t["max_steps"])
+    max_steps = int(conf["trainer"]["max_steps"])
     if ckpt_path is not None and max_steps >= 0 and start_step >= max_steps:
         raise ValueError(
             f"{out} is at step {start_step} ({ckpt_path.name}), "
             + ("already finished" if start_step == max_steps else f"past the requested {max_steps} steps")
             + ": nothing to train (a larger --steps continues it; another --out or --resume none starts anew)"
         )
+    return ckpt_path, start_step, compared
 
-    if dataset is None:
-        dataset = build_dataset(conf, images=images)
-    camera = report_camera(dataset, conf)
-    validation = build_validation(conf, dataset, out)  # holds its images out of the dataset
-    per_epoch = min(int(t["batches_per_epoch"]), len(dataset) // int(t["batch_size"]))
-    # The data of step k depend on (seed, k) only: a resumed run picks up the epoch's order where it stopped.
+
+def _batches_per_epoch(conf: dict[str, Any], dataset) -> int:
+    """``trainer.batches_per_epoch``, or fewer when the dataset holds fewer full batches."""
+    t = conf["trainer"]
+    return min(int(t["batches_per_epoch"]), len(dataset) // int(t["batch_size"]))
+
+
+def _training_loader(conf: dict[str, Any], dataset, per_epoch: int, start_step: int) -> torch.utils.data.DataLoader:
+    """The training loader: the data of step k depend on (seed, k) only, so a resumed run picks up
+    the epoch's order where it stopped."""
+    t = conf["trainer"]
     sampler = StepSampler(len(dataset), t["seed"], epoch=start_step // max(per_epoch, 1),
                           skip=(start_step % max(per_epoch, 1)) * int(t["batch_size"]))
-    loader = torch.utils.data.DataLoader(
+    return torch.utils.data.DataLoader(
         dataset,
         batch_size=t["batch_size"],
         sampler=sampler,
@@ -357,6 +383,13 @@ def train(
         drop_last=True,
         persistent_workers=conf["data"]["num_workers"] > 0,
     )
+
+
+def _start_module(conf: dict[str, Any], dataset, ckpt_path: Path | None, compared: bool) -> DescriptorTrainer:
+    """The Lightning module with its start weights: checked against the checkpoint it resumes from
+    (unless :func:`check_run_start` did), else from ``init`` or an initialised head, and with the
+    frozen copies (the anchor's start network, the teacher) set to those start weights."""
+    t = conf["trainer"]
     module = DescriptorTrainer(conf)
     if ckpt_path is not None and not compared:
         check_checkpoint_tensors(module, ckpt_path)
@@ -370,22 +403,37 @@ def train(
         # The anchor's start network and the teacher begin as the start weights, final only now
         # (PCA head, --init); a resumed run loads both from its checkpoint.
         module.reset_frozen_copies()
+    return module
+
+
+def _set_retrieval_candidates(conf: dict[str, Any], dataset, module: DescriptorTrainer, out: Path,
+                              resuming: bool) -> None:
+    """With ``pairing.mode: retrieval``, give the dataset each image's B candidates (after the
+    validation split, so held-out images are never candidates, and after the start weights)."""
     pairing = conf.get("pairing") or {"mode": "random"}
     if pairing["mode"] == "retrieval":
         if not hasattr(dataset, "set_candidates"):
             raise ValueError(f"pairing.mode retrieval needs an unordered image dataset, not a {type(dataset).__name__}")
-        # After the validation split (held-out images are never candidates) and the start weights.
         dataset.set_candidates(retrieval_candidates(module.model, dataset.paths, int(pairing["k"]),
-                                                    tuple(conf["data"]["size"]), out, resuming=ckpt_path is not None))
+                                                    tuple(conf["data"]["size"]), out, resuming=resuming))
 
+
+def _write_run_files(conf: dict[str, Any], out: Path, camera: dict[str, Any] | None) -> None:
+    """``config.yaml`` and (for unordered image sets) ``camera.json`` in the run folder."""
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "config.yaml", yaml.safe_dump(conf, sort_keys=False))
     if camera is not None:
         atomic_write_text(out / "camera.json", json.dumps(camera, indent=2))
 
+
+def _callbacks(conf: dict[str, Any], out: Path, dataset, validation: Callback | None,
+               extra_callbacks: list[Callback] | None) -> list[Callback]:
+    """Validation first (when there is one), the checkpoints, the model export, the skipped-image
+    count, the progress bar (when asked for), then ``extra_callbacks``."""
+    t = conf["trainer"]
     callbacks: list[Callback] = [
         CheckedCheckpoint(
-            dirpath=ckpt_dir,
+            dirpath=out / "checkpoints",
             filename="{step}",
             every_n_train_steps=t["checkpoint_every"],
             save_last=True,
@@ -399,8 +447,15 @@ def train(
     if t["progress_bar"]:
         callbacks.append(StepsProgressBar(refresh_rate=max(1, t["log_every"])))
     callbacks += extra_callbacks or []
-    # --steps sets the length, whatever the epochs (a finished run given more steps goes on).
-    trainer = pl.Trainer(
+    return callbacks
+
+
+def _make_trainer(conf: dict[str, Any], out: Path, per_epoch: int, callbacks: list[Callback]) -> pl.Trainer:
+    """The Lightning trainer: ``--steps`` sets the length, whatever the epochs (a finished run
+    given more steps goes on); TensorBoard and CSV logs in the run folder."""
+    t = conf["trainer"]
+    max_steps = int(t["max_steps"])
+    return pl.Trainer(
         default_root_dir=out,
         max_epochs=-1 if max_steps > 0 else t["epochs"],
         max_steps=max_steps,
@@ -418,6 +473,10 @@ def train(
         enable_model_summary=False,
         plugins=[RunFolderCheckpointIO()],
     )
+
+
+def _fit(trainer: pl.Trainer, module: DescriptorTrainer, loader, ckpt_path: Path | None, start_step: int) -> None:
+    """``trainer.fit`` (from ``ckpt_path`` when resuming), without the warnings that do not apply."""
     if ckpt_path is not None:
         log.info("resuming from %s (step %d)", ckpt_path, start_step)
     with warnings.catch_warnings():
@@ -426,6 +485,12 @@ def train(
         if module.frozen_copies():  # the anchor's and the teacher's copies stay in eval mode on purpose
             warnings.filterwarnings("ignore", message=".*module\\(s\\) in eval mode.*")
         trainer.fit(module, loader, ckpt_path=ckpt_path, weights_only=True)
+
+
+def _finish_run(trainer: pl.Trainer, module: DescriptorTrainer, validation, out: Path) -> None:
+    """After fitting: the validation summary of a 0-step run, the end checkpoint, the skipped-step
+    report, the summary without validation, and ``model.safetensors`` restored if it went missing."""
+    ckpt_dir = out / "checkpoints"
     if validation is not None and validation.summary is None:  # 0 steps: the start is the model
         validation.finish(trainer, module)
     # The interval checkpoints miss the final steps: save the end state too (all ranks must call).
@@ -440,7 +505,6 @@ def train(
         log.info(summary["sentence"])
     if trainer.is_global_zero and not (out / "model.safetensors").is_file():
         restore_missing_model(out)
-    return out / "model.safetensors"
 
 
 def restore_missing_model(out: Path) -> Path:
