@@ -1,4 +1,4 @@
-"""Data: robust image loading, unordered image folders, supervised correspondence pairs (and RGB-D, see rgbd.py)."""
+"""Data: robust image loading, unordered image folders, supervised correspondence pairs (and RGB-D, see rgbd/)."""
 
 from cyclecorr.data.folder import UnorderedImageDataset, read_pair_list
 from cyclecorr.data.images import (

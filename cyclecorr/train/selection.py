@@ -21,7 +21,7 @@ import numpy as np
 
 from cyclecorr.eval.metrics import paired_difference
 
-# The names validation.score takes (cyclecorr/train/validation.py computes the scores).
+# The names validation.score takes (cyclecorr/train/validation/ computes the scores).
 LABEL_FREE_SCORES = ("cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg", "identical_fg")
 LABELLED_SCORES = ("pck@10", "auc")
 # What ``validation.score: auto`` selects by, as measured (benchmarks/README.md, "Validation
