@@ -20,10 +20,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from cyclecorr.checks import check_output_dir
 from cyclecorr.demo.conf import DemoError
 from cyclecorr.losses import needs_correspondences, uses_image_b
 from cyclecorr.ops.correspondence import DEFAULT_TEMPERATURE
-from cyclecorr.utils import check_output_dir
 
 if TYPE_CHECKING:
     import lightning.pytorch as pl
@@ -164,7 +164,7 @@ def simulate(conf: dict[str, Any], console: Console) -> dict[str, Any]:
     """
     from cyclecorr.data import sim_layout
     from cyclecorr.sim import generate_paper
-    from cyclecorr.sim.writers import PAPER_VAL, paper_assets
+    from cyclecorr.sim.writers.paper import PAPER_VAL, paper_assets
 
     s, seed = conf["sim"], conf["seed"]
     cache = Path(conf["cache"]) if conf["cache"] else default_cache()
@@ -259,8 +259,8 @@ def training_conf(conf: dict[str, Any], loss: str, frames: Path, out: Path, init
     by their AUC. ``kind="collage"``: collage-supervised training (``loss`` ``distributional``) on
     crops of ``frames`` cut out by the recipe's masks (``train.steps_collage`` steps).
     """
+    from cyclecorr.conf import nested, parse_override
     from cyclecorr.train.config import build_config, check_value
-    from cyclecorr.utils import nested, parse_override
 
     demo_train = conf["train"]
     check_value("loss.name", loss)  # a registered loss (the configuration's own check and message)
