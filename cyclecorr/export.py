@@ -25,6 +25,8 @@ from typing import Any
 import torch
 import torch.nn as nn
 
+from cyclecorr.models.modes import eval_mode
+
 EXPORT_FORMAT = "cyclecorr-descriptor-export"
 INPUT_NAME = "images"
 OUTPUT_NAME = "descriptors"
@@ -169,11 +171,8 @@ def onnx_max_abs_diff(model: nn.Module, path: str | Path, images: torch.Tensor, 
     except ImportError as e:
         raise RuntimeError("onnx_max_abs_diff needs onnxruntime: pip install onnxruntime") from e
     session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    was_training = model.training
-    model.eval()
-    with torch.no_grad():
+    with eval_mode(model), torch.no_grad():
         expected = model.describe(images, upsample=upsample).float().cpu().numpy()
-    model.train(was_training)
     got = session.run(None, {INPUT_NAME: images.float().cpu().numpy()})[0]
     if got.shape != expected.shape:
         raise ValueError(f"{path}: ONNX output shape {got.shape} differs from PyTorch's {expected.shape}")
@@ -183,14 +182,11 @@ def onnx_max_abs_diff(model: nn.Module, path: str | Path, images: torch.Tensor, 
 def torchscript_max_abs_diff(model: nn.Module, path: str | Path, images: torch.Tensor, upsample: bool = False) -> float:
     """Largest absolute difference between the TorchScript file ``path`` and ``model`` on ``images``."""
     traced = torch.jit.load(str(path), map_location="cpu")
-    was_training = model.training
-    model.eval()
     # Unoptimised execution: the profiling executor would re-specialise the graph for every new
     # size (slow on CPU); the traced graph itself is what is checked.
-    with torch.no_grad(), torch.jit.optimized_execution(False):
+    with eval_mode(model), torch.no_grad(), torch.jit.optimized_execution(False):
         expected = model.describe(images, upsample=upsample).float().cpu()
         got = traced(images.float().cpu()).float()
-    model.train(was_training)
     if got.shape != expected.shape:
         raise ValueError(f"{path}: TorchScript output shape {tuple(got.shape)} differs from PyTorch's {tuple(expected.shape)}")
     return float((got - expected).abs().max())

@@ -15,6 +15,8 @@ from collections.abc import Iterable
 import torch
 import torch.nn as nn
 
+from cyclecorr.models.modes import eval_mode
+
 # model.head_init: random (as built) or pca (pca_init_head on the first training batches)
 HEAD_INITS = ("random", "pca")
 
@@ -40,17 +42,15 @@ def pca_init_head(
     if not isinstance(head, nn.Conv2d) or head.kernel_size != (1, 1):
         raise ValueError("pca_init_head: needs a single 1x1 convolution head (head.hidden_dim = 0)")
     dim, channels = head.out_channels, head.in_channels
-    was_training = net.training
-    net.eval()  # BatchNorm statistics must not move
     device = head.weight.device
     generator = torch.Generator().manual_seed(seed)
     chunks, total = [], 0
-    for batch in images:
-        feats = net.backbone(batch.to(device)).float()  # (B, C, h, w)
-        flat = feats.permute(0, 2, 3, 1).reshape(-1, channels).cpu()
-        chunks.append(flat)
-        total += len(flat)
-    net.train(was_training)
+    with eval_mode(net):  # BatchNorm statistics must not move
+        for batch in images:
+            feats = net.backbone(batch.to(device)).float()  # (B, C, h, w)
+            flat = feats.permute(0, 2, 3, 1).reshape(-1, channels).cpu()
+            chunks.append(flat)
+            total += len(flat)
     if not chunks:
         raise ValueError("pca_init_head: no images")
     x = torch.cat(chunks).double()

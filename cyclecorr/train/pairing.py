@@ -27,6 +27,7 @@ from typing import Any
 import torch
 
 from cyclecorr.files import atomic_write_text
+from cyclecorr.models.modes import eval_mode
 
 log = logging.getLogger("cyclecorr.train")
 
@@ -39,13 +40,11 @@ def global_descriptors(model: torch.nn.Module, paths: Sequence[str | os.PathLike
     """``(V, D)`` float32 unit global descriptors of the images at ``paths`` (CPU).
 
     Each image is resized to cover ``size`` ``(H, W)`` and centre-cropped (the same every time),
-    described by ``model`` in eval mode (its mode is restored), its ``(D, h, w)`` unit map
+    described by ``model`` in eval mode (each layer's mode restored), its ``(D, h, w)`` unit map
     averaged over the cells and normalised. An unreadable image gets a row of NaN."""
     from cyclecorr.data.images import ImageReadError, apply_resize, load_image, plan_resize, to_tensor
 
     device = next(model.parameters()).device
-    was_training = model.training
-    model.eval()
     rows: list[torch.Tensor | None] = []
     pending: list[tuple[int, torch.Tensor]] = []
 
@@ -59,7 +58,7 @@ def global_descriptors(model: torch.nn.Module, paths: Sequence[str | os.PathLike
             rows[index] = row
         pending.clear()
 
-    try:
+    with eval_mode(model):  # each layer's mode restored (frozen BatchNorm stays frozen)
         for index, path in enumerate(paths):
             rows.append(None)
             try:
@@ -72,8 +71,6 @@ def global_descriptors(model: torch.nn.Module, paths: Sequence[str | os.PathLike
             if len(pending) == batch:
                 flush()
         flush()
-    finally:
-        model.train(was_training)
     dim = next((r.shape[0] for r in rows if r is not None), 1)
     return torch.stack([r if r is not None else torch.full((dim,), math.nan) for r in rows])
 

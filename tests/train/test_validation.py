@@ -470,3 +470,19 @@ def test_labelled_images_are_never_pasted_into_collages(photo_set, tmp_path):
     assert dataset[0]["valid"].any()  # still draws items (the object index was rebuilt)
     split = json.loads((tmp_path / "run" / "split.json").read_text())
     assert {Path(p).name for p in split["annotated"]} == set(labelled)
+
+
+def test_validation_keeps_frozen_batchnorm_frozen(photo_set, tmp_path):
+    """model.freeze_batchnorm with a validation after every step: the BatchNorm statistics of the
+    last model are the start's (a validation that restored the network with ``train()`` would put
+    the BatchNorm layers back in training mode, and the next steps would move their statistics)."""
+    from safetensors.torch import load_file
+
+    conf = conf_for(photo_set, tmp_path / "run", "trainer.max_steps=3", "validation.every=1",
+                    "validation.save_models=true", "model.freeze_batchnorm=true", "model.head_init=pca")
+    train(conf, resume=None)
+    start = load_file(tmp_path / "run" / "validation" / "step=0.safetensors")
+    last = load_file(tmp_path / "run" / "last.safetensors")
+    stats = [k for k in start if k.endswith(("running_mean", "running_var"))]
+    assert stats and all(torch.equal(start[k], last[k]) for k in stats)
+    assert any(not torch.equal(start[k], last[k]) for k in start if k.endswith("weight"))  # it did train

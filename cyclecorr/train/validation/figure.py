@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from cyclecorr.models.modes import eval_mode
 from cyclecorr.ops.correspondence import sample_descriptors
 
 
@@ -27,14 +28,10 @@ def heatmap_figure(model: torch.nn.Module, dataset, resize: int | None):
     src, tgt = src_r, tgt_r
     point = (torch.as_tensor(pair.points_source[:1], dtype=torch.float32) + 0.5) * scale - 0.5
     truth = (np.asarray(pair.points_target[0]) + 0.5) * tscale - 0.5
-    was_training = model.training
-    model.eval()
-    try:
+    with eval_mode(model):  # frozen BatchNorm stays frozen after it
         with torch.no_grad():
             desc_s = model.describe(to_tensor(src)[None], upsample=True)
             desc_t = model.describe(to_tensor(tgt)[None], upsample=True)
-    finally:
-        model.train(was_training)
     q = sample_descriptors(desc_s, point[None])[0, 0]
     heat = torch.einsum("d,dhw->hw", q, F.normalize(desc_t[0], dim=0)).numpy()
     pred = np.unravel_index(np.argmax(heat), heat.shape)

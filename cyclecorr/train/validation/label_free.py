@@ -9,6 +9,7 @@ from typing import Any
 import torch
 
 from cyclecorr.geometry.augment import PairAugmentation, sample_keypoints
+from cyclecorr.models.modes import eval_mode
 from cyclecorr.ops.correspondence import argmax_match, pixel_to_cell, sample_descriptors
 from cyclecorr.train.selection import PointScores
 
@@ -64,16 +65,12 @@ def describe_batches(model: torch.nn.Module, images: torch.Tensor, batch: int = 
 @torch.no_grad()
 def label_free_points(model: torch.nn.Module, triplets: Triplets, radius: float) -> dict[str, PointScores]:
     """Per-point values (1 hit, 0 miss, NaN not scored) of the label-free scores of ``model`` (a
-    ``DescriptorNet``; evaluated in eval mode, its training mode restored) on ``triplets``, each
+    ``DescriptorNet``; evaluated in eval mode, each layer's mode restored) on ``triplets``, each
     point's cluster its held-out image. Keys: ``LABEL_FREE_SCORES`` that apply (the ``fg`` ones
     need masks)."""
-    was_training = model.training
-    model.eval()
-    try:
+    with eval_mode(model):  # frozen BatchNorm stays frozen after it
         desc_a = describe_batches(model, triplets.images)
         desc_ahat = describe_batches(model, triplets.augmented)
-    finally:
-        model.train(was_training)
     stride = int(getattr(model, "stride", 8))
     desc_b = desc_a[triplets.partner]
     query = sample_descriptors(desc_a, triplets.points, stride)  # V, N, D

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from cyclecorr.models.modes import eval_mode
 from cyclecorr.train.selection import LABELLED_SCORES, PointScores
 
 
@@ -31,12 +32,8 @@ def labelled_points(model: torch.nn.Module, dataset, resize: int | None) -> dict
     from cyclecorr.eval import evaluate
     from cyclecorr.eval.metrics import keypoint_table
 
-    was_training = model.training
-    model.eval()
-    try:
+    with eval_mode(model):  # frozen BatchNorm stays frozen after it
         result = evaluate(LiveDescriber(model), dataset, resize=resize, progress=False)
-    finally:
-        model.train(was_training)
     tables = [keypoint_table(np.asarray(e, dtype=np.float64), 1.0) for e in result.errors]
     clusters = np.concatenate([np.full(len(e), i) for i, e in enumerate(result.errors)] or [np.zeros(0)]).astype(np.int64)
     out = {}
