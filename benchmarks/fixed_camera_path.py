@@ -115,7 +115,8 @@ def cli(*args: str) -> None:
 def work_key(name: str, set_settings: dict[str, Any], a: argparse.Namespace) -> str:
     """The key of a set's preparation, runs and evaluations: the set (name and the settings its
     ``done.json`` records) and the training settings; ``cycle+identical`` with its meaning."""
-    settings = {"set": name, "data": set_settings, "size": list(a.size), "steps": a.steps, "every": a.every}
+    settings = {"set": name, "data": set_settings, "size": list(a.size), "steps": a.steps, "every": a.every,
+                "batchnorm": "frozen through validation"}  # earlier runs: moving statistics after a validation
     if getattr(a, "lr", None):  # only when given: the keys of runs at the preset's rate stay as they were
         settings["lr"] = a.lr
     return config_key(with_loss_semantics(settings, "cycle+identical"))
@@ -267,7 +268,8 @@ def main(argv=None) -> int:
         test_json = folder / "test" / "annotations.json"
         row: dict[str, Any] = results.get(name) or {"recipe": recipe_ran(runs["ccl"]), "recipe_line": next(
             (m for m in lines if "fixed-camera" in m and "training with" in m), None),
-            "prepare": json.loads((a.work / "prep" / name / "prepare.json").read_text())["camera"], "key": key_now}
+            "prepare": json.loads((a.work / "prep" / name / "prepare.json").read_text())["camera"], "key": key_now,
+            "batchnorm_fixed": True}
         for key, run in runs.items():
             if key in row and "written_truth" in row[key]:
                 continue
@@ -324,6 +326,7 @@ def report(results: dict[str, Any]) -> str:
             r = row[key]
             start = r["start_truth"]["pck@10"] if r["start_truth"] else float("nan")
             mark = "" if "key" in row else " (*)"  # made before the combined loss's reduction changed
+            mark += "" if row.get("batchnorm_fixed") else " (bn)"  # validation unfroze BatchNorm
             best = f"{r['best_truth']['pck@10']:.3f} ({r['best_step']})" if r["best_truth"] else "n/a"
             lines.append(f"| {name}{mark} | {'yes' if row['recipe'] else 'no'} | {row['prepare'].get('shift_cells', float('nan')):.3f} | "
                          f"{RUNS[key]} | {r['written']} | {r['written_truth']['pck@10']:.3f} | "
@@ -382,6 +385,9 @@ def report(results: dict[str, Any]) -> str:
     if any("key" not in row for row in results.values()):
         lines += ["", "(*) runs made before the combined loss weighed the paper's sums: their CCL + IV used "
                   "`loss.reduction=per_term_mean` (lambda about 0.035 in the paper's terms); IV runs are unaffected."]
+    if any(not row.get("batchnorm_fixed") for row in results.values()):
+        lines += ["", "(bn) runs made while a validation put the frozen BatchNorm layers back in training mode: "
+                  "their validated runs trained with moving statistics after the first validation after the start."]
     return "\n".join(lines)
 
 
