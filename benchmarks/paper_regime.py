@@ -204,6 +204,8 @@ def run_keys(specs, confs: dict[str, dict[str, Any]], root: Path) -> dict[str, s
             settings = with_former_key_names(settings)  # renamed keys: the runs made before are reused
             settings.pop("out", None)
             settings["trainer"].pop("max_steps", None)
+            if settings["model"].get("freeze_batchnorm"):  # earlier runs: a validation unfroze BatchNorm
+                settings["batchnorm"] = "frozen through validation"
             init = specs[name][2]
             if init is not None:
                 settings["init"] = f"run:{key(init)}:{specs[init][3]}"
