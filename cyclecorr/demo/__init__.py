@@ -16,7 +16,8 @@ query points, heatmaps, statistics, the prose, ``report.md`` and the files besid
    (``cyclecorr.train.recipe.detect_recipe``): a fixed camera gives masks computed from the frames
    (into the cache folder) and the ``fixed-camera`` preset under the demo's own settings.
 2. **Identical-view training** (``cyclecorr.train``, ``cpu`` + recipe presets, fewer steps, smaller
-   images), validated by ``fg_to_fg``; it writes the best model, the start included.
+   images), validated on labelled scenes (or, with ``sim.val_scenes=0``, by ``cycle_fg``); it
+   writes the best model, the start included.
 3. **CCL + IV training** (``cycle+identical``) from the model IV wrote (weights only, fresh
    optimizer) with the paper's loss settings (q = 0.35, variance scaling 1/(1+X), tau = 0.03).
 4. **Evaluation** (``cyclecorr.eval``) on the test set's cross-scene pairs: the ImageNet features,

@@ -41,7 +41,7 @@ default_conf: dict[str, Any] = {
         # The start that measured best without labels (benchmarks/README.md): the ImageNet features
         # reduced to 64-D by PCA, their BatchNorm statistics kept. Validation keeps the best model of
         # each run, the start included: a candidate replaces the kept model only when its paired gain
-        # clears its noise (validation.confidence); with the recipe's masks the score is fg_to_fg.
+        # clears its noise (validation.confidence); without labels, with the recipe's masks, by cycle_fg.
         "head_init": "pca",
         "freeze_batchnorm": True,
         "validations": 4,  # validations per run after the start (validation.every = steps / validations)

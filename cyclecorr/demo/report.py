@@ -327,8 +327,8 @@ def validation_lines(runs: dict[str, dict[str, Any]], results: list[EvalResult],
                "label-free scores of held-out frames are logged beside it (summary.json).")
     else:
         how = ("Each training run held out a share of its frames and scored the network without labels at the start "
-               "and during training (docs/validation.md). With the recipe's foreground masks the score is fg_to_fg "
-               "(the share of foreground points whose nearest match lands on the other image's foreground); a later "
+               "and during training (docs/validation.md). With the recipe's foreground masks the score is cycle_fg "
+               "(the share of foreground points whose cycle A -> B -> A^ closes within the validation radius); a later "
                "model replaces the kept one only when its paired gain clears a 95% interval.")
     lines = ["## Validation: what each run kept", "",
              how + " The run writes the kept model (model.safetensors), the start included, and its last step "

@@ -125,7 +125,7 @@ DEFAULT_CONF: dict[str, Any] = {
         "keypoints": None,  # COCO keypoints file: labelled validation (PCK@10, AUC) instead
         "max_pairs": 100,  # labelled pairs scored per validation
         "resize": None,  # long side for labelled validation images (None: the training size's)
-        # auto: auc with keypoints, fg_to_fg with masks, else "start" (keep the start: no label-free
+        # auto: auc with keypoints, cycle_fg with masks, else "start" (keep the start: no label-free
         # score predicted accuracy there); or a score by name: cycle | mutual | identical | fg_to_fg |
         # cycle_fg | mutual_fg | identical_fg | pck@10 | auc
         "score": "auto",

@@ -25,9 +25,11 @@ from cyclecorr.eval.metrics import paired_difference
 LABEL_FREE_SCORES = ("cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg", "identical_fg")
 LABELLED_SCORES = ("pck@10", "auc")
 # What ``validation.score: auto`` selects by, as measured (benchmarks/README.md, "Validation
-# scores"): labels when given; with foreground masks (a fixed camera) fg_to_fg, the one label-free
-# score that rose and fell with the true accuracy; otherwise no label-free score did (the
-# self-consistency scores rose while cross-scene accuracy fell), so the start is kept: "start".
+# scores" and "Label-free selection on fixed-camera runs"): labels when given; with foreground
+# masks (a fixed camera) cycle_fg, whose selection kept a model above the start on the test in every
+# fixed-camera run replayed (fg_to_fg saturates at the start); otherwise no label-free score
+# predicted accuracy (the self-consistency scores rose while cross-scene accuracy fell), so the
+# start is kept: "start".
 SELECTION_RULES = ("start",)
 SCORE_CHOICES = ("auto", *SELECTION_RULES, *LABEL_FREE_SCORES, *LABELLED_SCORES)
 

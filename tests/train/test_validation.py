@@ -216,7 +216,7 @@ def test_bad_score_names_are_errors(photo_set, tmp_path):
 
 @pytest.mark.parametrize("has_masks, labelled, expected", [
     (False, False, "start"),  # no label-free score predicted accuracy there: keep the start
-    (True, False, "fg_to_fg"),  # a fixed camera's masks: the one label-free score that did
+    (True, False, "cycle_fg"),  # a fixed camera's masks: its selection kept better models
     (False, True, "auc"),  # labels
     (True, True, "auc"),  # labels win over masks
 ])
@@ -236,7 +236,7 @@ def test_a_named_score_is_kept_when_its_data_are_there():
         choose_score(conf_for(Path("u"), Path("u"), "validation.score=identical_fg"), has_masks=False, labelled=True)
 
 
-def test_a_run_with_masks_selects_and_logs_by_fg_to_fg(photo_set, tmp_path, caplog):
+def test_a_run_with_masks_selects_and_logs_by_cycle_fg(photo_set, tmp_path, caplog):
     masks = tmp_path / "masks"
     masks.mkdir()
     for img in photo_set.glob("*.png"):
@@ -249,12 +249,12 @@ def test_a_run_with_masks_selects_and_logs_by_fg_to_fg(photo_set, tmp_path, capl
     with caplog.at_level("INFO", logger="cyclecorr.train"):
         train(conf, resume=None)
     summary = json.loads((tmp_path / "run" / "summary.json").read_text())
-    assert summary["score"] == "fg_to_fg"
-    assert summary["start"] == summary["history"][0]["fg_to_fg"]
-    assert any(r.getMessage().endswith("selecting by fg_to_fg") for r in caplog.records)
+    assert summary["score"] == "cycle_fg"
+    assert summary["start"] == summary["history"][0]["cycle_fg"]
+    assert any(r.getMessage().endswith("selecting by cycle_fg") for r in caplog.records)
     assert [h["step"] for h in summary["history"]] == [0, 2]
-    assert [float(r["val/fg_to_fg"]) for r in read_metrics(tmp_path / "run") if r.get("val/fg_to_fg")] == \
-        pytest.approx([h["fg_to_fg"] for h in summary["history"]])
+    assert [float(r["val/cycle_fg"]) for r in read_metrics(tmp_path / "run") if r.get("val/cycle_fg")] == \
+        pytest.approx([h["cycle_fg"] for h in summary["history"]])
 
 
 # -- labelled validation ------------------------------------------------------------------------

@@ -43,7 +43,7 @@ def choose_score(conf: dict[str, Any], has_masks: bool, labelled: bool) -> str:
     name = conf["validation"]["score"]
     check_value("validation.score", name)  # the configuration's own check (a dict not built by build_config)
     if name == "auto":
-        return "auc" if labelled else "fg_to_fg" if has_masks else "start"
+        return "auc" if labelled else "cycle_fg" if has_masks else "start"
     if name in LABELLED_SCORES and not labelled:
         raise ValueError(f"validation.score {name!r} needs labelled keypoints (validation.keypoints, --val-keypoints)")
     if (name.endswith("_fg") or name == "fg_to_fg") and not has_masks:
