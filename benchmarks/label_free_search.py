@@ -49,16 +49,23 @@ def held_out(run: Path, prep: Path, size: tuple[int, int], limit: int = 32):
     return load_held_out(paths, masks, size)
 
 
+# candidates whose selection is replayed (selection.decide over the checkpoints, as a run would)
+SELECT = ("fg_to_fg@8", "cycle@8", "cycle_fg@8", "identical@8", "identical_fg@8", "cycle@4", "cycle_fg@4")
+
+
 def candidate_scores(model, triplets, far, start_cells: torch.Tensor | None,
-                     temperature: float) -> tuple[dict[str, float], torch.Tensor]:
+                     temperature: float) -> tuple[dict[str, float], torch.Tensor, dict]:
     from cyclecorr.ops.correspondence import argmax_match, match_distribution, sample_descriptors
     from cyclecorr.train.validation import describe_batches, label_free_points
 
     out: dict[str, float] = {}
+    points_of = {}
     for radius in (8.0, 4.0, 2.0):
         for name, points in label_free_points(model, triplets, radius).items():
             if radius == 8.0 or name != "fg_to_fg":  # fg_to_fg does not depend on the radius
                 out[f"{name}@{radius:g}"] = points.mean
+                if f"{name}@{radius:g}" in SELECT:
+                    points_of[f"{name}@{radius:g}"] = points
     for name, points in label_free_points(model, far, 8.0).items():
         out[f"far_{name}@8"] = points.mean
     model.eval()
@@ -71,7 +78,7 @@ def candidate_scores(model, triplets, far, start_cells: torch.Tensor | None,
         out["agree_start@8"] = float(((cells - start_cells).norm(dim=-1) <= 8.0)[fg].double().mean())
     dist = match_distribution(query, desc[triplets.partner], stride, temperature)
     out["sharp_fg"] = -float(dist.var.sum(-1).clamp_min(0).sqrt()[fg].mean())
-    return out, cells
+    return out, cells, points_of
 
 
 def spearman(x, y) -> float:
@@ -87,6 +94,7 @@ def main(argv=None) -> int:
     import yaml
 
     from cyclecorr.models import load_model
+    from cyclecorr.train.selection import decide
     from cyclecorr.train.validation import Triplets, build_triplets
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -118,14 +126,19 @@ def main(argv=None) -> int:
             far = Triplets(**{**triplets.__dict__, "partner": (torch.arange(v) + v // 2) % v})
             start_cells = None
             per_step = {}
+            kept = {c: (None, None) for c in SELECT}
             for step in steps:
                 model = load_model(run / "validation" / f"step={step}.safetensors")
-                scores, cells = candidate_scores(model, triplets, far, start_cells, float(conf["loss"]["temperature"]))
+                scores, cells, points_of = candidate_scores(model, triplets, far, start_cells,
+                                                            float(conf["loss"]["temperature"]))
                 if step == 0:
                     start_cells = cells
                     scores["agree_start@8"] = 1.0
+                for c in SELECT:
+                    if decide(points_of[c], kept[c][1], 0.95).replace:
+                        kept[c] = (step, points_of[c])
                 per_step[step] = {"scores": scores, "truth": json.loads(truths[step].read_text())}
-            rows[name] = per_step
+            rows[name] = {**per_step, "kept": {c: kept[c][0] for c in SELECT}}
             a.out.mkdir(parents=True, exist_ok=True)
             cache.write_text(json.dumps({"runs": rows}, indent=1))
             print(f"{name}: {len(steps)} checkpoints", flush=True)
@@ -135,7 +148,13 @@ def main(argv=None) -> int:
     return 0
 
 
+def steps_of(run: dict) -> dict:
+    return {k: v for k, v in run.items() if k != "kept"}
+
+
 def report(rows: dict[str, dict]) -> str:
+    rows_in = rows
+    rows = {name: steps_of(run) for name, run in rows_in.items()}
     names = sorted({n for run in rows.values() for s in run.values() for n in s["scores"]})
     checkpoints = sum(len(r) for r in rows.values())
     lines = [f"{len(rows)} runs, {checkpoints} checkpoints.", "",
@@ -156,6 +175,25 @@ def report(rows: dict[str, dict]) -> str:
                 pooled[m][1].extend(y)
         lines.append(f"| {n} | {np.mean(within['pck@10']):+.2f} ({len(within['pck@10'])}) | {np.mean(within['auc']):+.2f} | "
                      f"{spearman(*pooled['pck@10']):+.2f} | {spearman(*pooled['auc']):+.2f} |")
+    lines += ["", "Selection replayed with each candidate (95% paired interval over the held-out points, as "
+              "`validation.score` would keep): runs where the kept model is not the start, and its true test AUC "
+              "against the start's (mean gain over all runs; runs kept below the start).", "",
+              "| candidate | moved (runs) | kept above start on the test | kept below | mean test AUC gain |",
+              "|---|---|---|---|---|"]
+    for c in SELECT:
+        moved = above = below = 0
+        gains = []
+        for name, run in rows_in.items():
+            step = run.get("kept", {}).get(c)
+            if step is None:
+                continue
+            truth, start = rows[name][str(step) if str(step) in rows[name] else step]["truth"]["auc"], \
+                rows[name][next(k for k in rows[name] if int(k) == 0)]["truth"]["auc"]
+            moved += int(step) != 0
+            above += truth > start
+            below += truth < start
+            gains.append(truth - start)
+        lines.append(f"| {c} | {moved} ({len(gains)}) | {above} | {below} | {np.mean(gains):+.3f} |")
     return "\n".join(lines)
 
 
