@@ -106,7 +106,9 @@ def main(argv=None) -> int:
     rows: dict[str, dict[str, dict]] = {}
     cache = a.out / "summary.json"
     if cache.is_file():
-        rows = json.loads(cache.read_text())["runs"]
+        # JSON keys are strings: the steps back to ints
+        rows = {name: {k if k == "kept" else int(k): v for k, v in run.items()}
+                for name, run in json.loads(cache.read_text())["runs"].items()}
     for run_set in sorted(d for d in (a.path_results / "runs").iterdir() if d.is_dir() and ".old-" not in d.name
                           and (a.sets is None or d.name in a.sets)):
         for key in RUN_KEYS:
@@ -153,8 +155,8 @@ def steps_of(run: dict) -> dict:
 
 
 def report(rows: dict[str, dict]) -> str:
-    rows_in = rows
-    rows = {name: steps_of(run) for name, run in rows_in.items()}
+    kept = {name: run.get("kept", {}) for name, run in rows.items()}
+    rows = {name: steps_of(run) for name, run in rows.items()}
     names = sorted({n for run in rows.values() for s in run.values() for n in s["scores"]})
     checkpoints = sum(len(r) for r in rows.values())
     lines = [f"{len(rows)} runs, {checkpoints} checkpoints.", "",
@@ -183,12 +185,11 @@ def report(rows: dict[str, dict]) -> str:
     for c in SELECT:
         moved = above = below = 0
         gains = []
-        for name, run in rows_in.items():
-            step = run.get("kept", {}).get(c)
+        for name in rows:
+            step = kept[name].get(c)
             if step is None:
                 continue
-            truth, start = rows[name][str(step) if str(step) in rows[name] else step]["truth"]["auc"], \
-                rows[name][next(k for k in rows[name] if int(k) == 0)]["truth"]["auc"]
+            truth, start = rows[name][step]["truth"]["auc"], rows[name][0]["truth"]["auc"]
             moved += int(step) != 0
             above += truth > start
             below += truth < start

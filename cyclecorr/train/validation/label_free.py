@@ -50,11 +50,6 @@ def build_triplets(images: torch.Tensor, masks: torch.Tensor | None, augment_con
                     sample.on_foreground if masks is not None else None, masks)
 
 
-def _share(hit: torch.Tensor, where: torch.Tensor) -> float:
-    count = where.sum()
-    return float((hit & where).sum() / count) if count > 0 else float("nan")
-
-
 @torch.no_grad()
 def describe_batches(model: torch.nn.Module, images: torch.Tensor, batch: int = 8) -> torch.Tensor:
     """``model`` over ``images`` in batches, on the model's device: ``(V, D, h, w)`` float32, CPU."""
