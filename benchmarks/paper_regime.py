@@ -11,7 +11,9 @@ runs below at the training size, all evaluated on the test set's cross-scene pai
   long as the CCL rows and started the same way (weights of ``IV (S)``, a fresh optimizer, as the
   paper starts CCL);
 * ``CCL from IV (S + S)`` and ``CCL + IV (S + S)``: the paper's two CCL variants from the same weights;
-* further rows from ``--extra`` (``label=loss:KEY=VALUE,...``), e.g. the beyond-the-paper options;
+* further rows from ``--extra`` (``label=loss:KEY=VALUE,...``, from IV's weights; ``...@FROM`` from
+  run FROM's instead, e.g. ``@collage`` or an earlier extra's ``@x-...``: one recipe after another),
+  e.g. the beyond-the-paper options;
 * with ``--supervised`` (first seed): ``GT-supervised`` (the distributional loss on true
   correspondences between training frames, from the object poses: ``write_paper_pairs``) and
   ``Collage-supervised`` (the distributional loss on collages of the estimated-mask crops), both
@@ -28,6 +30,11 @@ steps (``curves`` in ``summary.json``). Checkpoints are kept: ``last.ckpt`` (and
 ``step=*.ckpt``) stay, so a longer ``--steps`` continues a run exactly where it ended.
 
     python benchmarks/paper_regime.py --seeds 0 --steps 2000 --keep-steps 250 500 1000 2000
+    python benchmarks/paper_regime.py --seeds 0 --steps 200 --continued-steps 2000 --set optim.lr=3e-5 \
+        --keep-steps 200 500 1000 2000 --only iv iv2 cclv   # IV continued and CCL + IV long, from one IV
+
+``--set KEY=VALUE`` changes a training setting of every run (and so every key); ``--compare X:Y``
+adds the paired difference of runs X and Y to the report.
     python benchmarks/paper_regime.py --quick --name paper_quick --no-readme  # the logic, in about a minute
 
 Everything resumes, but only with the same settings: each run's key (``benchmarks/reuse.py``: a hash
@@ -144,21 +151,51 @@ def test_set(path: Path, a: argparse.Namespace):
 def run_specs(a: argparse.Namespace, seed: int) -> dict[str, tuple[str, str, str | None, int, list[str], list[str]]]:
     """name -> (label, loss, init, steps, overrides, presets) for this seed."""
     recipe = ["cpu", "fixed-camera"]
-    specs = {k: (lab, loss, init, mult * a.steps, list(sets), recipe) for k, (lab, loss, init, mult, sets) in RUNS.items()}
+    more = continued_steps(a)
+
+    def label_of(label: str) -> str:  # "(S + S)": a run of S steps from a run of S steps
+        return label if more == a.steps else label.replace("(S + S)", f"(S + {more})")
+
+    specs = {k: (label_of(lab), loss, init, more if init else mult * a.steps, list(sets), recipe)
+             for k, (lab, loss, init, mult, sets) in RUNS.items()}
     if a.plain and seed == a.seeds[0]:
         plain = ["cpu"]
         pca = ["model.head_init=pca", "model.freeze_batchnorm=true"]
         specs["plain-iv"] = ("IV (S), plain cpu preset", "identical", None, a.steps, pca, plain)
-        specs["plain-ccl"] = ("CCL from IV (S + S), plain cpu preset", "cycle", "plain-iv", a.steps, pca, plain)
+        specs["plain-ccl"] = (label_of("CCL from IV (S + S), plain cpu preset"), "cycle", "plain-iv", more, pca, plain)
     if a.supervised and seed == a.seeds[0]:
         for key, (label, kind) in SUPERVISED.items():
-            specs[key] = (label, "distributional", "iv", a.steps, [f"data.kind={kind}"], recipe)
+            specs[key] = (label_of(label), "distributional", "iv", more, [f"data.kind={kind}"], recipe)
     for item in a.extra or []:
-        label, rest = item.split("=", 1)
-        loss, _, sets = rest.partition(":")
-        key = "x-" + re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")
-        specs[key] = (label, loss, "iv", a.steps, [s for s in sets.split(",") if s], recipe)
+        label, loss, sets, init = parse_extra(item)
+        if init not in specs:
+            raise SystemExit(f"--extra {item!r}: no run {init!r} to start from (runs so far: {', '.join(specs)})")
+        specs[extra_name(label)] = (label, loss, init, more, sets, recipe)
     return specs
+
+
+def continued_steps(a: argparse.Namespace) -> int:
+    """Steps of each run started from another (``--continued-steps``; S when not given)."""
+    return getattr(a, "continued_steps", None) or a.steps
+
+
+def extra_name(label: str) -> str:
+    """The run name of an ``--extra`` row: ``x-`` and its label in lower case, runs of other
+    characters as one ``-``."""
+    return "x-" + re.sub(r"[^a-z0-9]+", "-", label.lower()).strip("-")
+
+
+def parse_extra(item: str) -> tuple[str, str, list[str], str]:
+    """``LABEL=LOSS[:KEY=VALUE,...][@FROM]`` -> (label, loss, overrides, run it starts from: FROM,
+    a run name such as ``collage`` or another extra's ``x-...``; ``iv`` when not given)."""
+    label, eq, rest = item.partition("=")
+    if not eq or not label or not rest:
+        raise SystemExit(f"--extra {item!r}: expected LABEL=LOSS[:KEY=VALUE,...][@FROM]")
+    rest, at, init = rest.rpartition("@") if "@" in rest else ("", "", rest)
+    if not at:
+        rest, init = init, "iv"
+    loss, _, sets = rest.partition(":")
+    return label, loss, [s for s in sets.split(",") if s], init
 
 
 def run_conf(run_dir: Path, spec, data: dict[str, Any], seed: int, a: argparse.Namespace) -> dict[str, Any]:
@@ -299,8 +336,9 @@ def report(results: dict[int, dict[str, dict[str, Any]]], labels: dict[str, str]
     """The comparison table (mean over the seeds that have each row) and the paired differences."""
     seeds = sorted(results)
     names = [n for n in labels if any(n in results[s] for s in seeds)]
+    more = "" if continued_steps(a) == a.steps else f"; each run from another: {continued_steps(a)} steps"
     lines = [f"Test: up to {a.max_pairs} cross-scene pairs of the paper-mode test set per seed; S = {a.steps} "
-             "steps; mean over seeds, ± = 95% interval over seeds.", "",
+             f"steps{more}; mean over seeds, ± = 95% interval over seeds.", "",
              "| row | seeds | " + " | ".join("norm. error" if c == "norm_error" else c.upper() for c in COLUMNS)
              + " |", "|---|---|" + "---|" * len(COLUMNS)]
     for n in names:
@@ -317,6 +355,10 @@ def report(results: dict[int, dict[str, dict[str, Any]]], labels: dict[str, str]
     pairs += [(n, CONTROL) for n in names if (n.startswith(("x-", "plain-ccl")) or n in SUPERVISED) and CONTROL in names]
     # an option, or labels, against plain CCL
     pairs += [(n, "ccl") for n in names if (n.startswith("x-") or n in SUPERVISED) and "ccl" in names]
+    for item in getattr(a, "compare", None) or []:  # --compare X:Y, by run name
+        x, _, y = item.partition(":")
+        if x in names and y in names and (x, y) not in pairs:
+            pairs.append((x, y))
     for x, y in pairs:
         diffs = []
         for s in seeds:
@@ -386,7 +428,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plain", action="store_true", help="also IV and CCL with the plain cpu preset (first seed)")
     p.add_argument("--supervised", action="store_true",
                    help="also GT-supervised and collage-supervised rows from IV (S) (first seed)")
-    p.add_argument("--extra", nargs="*", metavar="LABEL=LOSS:KEY=VALUE,...", help="more rows started from IV (S)")
+    p.add_argument("--extra", nargs="*", metavar="LABEL=LOSS[:KEY=VALUE,...][@FROM]",
+                   help="more rows, each started from run FROM (default iv; e.g. collage, cclv, or an earlier x-...)")
+    p.add_argument("--continued-steps", type=int, default=None,
+                   help="steps of every run started from another (default S): long continuations of one IV")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", dest="sets",
+                   help="training settings for every run, e.g. optim.lr=3e-5 (part of every run's key)")
+    p.add_argument("--compare", nargs="*", default=[], metavar="X:Y",
+                   help="more paired differences in the report, by run name (e.g. x-ccl-then-collage:x-collage-continued)")
     p.add_argument("--only", nargs="*", help="train only these runs (names as in the results folder)")
     p.add_argument("--keep-steps", type=int, nargs="*", default=[],
                    help="keep each run's weights at these steps and evaluate them (test curves)")
@@ -395,13 +444,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--report-only", action="store_true")
     p.add_argument("--no-readme", action="store_true")
     a = p.parse_args(argv)
-    a.base_sets = []
+    a.base_sets = list(a.sets)
     if a.quick:
         for k, v in QUICK.items():  # where the command line left the default
             if getattr(a, k) == p.get_default(k):
                 setattr(a, k, v)
         a.base_sets = ["sampling.num_points=50", "trainer.batch_size=2", "validation.fraction=0",
-                       "model.head_init_batches=1"]
+                       "model.head_init_batches=1", *a.sets]
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     from cyclecorr.train.callbacks import quiet_lightning
 

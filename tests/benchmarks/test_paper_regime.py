@@ -140,3 +140,32 @@ def test_quick_run_keeps_curves_and_reuses_only_runs_of_the_same_settings(tmp_pa
     rows = json.loads((out / "summary.json").read_text())["results"]["0"]
     assert set(rows["ccl"]["curve"]) == {"1", "2"}
     assert rows["iv"]["key"] != summary["results"]["0"]["iv"]["key"]
+
+
+def test_extra_rows_start_from_the_run_they_name_and_continued_steps_set_every_continuation():
+    a = args(supervised=True, continued_steps=900,
+             extra=["Collage then CCL=cycle+identical@collage", "Then more=distributional:data.kind=collage@x-collage-then-ccl"])
+    specs = paper.run_specs(a, seed=0)
+    assert specs["x-collage-then-ccl"][1:5] == ("cycle+identical", "collage", 900, [])
+    assert specs["x-then-more"][1:5] == ("distributional", "x-collage-then-ccl", 900, ["data.kind=collage"])
+    assert specs["iv"][3] == 300 and specs["start"][3] == 0  # only runs started from another are longer
+    assert all(specs[k][3] == 900 for k in ("iv2", "ccl", "cclv", "gt", "collage"))
+    assert specs["iv2"][0] == "IV continued (S + 900)"
+    assert paper.run_specs(args(), seed=0)["iv2"][0] == "IV continued (S + S)"
+    with pytest.raises(SystemExit, match="no run 'nowhere'"):
+        paper.run_specs(args(extra=["Lost=cycle@nowhere"]), seed=0)
+    with pytest.raises(SystemExit, match="expected LABEL=LOSS"):
+        paper.parse_extra("no loss given")
+    assert paper.parse_extra("A=cycle:anchor.weight=0.5") == ("A", "cycle", ["anchor.weight=0.5"], "iv")
+
+
+def test_report_adds_the_comparisons_asked_for():
+    rng = np.random.default_rng(1)
+    base = rng.uniform(0, 60, 200)
+    rows = {"x-a": result(base * 0.5), "x-b": result(base)}
+    labels = {"x-a": "A", "x-b": "B"}
+    plain = paper.report({0: rows}, labels, args(seeds=[0]))
+    assert "| A − B |" not in plain
+    asked = paper.report({0: rows}, labels, args(seeds=[0], compare=["x-a:x-b", "x-a:missing"]))
+    line = next(x for x in asked.splitlines() if x.startswith("| A − B | 0 |"))
+    assert "(better)" in line.split("|")[3]
