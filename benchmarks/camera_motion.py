@@ -42,6 +42,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT))
 
+from common import cross_scene_test  # noqa: E402  (benchmarks/common.py)
 from reuse import config_key, matching_record, set_aside  # noqa: E402  (benchmarks/reuse.py)
 
 import compare  # noqa: E402  (the static set, its test set, training and the failure-mode table)
@@ -162,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     data = compare.data_dir(sec, a)
     sets = compare.make_static_sets(data, a)
     annotations = Path(sets["bench"]["annotations_file"])
-    test = compare.cross_scene_coco(annotations, a.max_pairs, a.seed)
+    test = cross_scene_test(annotations, a.max_pairs, a.seed)
     a.set = list(START)
     start_model = compare.pca_start(sec / "runs" / "pca_start", data / "train", a)["model"]
     start_res = compare.evaluate_all({"PCA start": start_model}, test)

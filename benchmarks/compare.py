@@ -29,15 +29,11 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import hashlib
 import json
 import logging
-import os
 import re
-import resource
 import shutil
 import sys
-import time
 import warnings
 from collections import defaultdict
 from collections.abc import Callable
@@ -55,31 +51,22 @@ if str(ROOT) not in sys.path:
 if str(ROOT / "benchmarks") not in sys.path:
     sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from reuse import with_former_key_names, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
+from common import (  # noqa: E402  (benchmarks/common.py)
+    DATA,
+    README,
+    RESULTS,
+    Clock,
+    cross_scene_test,
+    replace_between,
+    train_keyed,
+)
+from reuse import config_key, with_former_key_names, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
 
-DATA = Path(os.environ.get("CYCLECORR_DATA", ROOT.parent / "shared" / "data"))
-RESULTS = ROOT / "benchmarks" / "results"
-README = ROOT / "benchmarks" / "README.md"
 BEGIN, END = "<!-- compare:begin -->", "<!-- compare:end -->"
 SPEED_BEGIN, SPEED_END = "<!-- speed:begin -->", "<!-- speed:end -->"
 IMAGENET = "imagenet-efficientnet_lite0"
 
 log = logging.getLogger("compare")
-
-
-# -- time ---------------------------------------------------------------------------------------
-def cpu_seconds() -> float:
-    """CPU time of this process and its finished children (user + system, all threads)."""
-    s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return s.ru_utime + s.ru_stime + c.ru_utime + c.ru_stime
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.wall0, self.cpu0 = time.perf_counter(), cpu_seconds()
-
-    def __call__(self) -> dict[str, float]:
-        return {"wall_s": round(time.perf_counter() - self.wall0, 1), "cpu_s": round(cpu_seconds() - self.cpu0, 1)}
 
 
 # -- data ---------------------------------------------------------------------------------------
@@ -261,16 +248,6 @@ def masks_from_set(train_dir: Path, mask_dir: Path, true_dir: Path | None) -> di
     return once(mask_dir.parent / "masks_summary.json", make)
 
 
-def cross_scene_coco(path: Path, max_pairs: int | None, seed: int):
-    """COCO pairs whose two images come from different scenes (object-pose and background change)."""
-    from cyclecorr.eval.datasets import load_dataset
-
-    data = load_dataset("coco", path)  # the file says its pixel origin and each image's scene_id
-    data.cross_scene()
-    data.limit_pairs(max_pairs, seed)
-    return data
-
-
 # -- training -----------------------------------------------------------------------------------
 # A training is configured by a list of override mappings over the ``cpu`` preset, later ones
 # winning: ``build_config`` merges each in turn and rejects unknown keys and bad values.
@@ -335,7 +312,7 @@ def run_key(conf: dict[str, Any], section: Path) -> str:
     # a loss whose meaning changed in the code
     settings = with_loss_semantics(settings, (settings.get("loss") or {}).get("name"))
     text = json.dumps(settings, sort_keys=True, default=str).replace(str(section), "<section>")
-    return hashlib.sha1(text.encode()).hexdigest()[:12]
+    return config_key(json.loads(text))
 
 
 def train_or_reuse(run_dir: Path, overrides: Overrides, dataset: torch.utils.data.Dataset | None = None,
@@ -347,27 +324,14 @@ def train_or_reuse(run_dir: Path, overrides: Overrides, dataset: torch.utils.dat
     RGB-D scenes), handed to ``train()``. ``keep_checkpoints``: keep the training checkpoints (by
     default only the exported model is kept; weights + AdamW states are large)."""
     from cyclecorr.train.config import build_config
-    from cyclecorr.train.run import train
 
     conf = build_config("cpu", [*overrides, {"out": str(run_dir)}])
     key = run_key(conf, run_dir.parent.parent)
-    done = run_dir / "done.json"
-    if done.exists():
-        record = json.loads(done.read_text())
-        if record.get("key") == key and Path(record["model"]).exists():
-            log.info("reusing %s", run_dir)
-            return record
-    clock = Clock()
-    model = train(conf, resume=None, dataset=dataset)
-    if not keep_checkpoints:
-        # only the exported model is used later; the training states (weights + AdamW) are large
-        for ckpt in (run_dir / "checkpoints").glob("*.ckpt"):
-            ckpt.unlink()
-    record = {"key": key, "model": str(model), "loss": conf["loss"]["name"], "steps": conf["trainer"]["max_steps"],
-              "init": conf["init"], **clock(), "diagnostics": diagnostics(run_dir)}
-    done.write_text(json.dumps(record, indent=2))
-    log.info("trained %s in %.0f s wall / %.0f s CPU", run_dir.name, record["wall_s"], record["cpu_s"])
-    return record
+
+    def describe(run: Path) -> dict[str, Any]:
+        return {"loss": conf["loss"]["name"], "init": conf["init"], "diagnostics": diagnostics(run)}
+
+    return train_keyed(conf, key, dataset=dataset, keep_checkpoints=keep_checkpoints, describe=describe)
 
 
 def diagnostics(run_dir: Path) -> dict[str, dict[str, float]]:
@@ -468,16 +432,10 @@ def update_readme(readme: Path, section: str, body: str) -> None:
     text = readme.read_text()  # re-read right before the edit: another script writes the speed part
     if BEGIN not in text or END not in text:
         text = text.rstrip("\n") + f"\n\n## The paper's comparison on our data\n\n{BEGIN}\n{END}\n"
-    head, rest = text.split(BEGIN, 1)
-    block, tail = rest.split(END, 1)
+    block = text.split(BEGIN, 1)[1].split(END, 1)[0]
     start, stop = f"<!-- compare:section {section} -->", f"<!-- compare:section-end {section} -->"
-    new = f"{start}\n{body.strip()}\n{stop}"
-    if start in block and stop in block:
-        before, after = block.split(start, 1)
-        block = before + new + after.split(stop, 1)[1]
-    else:
-        block = block.rstrip("\n") + "\n\n" + new + "\n"
-    readme.write_text(head + BEGIN + "\n" + block.strip("\n") + "\n" + END + tail)
+    block = replace_between(block, start, stop, body)
+    readme.write_text(replace_between(text, BEGIN, END, block))
 
 
 def diag_table(records: dict[str, dict[str, Any]]) -> str:
@@ -558,7 +516,7 @@ def run_sim(a: argparse.Namespace) -> str:
                     runs / "collage", a, {"root": str(dd / "rgbd"), "kind": "collage", "collage": {"num_points": a.points}})
             except Exception as exc:  # the baseline is optional: report why it is missing
                 notes.append(f"collage-supervised not run: {type(exc).__name__}: {exc}")
-    test = cross_scene_coco(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
+    test = cross_scene_test(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({**untrained_rows(runs, dd / "train", a), **{k: r["model"] for k, r in records.items()}}, test)
     same = unchanged_fraction(dd / "train")
     c = clock()
@@ -630,7 +588,7 @@ def run_static(a: argparse.Namespace) -> str:
     plain = unordered_suite(runs, train_dir, a)
     remedied = unordered_suite(runs, train_dir, a, remedy_overrides(dd / "masks_est", a), "_fg", " + remedies")
     records = {**plain, **remedied}
-    test = cross_scene_coco(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
+    test = cross_scene_test(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
     methods = untrained_rows(runs, train_dir, a)
     for k in ("identical view", "CCL", "CCL + identical view"):
         methods[k] = plain[k]["model"]
@@ -680,7 +638,7 @@ def run_ablation(a: argparse.Namespace) -> str:
             label = f"CCL q={q:g}, " + ("1/(1+X) scaling" if scaling else "no scaling")
             records[label] = train_or_reuse(out / "runs" / f"q{q:g}_{'s' if scaling else 'n'}", overrides,
                                             keep_checkpoints=a.keep_checkpoints)
-    test = cross_scene_coco(Path(json.loads((sim_out / "summary.json").read_text())["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
+    test = cross_scene_test(Path(json.loads((sim_out / "summary.json").read_text())["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
     c = clock()
     table = write_outputs(out, a.name, results, {"clock": c, "runs": records, "args": vars_of(a)})
@@ -721,7 +679,7 @@ def run_variants(a: argparse.Namespace) -> str:
         overrides = [*base_overrides(a, steps or a.ccl_steps), unordered(train_dir, "cycle", iv["model"]), *over]
         records[label] = train_or_reuse(out / "runs" / re.sub(r"[^A-Za-z0-9_.=-]+", "_", label), overrides,
                                         keep_checkpoints=a.keep_checkpoints)
-    test = cross_scene_coco(Path(summary["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
+    test = cross_scene_test(Path(summary["sets"]["bench"]["annotations_file"]), a.max_pairs, a.seed)
     results = evaluate_all({"identical view (init)": iv["model"], **{k: r["model"] for k, r in records.items()}}, test)
     c = clock()
     table = write_outputs(out, a.name, results, {"clock": c, "runs": records, "args": vars_of(a)})

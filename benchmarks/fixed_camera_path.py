@@ -48,9 +48,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from common import RESULTS, cross_scene_test  # noqa: E402  (benchmarks/common.py)
 from reuse import config_key, matching_record, set_aside, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
 
-RESULTS = ROOT / "benchmarks" / "results" / "fixed_camera_path"
+WORK = RESULTS / "fixed_camera_path"
 LABEL_FREE = ("cycle", "mutual", "identical", "fg_to_fg", "cycle_fg", "mutual_fg", "identical_fg")
 # the README path (label-free selection), then the same with --val-keypoints (labelled selection)
 RUNS = {"iv": "IV", "ccl": "CCL + IV", "iv-l": "IV, --val-keypoints", "ccl-l": "CCL + IV, --val-keypoints",
@@ -181,13 +182,10 @@ def recipe_ran(run: Path) -> bool:
 
 def true_score(model: Path, test_json: Path, cache: Path) -> dict[str, float]:
     from cyclecorr.eval import run_benchmark
-    from cyclecorr.eval.datasets import load_dataset
 
     if cache.is_file():
         return json.loads(cache.read_text())
-    data = load_dataset("coco", test_json)
-    data.cross_scene()
-    data.limit_pairs(200, 0)
+    data = cross_scene_test(test_json, 200)
     (r,) = run_benchmark([model], data, {"resize": None}, names=["m"], progress=False, strict=True)
     out = {"pck@10": r.metrics["keypoints"]["pck@10"]["mean"], "auc": r.metrics["keypoints"]["auc"]["mean"]}
     cache.parent.mkdir(parents=True, exist_ok=True)
@@ -249,7 +247,7 @@ def main(argv=None) -> int:
     p.add_argument("--every", type=int, default=20)
     p.add_argument("--val", type=int, default=8, help="labelled validation scenes per set (for --val-keypoints)")
     p.add_argument("--lr", type=float, default=None, help="a learning rate instead of the preset's (use its own --work)")
-    p.add_argument("--work", type=Path, default=RESULTS)
+    p.add_argument("--work", type=Path, default=WORK)
     a = p.parse_args(argv)
     a.work.mkdir(parents=True, exist_ok=True)
     results = json.loads((a.work / "summary.json").read_text()) if (a.work / "summary.json").is_file() else {}

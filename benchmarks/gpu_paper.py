@@ -47,7 +47,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT))
 
 import gpu_speed  # noqa: E402  (benchmarks/gpu_speed.py: the speed table)
-import paper_regime  # noqa: E402  (benchmarks/paper_regime.py: data, test set, evaluation, intervals)
+import paper_regime  # noqa: E402  (benchmarks/paper_regime.py: data, evaluation)
+from common import cross_scene_test, paired, verdict  # noqa: E402  (benchmarks/common.py)
 
 log = logging.getLogger("gpu_paper")
 
@@ -308,7 +309,7 @@ def run(a: argparse.Namespace) -> int:
 
     # 3. test
     print(f"\n== 3. test: up to {a.max_pairs} cross-scene pairs of the set's test scenes ==", flush=True)
-    test = paper_regime.test_set(data["test"], argparse.Namespace(max_pairs=a.max_pairs))
+    test = cross_scene_test(data["test"], a.max_pairs)
     rows = []
     for r in (iv, iv2, cclv):
         e = paper_regime.evaluate(Path(r["model"]), r["name"], out / f"eval-{r['name']}.json", test, r["model"],
@@ -317,7 +318,7 @@ def run(a: argparse.Namespace) -> int:
     print(fmt_table(rows))
     px, py = (paper_regime.per_keypoint(rows[i]["eval"]) for i in (2, 1))
     if len(px["auc"]) == len(py["auc"]) and len(px["auc"]) > 1:
-        diffs = {c: paper_regime.verdict(*paper_regime.paired(px[c], py[c])) for c in ("auc", "pck@5", "pck@50")}
+        diffs = {c: verdict(*paired(px[c], py[c])) for c in ("auc", "pck@5", "pck@50")}
         print("CCL + IV - IV continued (paired over keypoints, 95%): "
               + ", ".join(f"{c.upper()} {v}" for c, v in diffs.items()))
         record["paired_cclv_minus_iv2"] = diffs

@@ -66,16 +66,17 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from reuse import (  # noqa: E402  (benchmarks/reuse.py)
-    claim,
-    config_key,
-    matching_record,
-    set_aside,
-    with_former_key_names,
-    with_loss_semantics,
+from common import (  # noqa: E402  (benchmarks/common.py)
+    RESULTS,
+    cross_scene_test,
+    paired,
+    seed_interval,
+    train_keyed,
+    update_readme,
+    verdict,
 )
+from reuse import config_key, matching_record, with_former_key_names, with_loss_semantics  # noqa: E402
 
-RESULTS = ROOT / "benchmarks" / "results"
 BEGIN, END = "<!-- paper:begin -->", "<!-- paper:end -->"
 log = logging.getLogger("paper_regime")
 
@@ -137,15 +138,6 @@ def make_data(folder: Path, seed: int, a: argparse.Namespace, pairs: bool = Fals
     return {"train": folder / "train", "masks": masks, "test": folder / "test" / "annotations.json",
             "pairs": index,
             "masks_info": json.loads(info.read_text()), "paper": json.loads((folder / "paper.json").read_text())}
-
-
-def test_set(path: Path, a: argparse.Namespace):
-    from cyclecorr.eval.datasets import load_dataset
-
-    data = load_dataset("coco", path)
-    data.cross_scene()  # one view per scene: every pair is cross-scene already
-    data.limit_pairs(a.max_pairs, 0)
-    return data
 
 
 def run_specs(a: argparse.Namespace, seed: int) -> dict[str, tuple[str, str, str | None, int, list[str], list[str]]]:
@@ -255,32 +247,10 @@ def run_keys(specs, confs: dict[str, dict[str, Any]], root: Path) -> dict[str, s
 
 
 def train_run(run_dir: Path, spec, conf: dict[str, Any], key: str, keep_steps=()) -> Path:
-    """Train (or resume, or reuse) one run of settings ``key``; returns its folder.
-    ``last.safetensors``: the final weights; ``kept/step=N.safetensors``: those of ``keep_steps``."""
-    from cyclecorr.train.callbacks import KeepModelsAt
-    from cyclecorr.train.run import resolve_resume, train
-
-    label, _, _, steps, _, _ = spec
-    done = matching_record(run_dir / "done.json", key)
-    if done is not None and done["steps"] == steps:
-        return run_dir
-    if done is not None and done["steps"] > steps:  # same settings, longer: its kept checkpoints hold no state
-        set_aside(run_dir, f"trained for {done['steps']} steps, {steps} asked")
-    claim(run_dir, key)  # another key (or none): set aside; then this key, before training
-    if resolve_resume(run_dir, "auto")[1] > steps:  # killed in a longer run of the same settings
-        set_aside(run_dir, f"has checkpoints past the {steps} steps asked")
-        claim(run_dir, key)
-    (run_dir / "done.json").unlink(missing_ok=True)
-    if steps == 0 or resolve_resume(run_dir, "auto")[1] < steps:  # else: killed after its last checkpoint
-        keep = KeepModelsAt([s for s in keep_steps if 0 < s <= steps], run_dir / "kept")
-        train(conf, resume="auto", extra_callbacks=[keep])  # continues from last.ckpt: a longer --steps, a killed run
-    if steps == 0:  # the start: validation writes only model.safetensors
-        shutil.copyfile(run_dir / "model.safetensors", run_dir / "last.safetensors")
-    summary_file = run_dir / "summary.json"
-    summary = json.loads(summary_file.read_text()) if summary_file.exists() else {}
-    (run_dir / "done.json").write_text(json.dumps({"key": key, "label": label, "steps": steps, "summary": summary},
-                                                  indent=1))
-    # Checkpoints stay: last.ckpt (and the newest step=*.ckpt) let a longer --steps continue exactly.
+    """Train (or resume, or reuse) one run of settings ``key`` (``common.train_keyed``); returns its
+    folder. ``last.safetensors``: the final weights; ``kept/step=N.safetensors``: those of
+    ``keep_steps``. Checkpoints stay: ``last.ckpt`` lets a longer ``--steps`` continue exactly."""
+    train_keyed({**conf, "out": str(run_dir)}, key, label=spec[0], keep_steps=keep_steps)
     return run_dir
 
 
@@ -307,29 +277,6 @@ def per_keypoint(result: dict[str, Any]) -> dict[str, np.ndarray]:
     from cyclecorr.eval.metrics import keypoint_table
 
     return keypoint_table(np.asarray(result["errors"]), np.asarray(result["diagonals"]))
-
-
-def paired(x: list[float], y: list[float]) -> tuple[float, float]:
-    """Mean and 95% half-width of the per-keypoint difference ``x - y`` (same keypoints)."""
-    d = np.asarray(x) - np.asarray(y)
-    return float(d.mean()), float(1.96 * d.std(ddof=1) / np.sqrt(len(d)))
-
-
-def seed_interval(values: list[float]) -> tuple[float, float]:
-    """Mean and 95% t half-width over seeds (nan for one seed)."""
-    from scipy.stats import t
-
-    v = np.asarray(values, dtype=np.float64)
-    if len(v) < 2:
-        return float(v.mean()), float("nan")
-    return float(v.mean()), float(t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / np.sqrt(len(v)))
-
-
-def verdict(mean: float, half: float) -> str:
-    if not np.isfinite(half):
-        return f"{mean:+.3f}"
-    word = ("better" if mean > 0 else "worse") if abs(mean) > half else "not distinguishable"
-    return f"{mean:+.3f} ± {half:.3f} ({word})"
 
 
 def report(results: dict[int, dict[str, dict[str, Any]]], labels: dict[str, str], a: argparse.Namespace) -> str:
@@ -397,14 +344,6 @@ def merge_rows(saved: dict[int, dict[str, Any]], mine: dict[int, dict[str, Any]]
         if s in mine:
             merged[s] = {**merged.get(s, {}), **mine[s]}
     return merged
-
-
-def update_readme(body: str) -> None:
-    readme = ROOT / "benchmarks" / "README.md"
-    text = readme.read_text()
-    block = f"{BEGIN}\n{body}\n{END}"
-    text = (text.split(BEGIN, 1)[0] + block + text.split(END, 1)[1]) if BEGIN in text else text + "\n" + block + "\n"
-    readme.write_text(text)
 
 
 def _size(text: str) -> tuple[int, int]:
@@ -491,7 +430,7 @@ def main(argv: list[str] | None = None) -> int:
         data = make_data(folder, seed, a, pairs="gt" in specs)
         (sdir / "data.json").write_text(json.dumps({k: str(v) if isinstance(v, Path) else v for k, v in data.items()},
                                                    indent=1))
-        test = test_set(data["test"], a)
+        test = cross_scene_test(data["test"], a.max_pairs)  # one view per scene: all pairs cross-scene
         where = {"data": folder.name, "max_pairs": a.max_pairs}
         results[seed]["imagenet"] = evaluate("imagenet-efficientnet_lite0", "imagenet", sdir / "eval-imagenet.json", test,
                                              config_key({"method": "imagenet-efficientnet_lite0", **where}))
@@ -526,7 +465,7 @@ def main(argv: list[str] | None = None) -> int:
     body = report(results, labels, a)
     print(body)
     if not a.no_readme:
-        update_readme(body)
+        update_readme(BEGIN, END, body)
     return 0
 
 

@@ -32,7 +32,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT))
 
-from reuse import claim, config_key, matching_record, with_former_key_names, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
+from common import cross_scene_test, train_keyed, update_readme  # noqa: E402  (benchmarks/common.py)
+from reuse import config_key, with_former_key_names, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
 
 import compare  # noqa: E402  (the data sets of the comparison: same generators, same test sets)
 
@@ -85,13 +86,13 @@ def data_and_test(dataset: str, seed: int, out: Path) -> dict[str, Any]:
     if dataset == "sim-moving":
         dd = compare.data_dir(sec, a)
         sets = compare.make_sim_sets(dd, a)
-        test = compare.cross_scene_coco(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
+        test = cross_scene_test(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
         return {"root": dd / "train", "masks": None, "test": test, "resize": None, "size": a.size}
     if dataset == "sim-fixed":
         dd = compare.data_dir(sec, a)
         sets = compare.make_static_sets(dd, a)
         compare.masks_from_set(dd / "train", dd / "masks_est", dd / "train-masks")
-        test = compare.cross_scene_coco(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
+        test = cross_scene_test(Path(sets["bench"]["annotations_file"]), a.max_pairs, a.seed)
         return {"root": dd / "train", "masks": dd / "masks_est", "test": test, "resize": None, "size": a.size}
     from cyclecorr.eval.datasets import load_dataset
 
@@ -111,7 +112,6 @@ def data_and_test(dataset: str, seed: int, out: Path) -> dict[str, Any]:
 def train_run(run_dir: Path, data: dict[str, Any], loss: str, lr: float, seed: int, sets: list[str], recipe: bool,
               a: argparse.Namespace) -> dict[str, Any]:
     from cyclecorr.train.config import build_config, parse_override
-    from cyclecorr.train.run import train
 
     overrides = PCA + sets + [
         f"data.size=[{data['size'][0]}, {data['size'][1]}]", "data.num_workers=0", f"sampling.num_points={a.points}",
@@ -134,20 +134,16 @@ def train_run(run_dir: Path, data: dict[str, Any], loss: str, lr: float, seed: i
     # renamed configuration keys under their former names: the runs made before are reused
     settings = {"conf": with_former_key_names({k: v for k, v in conf.items() if k != "out"}), "test": repr(data["test"]),
                 "resize": data["resize"]}
+    if conf["model"]["freeze_batchnorm"]:  # earlier runs: a validation put frozen BatchNorm back in training mode
+        settings["batchnorm"] = "frozen through validation"
     settings = json.loads(json.dumps(settings, default=str).replace(str(study), "<study>"))
     key = config_key(with_loss_semantics(settings, loss))
-    done = run_dir / "done.json"
-    record = matching_record(done, key)
-    if record is not None:
-        return record
-    claim(run_dir, key)  # a folder of other settings is set aside (renamed), not trained further
-    train(conf, resume="auto")
-    for ckpt in (run_dir / "checkpoints").glob("*.ckpt"):
-        ckpt.unlink()  # the kept validation models are what the study needs
-    summary = json.loads((run_dir / "summary.json").read_text())
-    record = {"key": key, "summary": summary, "conf": {"loss": loss, "lr": lr, "seed": seed, "recipe": recipe}}
-    done.write_text(json.dumps(record, indent=2))
-    return record
+
+    def describe(run: Path) -> dict[str, Any]:
+        return {"conf": {"loss": loss, "lr": lr, "seed": seed, "recipe": recipe}}
+
+    # the kept validation models are what the study needs: the training checkpoints go
+    return train_keyed(conf, key, keep_checkpoints=False, describe=describe)
 
 
 def evaluate_checkpoints(run_dir: Path, data: dict[str, Any]) -> dict[int, dict[str, float]]:
@@ -227,18 +223,6 @@ def report(runs: dict[str, list[dict[str, Any]]], a: argparse.Namespace) -> str:
     return "\n".join(lines)
 
 
-def update_readme(body: str, a: argparse.Namespace) -> None:
-    readme = ROOT / "benchmarks" / "README.md"
-    text = readme.read_text()
-    block = f"{BEGIN}\n{body}\n{END}"
-    if BEGIN in text:
-        head, rest = text.split(BEGIN, 1)
-        text = head + block + rest.split(END, 1)[1]
-    else:
-        text += "\n" + block + "\n"
-    readme.write_text(text)
-
-
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--name", default="validation_study")
@@ -277,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     (out / "table.md").write_text(body + "\n")
     print(body)
     if not a.no_readme:
-        update_readme(body, a)
+        update_readme(BEGIN, END, body)
     return 0
 
 

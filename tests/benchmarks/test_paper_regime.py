@@ -35,39 +35,6 @@ def test_rows_start_from_iv_and_extra_rows_parse():
     assert "plain-iv" in paper.run_specs(args(plain=True), seed=0) and "plain-iv" not in paper.run_specs(args(plain=True), seed=1)
 
 
-def test_paired_difference_and_verdicts():
-    rng = np.random.default_rng(0)
-    base = rng.uniform(0, 60, 400)
-    better = base * 0.5  # every keypoint closer
-    mean, half = paper.paired(paper.per_keypoint(result(better))["auc"], paper.per_keypoint(result(base))["auc"])
-    assert mean > half > 0
-    assert paper.verdict(mean, half).endswith("(better)")
-    assert paper.verdict(0.001, 0.01).endswith("(not distinguishable)")
-    assert paper.verdict(-0.05, 0.01).endswith("(worse)")
-    m, h = paper.seed_interval([0.1, 0.2, 0.3])
-    assert abs(m - 0.2) < 1e-12 and h > 0
-    assert np.isnan(paper.seed_interval([0.1])[1])
-
-
-def test_seed_interval_is_the_t_interval_over_the_seeds():
-    # 1..5: mean 3, sample sd sqrt(2.5), se sqrt(2.5 / 5); t(0.975, 4 degrees of freedom) = 2.7764451 (tables)
-    m, h = paper.seed_interval([1.0, 2.0, 3.0, 4.0, 5.0])
-    assert m == 3.0
-    assert h == pytest.approx(2.7764451051977987 * np.sqrt(2.5 / 5), rel=1e-9)  # 1.9632432
-    # two seeds: t(0.975, 1) = 12.7062047
-    m, h = paper.seed_interval([0.1, 0.3])
-    assert m == pytest.approx(0.2) and h == pytest.approx(12.706204736174707 * np.sqrt(0.02 / 2), rel=1e-9)
-
-
-def test_paired_is_the_normal_interval_of_the_per_keypoint_difference():
-    # differences 1..5 (x - y, not y - x): mean 3, 1.96 standard errors sqrt(2.5 / 5)
-    m, h = paper.paired([1.0, 3.0, 5.0, 7.0, 9.0], [0.0, 1.0, 2.0, 3.0, 4.0])
-    assert m == 3.0 and h == pytest.approx(1.96 * np.sqrt(2.5 / 5), rel=1e-12)  # 1.3859293
-    assert paper.verdict(m, h) == "+3.000 ± 1.386 (better)"
-    m, h = paper.paired([0.0, 1.0, 2.0, 3.0, 4.0], [1.0, 3.0, 5.0, 7.0, 9.0])
-    assert paper.verdict(m, h) == "-3.000 ± 1.386 (worse)"
-
-
 def test_report_lists_rows_with_their_seed_counts_and_compares_ccl_with_the_control():
     rng = np.random.default_rng(1)
     e = rng.uniform(0, 60, 200)
