@@ -100,8 +100,11 @@ START = "start (untrained, PCA head)"
 
 
 def ccl_name(loss: str) -> str:
-    """The report's name of the second run: ``CCL + IV`` for ``cycle+identical``, else ``CCL``."""
-    return "CCL + IV" if loss == "cycle+identical" else "CCL"
+    """The report's name of the second run: ``CCL + IV`` for a loss that adds the identical-view
+    term (``CombinedLoss``), else ``CCL``."""
+    from cyclecorr.losses import LOSSES, CombinedLoss
+
+    return "CCL + IV" if issubclass(LOSSES.get(loss), CombinedLoss) else "CCL"
 
 
 def _written_text(summary: dict[str, Any], steps: int, plus: bool) -> str:
@@ -243,21 +246,21 @@ def findings(results: list[EvalResult], heat: list[dict[str, Any]], conf: dict[s
         run = a[: -len(" last")]
         if roles.get(f"{run} written") in won:
             continue
-        s = (runs or {}).get(run, {}).get("summary", {})
+        summary = (runs or {}).get(run, {}).get("summary", {})
         seen = ""
-        if s.get("score") and s.get("start") is not None and s.get("last"):
-            kind = "" if s["score"] in LABELLED else "label-free "
-            seen = (f": its {kind}{s['score']} score went from {f(s['start'])} at the start to "
-                    f"{f(s['last']['value'])} at step {s['last']['step']}, while the test AUC went from "
+        if summary.get("score") and summary.get("start") is not None and summary.get("last"):
+            kind = "" if summary["score"] in LABELLED else "label-free "
+            seen = (f": its {kind}{summary['score']} score went from {f(summary['start'])} at the start to "
+                    f"{f(summary['last']['value'])} at step {summary['last']['step']}, while the test AUC went from "
                     f"{f(key[roles['start']]['auc']['mean'])} (untrained start) to {f(key[roles[a]]['auc']['mean'])}")
         lines.append(f"Training did give a measured gain, {roles[a]} over the untrained start, but {run}'s validation "
-                     f"did not select it{seen}; the written model is {s.get('written', 'n/a')}.")
-    t = conf["train"]
+                     f"did not select it{seen}; the written model is {summary.get('written', 'n/a')}.")
+    train_conf = conf["train"]
     lines.append(
-        f"These are short CPU runs ({t['steps_identical']} identical-view and {t['steps_cycle']} "
-        f"{ccl_name(t['ccl_loss'])} steps"
-        + (f", {t['steps_collage']} collage steps" if runs and "collage" in runs else "")
-        + f" of batch {t['batch_size']} at {t['size'][0]}x{t['size'][1]}, against the "
+        f"These are short CPU runs ({train_conf['steps_identical']} identical-view and {train_conf['steps_cycle']} "
+        f"{ccl_name(train_conf['ccl_loss'])} steps"
+        + (f", {train_conf['steps_collage']} collage steps" if runs and "collage" in runs else "")
+        + f" of batch {train_conf['batch_size']} at {train_conf['size'][0]}x{train_conf['size'][1]}, against the "
         "paper's 10 epochs of 2000 steps at 480x640 on a GPU), on simulated scenes, with one seed and one "
         "test set: an interval here covers the test keypoints, not the seeds. benchmarks/README.md (paper "
         "regime) repeats the comparison over three seeds at 300 steps."
@@ -294,13 +297,13 @@ def selection_lines(runs: dict[str, dict[str, Any]]) -> list[str]:
     """What each run selected and why: summary.json's sentence, its written model and the decisions."""
     lines = []
     for name, run in runs.items():
-        s = run["summary"]
-        over = "labelled validation keypoints" if s.get("score") in LABELLED else "held-out points"
-        how = (f" by {s['score']} (95% paired interval over the {over})" if s.get("confidence")
-               else f" by {s.get('score')}")
-        lines.append(f"- **{name}** wrote {s.get('written', 'start')}{how}: {s['sentence']}.")
-        if s.get("history"):
-            lines.append(f"  Decisions: {decision_text(s)}.")
+        summary = run["summary"]
+        over = "labelled validation keypoints" if summary.get("score") in LABELLED else "held-out points"
+        how = (f" by {summary['score']} (95% paired interval over the {over})" if summary.get("confidence")
+               else f" by {summary.get('score')}")
+        lines.append(f"- **{name}** wrote {summary.get('written', 'start')}{how}: {summary['sentence']}.")
+        if summary.get("history"):
+            lines.append(f"  Decisions: {decision_text(summary)}.")
     return lines
 
 
@@ -337,16 +340,16 @@ def validation_lines(runs: dict[str, dict[str, Any]], results: list[EvalResult],
              f"| run | {'validation' if labelled_scenes else 'label-free'} score | start | best (step) | last (step) | "
              "model written | test AUC: start | written | last |", "|---|---|---|---|---|---|---|---|---|"]
     for name, run in runs.items():
-        s = run["summary"]
+        summary = run["summary"]
         origin = start_role(runs, name)
-        if not s.get("score") or s["score"] == "start":
-            lines.append(f"| {name} | (none: {s['sentence']}) | | | | {s['written']} | {true(origin)} | "
+        if not summary.get("score") or summary["score"] == "start":
+            lines.append(f"| {name} | (none: {summary['sentence']}) | | | | {summary['written']} | {true(origin)} | "
                          f"{true(f'{name} written')} | {true(f'{name} last')} |")
             continue
-        cells = [f(v) if v is not None else "n/a" for v in (s["start"], s["best"]["value"], s["last"]["value"])]
+        cells = [f(v) if v is not None else "n/a" for v in (summary["start"], summary["best"]["value"], summary["last"]["value"])]
         lines.append(
-            f"| {name} | {s['score']} | {cells[0]} | {cells[1]} ({s['best']['step']}) | {cells[2]} ({s['last']['step']}) "
-            f"| {s['written']} | {true(origin)} | {true(f'{name} written')} | {true(f'{name} last')} |")
+            f"| {name} | {summary['score']} | {cells[0]} | {cells[1]} ({summary['best']['step']}) | {cells[2]} ({summary['last']['step']}) "
+            f"| {summary['written']} | {true(origin)} | {true(f'{name} written')} | {true(f'{name} last')} |")
     lines += ["", "What each run selected and why:", ""] + selection_lines(runs) + [""]
     return lines
 
@@ -358,8 +361,8 @@ def write_report(conf: dict[str, Any], out: Path, data: dict[str, Any], dataset:
     """``report.md``: the table, the plot, what the numbers show, validation, heatmaps, data, configs, timings."""
     from cyclecorr.eval.report import markdown_table
 
-    t, s = conf["train"], conf["sim"]
-    ccl = ccl_name(t["ccl_loss"])
+    train_conf, sim_conf = conf["train"], conf["sim"]
+    ccl = ccl_name(train_conf["ccl_loss"])
     lines = ["# cyclecorr demo report", ""]
     lines += [
         "The simulator's paper mode (one fixed top-down camera, the 12 objects shuffled every frame), the "
@@ -367,8 +370,8 @@ def write_report(conf: dict[str, Any], out: Path, data: dict[str, Any], dataset:
         + ("collage-supervised training from it on crops of the frames cut out by the recipe's masks (no labels), "
            if runs and "collage" in runs else "")
         + "and keypoint matching on the cross-scene pairs of the paper mode's test set (other scenes). Errors are "
-        f"in test-image pixels ({s['size'][0]}x{s['size'][1]}); the methods ran on images with long side "
-        f"{conf['eval']['resize'] or max(t['size'])}. Rows: the untrained ImageNet features, the untrained start "
+        f"in test-image pixels ({sim_conf['size'][0]}x{sim_conf['size'][1]}); the methods ran on images with long side "
+        f"{conf['eval']['resize'] or max(train_conf['size'])}. Rows: the untrained ImageNet features, the untrained start "
         "every run begins from (PCA head), and for each run the model it wrote (chosen by its validation) and its "
         "last step.", "",
         "## Keypoint matching (mean ± std over keypoints)", "", markdown_table(results),
@@ -391,15 +394,15 @@ def write_report(conf: dict[str, Any], out: Path, data: dict[str, Any], dataset:
     lines += ["", "## Data and recipe", ""]
     reused = "reused from the cache" if data["reused"] else "rendered now"
     lines += [
-        f"- training: {s['train_frames']} unordered RGB frames ({s['size'][0]}x{s['size'][1]}, one fixed top-down "
-        f"camera, the 12 objects shuffled every frame; trained at {t['size'][0]}x{t['size'][1]}), {reused}: "
+        f"- training: {sim_conf['train_frames']} unordered RGB frames ({sim_conf['size'][0]}x{sim_conf['size'][1]}, one fixed top-down "
+        f"camera, the 12 objects shuffled every frame; trained at {train_conf['size'][0]}x{train_conf['size'][1]}), {reused}: "
         f"`{data['train']}` (the true masks beside it, `train-masks/`, are not used for training)",
-        f"- test: {s['bench_scenes']} other scenes, one image each, {reused}: `{data['bench']}`; evaluated "
+        f"- test: {sim_conf['bench_scenes']} other scenes, one image each, {reused}: `{data['bench']}`; evaluated "
         f"{len(dataset.pairs)} cross-scene pairs, {dataset.num_points} keypoints ({len(dataset.images)} images)",
         f"- objects: {', '.join(data['objects'])}",
     ]
     if data.get("val"):
-        lines.append(f"- validation: {s['val_scenes']} labelled scenes drawn like the test set, none of them in it, "
+        lines.append(f"- validation: {sim_conf['val_scenes']} labelled scenes drawn like the test set, none of them in it, "
                      f"{reused}: `{data['val']}` (the runs select by their AUC; the test set stays unseen)")
     if recipe is not None:
         lines.append(f"- recipe: {recipe['message'] or 'none'}; presets {' + '.join(recipe['presets'])} (under the "

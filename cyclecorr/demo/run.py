@@ -49,8 +49,8 @@ def run_demo(conf: dict[str, Any] | None = None, console: Console | None = None)
     out = Path(conf["out"])
     prepare_out(out)
     timer = Timer()
-    t = conf["train"]
-    ccl = ccl_name(t["ccl_loss"])
+    train_conf = conf["train"]
+    ccl = ccl_name(train_conf["ccl_loss"])
 
     console.rule("[bold]1/6 data: simulator, paper mode (fixed top-down camera)")
     with timer.stage("data (simulator)"):
@@ -58,35 +58,35 @@ def run_demo(conf: dict[str, Any] | None = None, console: Console | None = None)
     with timer.stage("recipe (camera test, masks)"):
         recipe = choose_recipe(conf, data, console)
 
-    console.rule(f"[bold]2/6 identical-view training ({t['steps_identical']} steps)")
+    console.rule(f"[bold]2/6 identical-view training ({train_conf['steps_identical']} steps)")
     iv_conf = training_conf(conf, "identical", data["train"], out / "models" / "identical", None, recipe,
                             data["val"])
     with timer.stage("identical-view training"):
         iv = train_with_progress(conf, iv_conf, "identical view", console)
-    runs = {"IV": run_record(iv.parent, t["steps_identical"])}
+    runs = {"IV": run_record(iv.parent, train_conf["steps_identical"])}
     console.print(f"  IV: {runs['IV']['summary']['sentence']}")
 
-    console.rule(f"[bold]3/6 {ccl} training from IV's written model ({t['steps_cycle']} steps)")
-    ccl_conf = training_conf(conf, t["ccl_loss"], data["train"], out / "models" / "ccl", iv, recipe, data["val"])
+    console.rule(f"[bold]3/6 {ccl} training from IV's written model ({train_conf['steps_cycle']} steps)")
+    ccl_conf = training_conf(conf, train_conf["ccl_loss"], data["train"], out / "models" / "ccl", iv, recipe, data["val"])
     with timer.stage("CCL training"):
         ccl_path = train_with_progress(conf, ccl_conf, ccl, console)
-    runs[ccl] = run_record(ccl_path.parent, t["steps_cycle"], start_from="IV")
+    runs[ccl] = run_record(ccl_path.parent, train_conf["steps_cycle"], start_from="IV")
     console.print(f"  {ccl}: {runs[ccl]['summary']['sentence']}")
     confs = {"identical-view training": ("identical", iv_conf), "CCL training": ("ccl", ccl_conf)}
 
     # the README's fixed-camera step: collage-supervised from IV on crops cut out by the recipe's masks
-    if t["steps_collage"] and recipe is not None and recipe.masks:
-        console.rule(f"[bold]4/6 collage training from IV's written model ({t['steps_collage']} steps)")
+    if train_conf["steps_collage"] and recipe is not None and recipe.masks:
+        console.rule(f"[bold]4/6 collage training from IV's written model ({train_conf['steps_collage']} steps)")
         collage_conf = training_conf(conf, "distributional", data["train"], out / "models" / "collage", iv, recipe,
-                                     data["val"] if t["collage_validation"] else None, kind="collage")
+                                     data["val"] if train_conf["collage_validation"] else None, kind="collage")
         with timer.stage("collage training"):
             collage_path = train_with_progress(conf, collage_conf, "collage", console)
-        runs["collage"] = run_record(collage_path.parent, t["steps_collage"], start_from="IV")
+        runs["collage"] = run_record(collage_path.parent, train_conf["steps_collage"], start_from="IV")
         console.print(f"  collage: {runs['collage']['summary']['sentence']}")
         confs["collage training"] = ("collage", collage_conf)
     else:
         console.rule("[bold]4/6 collage training: skipped")
-        console.print("  no collage run: " + ("train.steps_collage is 0" if not t["steps_collage"] else
+        console.print("  no collage run: " + ("train.steps_collage is 0" if not train_conf["steps_collage"] else
                                               "it needs the recipe's foreground masks (a fixed camera)"))
 
     console.rule("[bold]5/6 evaluation: the test set's cross-scene keypoint pairs")
