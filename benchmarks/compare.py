@@ -60,7 +60,7 @@ from common import (  # noqa: E402  (benchmarks/common.py)
     replace_between,
     train_keyed,
 )
-from reuse import config_key, with_former_key_names, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
+from reuse import config_key, keyed_conf, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
 
 BEGIN, END = "<!-- compare:begin -->", "<!-- compare:end -->"
 SPEED_BEGIN, SPEED_END = "<!-- speed:begin -->", "<!-- speed:end -->"
@@ -305,7 +305,7 @@ def run_key(conf: dict[str, Any], section: Path) -> str:
     settings, so a copied run folder is reused in another section with equal settings), and the
     initial weights named by the key of the run that made them (and, for a loss whose meaning
     changed in the code, ``reuse.LOSS_SEMANTICS``)."""
-    settings = with_former_key_names({k: v for k, v in conf.items() if k != "out"})
+    settings = keyed_conf({k: v for k, v in conf.items() if k != "out"})
     init = settings.get("init")
     if init and (Path(init).parent / "done.json").exists():
         settings["init"] = "run:" + json.loads((Path(init).parent / "done.json").read_text())["key"]

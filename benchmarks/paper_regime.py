@@ -75,7 +75,7 @@ from common import (  # noqa: E402  (benchmarks/common.py)
     update_readme,
     verdict,
 )
-from reuse import config_key, matching_record, with_former_key_names, with_loss_semantics  # noqa: E402
+from reuse import config_key, keyed_conf, matching_record, with_loss_semantics  # noqa: E402
 
 BEGIN, END = "<!-- paper:begin -->", "<!-- paper:end -->"
 log = logging.getLogger("paper_regime")
@@ -230,7 +230,7 @@ def run_keys(specs, confs: dict[str, dict[str, Any]], root: Path) -> dict[str, s
     def key(name: str) -> str:
         if name not in keys:
             settings = json.loads(json.dumps(confs[name], default=str).replace(str(root), "<root>"))
-            settings = with_former_key_names(settings)  # renamed keys: the runs made before are reused
+            settings = keyed_conf(settings)  # renamed keys, options added later: the runs made before are reused
             settings.pop("out", None)
             settings["trainer"].pop("max_steps", None)
             if settings["model"].get("freeze_batchnorm"):  # earlier runs: a validation unfroze BatchNorm

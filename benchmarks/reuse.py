@@ -51,6 +51,23 @@ def with_former_key_names(conf: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+# Training configuration sections added after runs were keyed, at the value that changes nothing
+# (the option off): left out of keys (``keyed_conf``), so that work finished before they existed
+# is reused; a run with the option on gets a key of its own.
+ADDED_LATER = {"joint_collage": {"weight": 0.0}}
+
+
+def keyed_conf(conf: dict[str, Any]) -> dict[str, Any]:
+    """The training configuration ``conf`` as keys see it: renamed keys under their former names
+    (``with_former_key_names``) and the sections of ``ADDED_LATER`` left out where they hold their
+    neutral value."""
+    out = with_former_key_names(conf)
+    for section, neutral in ADDED_LATER.items():
+        if out.get(section) == neutral:
+            del out[section]
+    return out
+
+
 def config_key(settings: Any) -> str:
     """A short hash of JSON-able ``settings`` (key order does not matter; paths and other objects by
     their ``str``)."""

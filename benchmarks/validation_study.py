@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 sys.path.insert(0, str(ROOT))
 
 from common import cross_scene_test, train_keyed, update_readme  # noqa: E402  (benchmarks/common.py)
-from reuse import config_key, with_former_key_names, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
+from reuse import config_key, keyed_conf, with_loss_semantics  # noqa: E402  (benchmarks/reuse.py)
 
 import compare  # noqa: E402  (the data sets of the comparison: same generators, same test sets)
 
@@ -132,7 +132,7 @@ def train_run(run_dir: Path, data: dict[str, Any], loss: str, lr: float, seed: i
     # to it) and the test set, whose evaluations (eval.json) the run folder keeps.
     study = run_dir.parents[2]
     # renamed configuration keys under their former names: the runs made before are reused
-    settings = {"conf": with_former_key_names({k: v for k, v in conf.items() if k != "out"}), "test": repr(data["test"]),
+    settings = {"conf": keyed_conf({k: v for k, v in conf.items() if k != "out"}), "test": repr(data["test"]),
                 "resize": data["resize"]}
     if conf["model"]["freeze_batchnorm"]:  # earlier runs: a validation put frozen BatchNorm back in training mode
         settings["batchnorm"] = "frozen through validation"

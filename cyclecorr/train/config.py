@@ -30,7 +30,7 @@ from cyclecorr.conf import (  # noqa: F401 - nested and parse_override are re-ex
 )
 from cyclecorr.foreground.randomize import BACKGROUND_REPLACEMENTS
 from cyclecorr.geometry.augment import PairAugmentation
-from cyclecorr.losses import LOSSES, teacher_losses
+from cyclecorr.losses import LOSSES, needs_correspondences, teacher_losses
 from cyclecorr.losses.combined import REDUCTIONS
 from cyclecorr.models.descriptor import DescriptorNet
 from cyclecorr.models.head_init import HEAD_INITS
@@ -151,6 +151,12 @@ DEFAULT_CONF: dict[str, Any] = {
     # network, updated after every optimizer step) whose descriptors of B the cycle matches
     # through: a slowly moving target for the cycle's middle step instead of the network itself.
     "teacher": {"ema": 0.0},
+    # joint_collage.weight (w): 0 off; else each step of an unordered run with masks (data.masks)
+    # adds w * the distributional loss on a batch of collages of the training frames' objects, cut
+    # out by those masks (the collage kind's pairs with known correspondences, data.collage's
+    # settings; docs/collage.md): the two label-free signals in one training instead of one after
+    # the other.
+    "joint_collage": {"weight": 0.0},
     "trainer": {
         "batch_size": 4,
         "batches_per_epoch": 2000,
@@ -252,6 +258,7 @@ RANGE_RULES: dict[str, tuple[Callable[[Any], bool], str | Callable[[], str]]] = 
     "pairing.mode": _one_of("random", "retrieval"),
     "pairing.k": _POSITIVE,
     "teacher.ema": _FRACTION,
+    "joint_collage.weight": _interval(0),
     "optim.lr": _interval(0, low_open=True),
     "optim.weight_decay": _interval(0),
     "trainer.batch_size": _POSITIVE,
@@ -423,6 +430,14 @@ def check_option_combinations(conf: dict[str, Any]) -> None:
             f"config teacher.ema: {teacher} needs a loss that matches through B ({' or '.join(teacher_losses())}); "
             f"the {conf['loss']['name']!r} loss does not use a teacher's descriptors of B", "teacher.ema"
         )
+    joint = (conf.get("joint_collage") or {}).get("weight", 0.0)
+    if joint:
+        data = conf["data"]
+        if data["kind"] != "unordered" or needs_correspondences(conf["loss"]["name"]):
+            raise ConfigValueError(
+                f"config joint_collage.weight: {joint} adds collages to a run on unordered images (data.kind "
+                f"unordered, a cycle or identical-view loss), not to data.kind {data['kind']!r} with the "
+                f"{conf['loss']['name']!r} loss (for collages alone: data.kind collage)", "joint_collage.weight")
     if (conf.get("pairing") or {}).get("mode", "random") == "retrieval":
         if not is_image_folder(conf["data"]["kind"]):
             raise ConfigValueError(

@@ -13,6 +13,7 @@ This module imports no dataset code until a builder runs, so the configuration c
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any, NamedTuple
 
 from cyclecorr.names import Registry
@@ -112,3 +113,47 @@ def build_dataset(conf: dict[str, Any], images=None):
     if images is not None and kind.image_folder and kind.build is _unordered:
         return _unordered(conf, size, length, scanned=images)
     return kind.build(conf, size, length)
+
+
+class JointCollages:
+    """The items of an unordered image dataset, each with item ``i`` of a :class:`CollageDataset`
+    under ``"collage"`` (``joint_collage.weight``); the length and the order are the frames'. A
+    map-style dataset (a plain class: this module stays free of torch until a builder runs)."""
+
+    def __init__(self, frames, collages) -> None:
+        self.frames, self.collages = frames, collages
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        return {**self.frames[index], "collage": self.collages[index % len(self.collages)]}
+
+
+def with_joint_collages(conf: dict[str, Any], dataset):
+    """``dataset`` itself, or with ``joint_collage.weight`` > 0 a :class:`JointCollages` of it and
+    the collages of its images' objects: crops cut out of ``data.root``'s frames by ``data.masks``,
+    only from the images ``dataset`` trains on (after the validation split: held-out and labelled
+    frames are never pasted), drawn with ``data.collage``'s settings."""
+    if not (conf.get("joint_collage") or {}).get("weight", 0.0):
+        return dataset
+    from cyclecorr.data.collage import CollageDataset
+
+    data, collage = conf["data"], conf["data"]["collage"]
+    if not data["masks"]:
+        raise ValueError("joint_collage.weight: the collages' objects are cut out of the training frames by their "
+                         "masks: set data.masks (cyclecorr train --masks; cyclecorr prepare writes them)")
+    root = Path(data["root"])
+    if not root.is_dir():
+        raise ValueError(f"joint_collage.weight: data.root {root} is not a folder; the collages' objects are cut "
+                         "out of a folder of frames by data.masks")
+    collages = CollageDataset(root, size=tuple(data["size"]), num_points=collage["num_points"], length=len(dataset),
+                              seed=conf["trainer"]["seed"], backgrounds=collage["backgrounds"],
+                              conf={**(collage["conf"] or {}), "mask_dir": data["masks"]})
+    training = {Path(p).resolve() for p in dataset.paths}
+    keep = [i for i, p in enumerate(collages.paths) if Path(p).resolve() in training]
+    if not keep:
+        raise ValueError(f"joint_collage.weight: none of the {len(collages.paths)} images with object crops in "
+                         f"{root} (masks {data['masks']}) is a training image")
+    collages.keep_images(keep)
+    return JointCollages(dataset, collages)

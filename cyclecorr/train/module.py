@@ -52,19 +52,19 @@ from cyclecorr.train.resume import step_seed
 log = logging.getLogger("cyclecorr.train")
 
 
-def loss_conf(conf: dict[str, Any]) -> dict[str, Any]:
-    """The loss section of a training config, in the form the chosen loss class takes: the keys of
-    its ``default_conf``, from the section's flat keys (``loss.temperature``, ``loss.quantile``, ...).
-    A nested default is a sub-loss's settings (cycle+identical: ``cycle``, ``identical``, which name
-    no reduction: the combined loss owns it, losses/combined.py), filled from the same flat keys.
-    An unknown name lists the registered ones."""
+def loss_conf(conf: dict[str, Any], name: str | None = None) -> dict[str, Any]:
+    """The loss section of a training config, in the form the loss class ``name`` (default: the
+    chosen one, ``loss.name``) takes: the keys of its ``default_conf``, from the section's flat keys
+    (``loss.temperature``, ``loss.quantile``, ...). A nested default is a sub-loss's settings
+    (cycle+identical: ``cycle``, ``identical``, which name no reduction: the combined loss owns it,
+    losses/combined.py), filled from the same flat keys. An unknown name lists the registered ones."""
     section = conf["loss"]
 
     def fill(defaults: dict[str, Any]) -> dict[str, Any]:
         return {key: fill(default) if isinstance(default, dict) else section[key]
                 for key, default in defaults.items() if isinstance(default, dict) or (key in section and key != "name")}
 
-    return fill(getattr(LOSSES.get(section["name"]), "default_conf", {}))
+    return fill(getattr(LOSSES.get(name or section["name"]), "default_conf", {}))
 
 
 def anchor_distance(desc: torch.Tensor, desc_start: torch.Tensor) -> torch.Tensor:
@@ -109,6 +109,9 @@ class DescriptorTrainer(pl.LightningModule):
         # Beyond the paper: absent from configurations saved before they existed (then off).
         self.anchor_weight = float((conf.get("anchor") or {}).get("weight", 0.0))
         self.teacher_decay = float((conf.get("teacher") or {}).get("ema", 0.0))
+        self.joint_collage_weight = float((conf.get("joint_collage") or {}).get("weight", 0.0))
+        self.collage_loss = (create_loss("distributional", loss_conf(conf, "distributional"), stride=self.model.stride)
+                             if self.joint_collage_weight > 0 else None)
         check_option_combinations(conf)  # teacher.ema with a loss that matches through B (as build_config checks)
         # Copies of the network as built here; train() sets them again once the start weights are
         # final (PCA head, --init weights), and a resumed run loads them from its checkpoint.
@@ -254,7 +257,9 @@ class DescriptorTrainer(pl.LightningModule):
         replacements = shifted_replacements(images) if kind == "shifted" else None
         return randomize_background(images, masks, replacements, probability=probability)
 
-    def supervised_inputs(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    def supervised_inputs(self, batch: dict[str, torch.Tensor], anchor: bool = True) -> dict[str, torch.Tensor]:
+        """The distributional loss's inputs: A and B described, their given correspondences; with
+        ``anchor`` (and ``anchor.weight``) the drift of both from the start network."""
         n = batch["image_a"].shape[0]
         stack = torch.cat([batch["image_a"], batch["image_b"]])
         desc = self.model(stack)
@@ -265,7 +270,7 @@ class DescriptorTrainer(pl.LightningModule):
             "points_b": batch["points_b"],
             "valid": batch["valid"],
         }
-        if self.anchor_net is not None:
+        if anchor and self.anchor_net is not None:
             data["anchor"] = anchor_distance(desc, mirrored_forward(self.model, self.anchor_net, stack))
         return data
 
@@ -281,6 +286,13 @@ class DescriptorTrainer(pl.LightningModule):
         loss = out.loss
         logs = {f"train/{k}": v for k, v in out.diagnostics.items()}
         logs.update(self.foreground_diagnostics(data, out.per_point))
+        collage = batch.get("collage") if self.collage_loss is not None else None
+        if collage is not None and bool(collage["valid"].any()):
+            # joint_collage.weight: the collages' known correspondences in the same step (no anchor
+            # term on them: the anchor holds the frames' descriptors)
+            term = self.collage_loss(self.supervised_inputs(collage, anchor=False))
+            loss = loss + self.joint_collage_weight * term.loss
+            logs["train/collage"] = float(term.loss.detach())  # unweighted
         if "anchor" in data:
             loss = loss + self.anchor_weight * data["anchor"]
             logs["train/anchor"] = float(data["anchor"].detach())  # unweighted: the drift from the start

@@ -48,7 +48,7 @@ from cyclecorr.train.callbacks import (
     StepsProgressBar,
 )
 from cyclecorr.train.config import check_option_combinations, check_value
-from cyclecorr.train.datasets import DATA_KINDS, build_dataset, is_image_folder
+from cyclecorr.train.datasets import DATA_KINDS, build_dataset, is_image_folder, with_joint_collages
 from cyclecorr.train.module import DescriptorTrainer
 from cyclecorr.train.pairing import retrieval_candidates
 from cyclecorr.train.resume import StepSampler, newest_valid_checkpoint, remove_partial_files
@@ -335,7 +335,8 @@ def train(
     camera = report_camera(dataset, conf)
     validation = build_validation(conf, dataset, out)  # holds its images out of the dataset
     per_epoch = _batches_per_epoch(conf, dataset)
-    loader = _training_loader(conf, dataset, per_epoch, start_step)
+    # joint_collage.weight: collages of the frames the run trains on (after the split), beside them
+    loader = _training_loader(conf, with_joint_collages(conf, dataset), per_epoch, start_step)
     module = _start_module(conf, dataset, ckpt_path, compared)
     _set_retrieval_candidates(conf, dataset, module, out, resuming=ckpt_path is not None)
     _write_run_files(conf, out, camera)

@@ -95,3 +95,15 @@ def test_renamed_configuration_keys_keep_the_key_of_their_former_names():
     assert reuse.config_key(reuse.with_former_key_names(conf)) == reuse.config_key(former)
     assert conf["data"]["rgbd"] == {"gap_range": [1, 10], "num_points": 500}  # a copy: conf is not changed
     assert reuse.with_former_key_names({"loss": {"name": "cycle"}}) == {"loss": {"name": "cycle"}}
+
+
+def test_options_added_later_are_left_out_of_keys_only_at_their_neutral_value():
+    """Runs keyed before ``joint_collage`` existed keep their keys; a run with it on gets another."""
+    from cyclecorr.train.config import build_config, parse_override
+
+    conf = build_config("cpu", [parse_override("loss.name=cycle")])
+    assert conf["joint_collage"] == {"weight": 0.0}
+    before = {k: v for k, v in conf.items() if k != "joint_collage"}  # a configuration of before
+    assert reuse.config_key(reuse.keyed_conf(conf)) == reuse.config_key(reuse.keyed_conf(before))
+    on = {**conf, "joint_collage": {"weight": 0.5}}
+    assert reuse.config_key(reuse.keyed_conf(on)) != reuse.config_key(reuse.keyed_conf(conf))
