@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from reuse import claim, matching_record, set_aside
+from reuse import claim, keyed_conf, matching_record, set_aside, settings_changes
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = Path(os.environ.get("CYCLECORR_DATA", ROOT.parent / "shared" / "data"))
@@ -99,7 +99,7 @@ def train_keyed(conf: dict[str, Any], key: str, *, label: str = "", dataset=None
         return done
     if done is not None and done.get("steps", steps) > steps:
         set_aside(run_dir, f"trained for {done['steps']} steps, {steps} asked")
-    claim(run_dir, key)  # another key (or none): set aside; then this key, before training
+    claim(run_dir, key, changes=_changes(run_dir, conf))  # another key (or none): set aside; then this key
     if resolve_resume(run_dir, "auto")[1] > steps:  # killed in a longer run of the same settings
         set_aside(run_dir, f"has checkpoints past the {steps} steps asked")
         claim(run_dir, key)
@@ -120,6 +120,21 @@ def train_keyed(conf: dict[str, Any], key: str, *, label: str = "", dataset=None
     (run_dir / "done.json").write_text(json.dumps(record, indent=1, default=str))
     log.info("%s: %d steps in %.0f s wall / %.0f s CPU", run_dir.name, steps, record["wall_s"], record["cpu_s"])
     return record
+
+
+def _changes(run_dir: Path, conf: dict[str, Any]) -> str:
+    """How ``conf`` differs from the configuration the run in ``run_dir`` was trained with (its
+    ``config.yaml``), as keys see them; ``""`` when there is none to compare."""
+    import yaml
+
+    try:
+        old = yaml.safe_load((run_dir / "config.yaml").read_text())
+    except (OSError, yaml.YAMLError):
+        return ""
+    if not isinstance(old, dict):
+        return ""
+    return settings_changes(keyed_conf({k: v for k, v in old.items() if k != "out"}),
+                            keyed_conf({k: v for k, v in conf.items() if k != "out"}))
 
 
 # -- paired intervals -----------------------------------------------------------------------------

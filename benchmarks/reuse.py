@@ -103,14 +103,31 @@ def set_aside(folder: Path, reason: str) -> Path | None:
     return target
 
 
-def claim(folder: Path, key: str, marker: str = "key.json") -> None:
+def settings_changes(old: Any, new: Any, limit: int = 8) -> str:
+    """The leaves where two nested settings differ, as ``a.b: 0 -> 1`` joined by ``, `` (at most
+    ``limit``, then how many more); ``""`` when they agree."""
+    def leaves(x: Any, prefix: str = "") -> dict[str, Any]:
+        if isinstance(x, dict):
+            return {k: v for key, val in x.items() for k, v in leaves(val, f"{prefix}{key}.").items()}
+        return {prefix[:-1]: x}
+
+    a, b = leaves(old), leaves(new)
+    changed = [f"{k}: {a.get(k, '(absent)')} -> {b.get(k, '(absent)')}"
+               for k in sorted(a.keys() | b.keys()) if a.get(k, ...) != b.get(k, ...)]
+    more = f" and {len(changed) - limit} more" if len(changed) > limit else ""
+    return ", ".join(changed[:limit]) + more
+
+
+def claim(folder: Path, key: str, marker: str = "key.json", changes: str = "") -> None:
     """Make ``folder`` hold the work of ``key``: a folder written for another key (or before keys
     existed) is set aside, then ``folder/marker`` records ``key`` (before the work starts, so a
-    killed run is continued only with the same settings)."""
+    killed run is continued only with the same settings). ``changes``: what differs from the
+    folder's settings, for the message (``settings_changes``)."""
     folder = Path(folder)
     if folder.exists() and any(folder.iterdir()):
         record = read_record(folder / marker)
         if record is None or record.get("key") != key:
-            set_aside(folder, "made with other settings" if record else "made without a settings key")
+            why = "made with other settings" if record else "made without a settings key"
+            set_aside(folder, f"{why} ({changes})" if changes else why)
     folder.mkdir(parents=True, exist_ok=True)
     (folder / marker).write_text(json.dumps({"key": key}))

@@ -54,7 +54,7 @@ def test_readme_section_is_replaced_between_its_markers_only(tmp_path):
         == "<!-- c:end --> x <!-- c:begin -->\n\n<!-- c:begin -->\ny\n<!-- c:end -->\n"
 
 
-def test_train_keyed_trains_once_per_key_and_sets_other_settings_aside(tmp_path, monkeypatch):
+def test_train_keyed_trains_once_per_key_and_sets_other_settings_aside(tmp_path, monkeypatch, caplog):
     """Training itself is replaced by a recorder: what is tested is when a run is trained, reused,
     continued or set aside."""
     import json
@@ -85,6 +85,9 @@ def test_train_keyed_trains_once_per_key_and_sets_other_settings_aside(tmp_path,
     conf10 = {**conf, "trainer": {"max_steps": 10}}
     common.train_keyed(conf10, "k1")  # same settings, longer: continued in place
     assert calls[-1] == ("r", 10) and not (tmp_path / "r.old-1").exists()
-    common.train_keyed(conf10, "k2", keep_checkpoints=False)  # other settings: set aside, trained again
+    (tmp_path / "r" / "config.yaml").write_text("trainer:\n  max_steps: 10\nloss: {name: identical}\n")
+    with caplog.at_level("WARNING"):  # other settings: set aside (saying what changed), trained again
+        common.train_keyed({**conf10, "loss": {"name": "cycle"}}, "k2", keep_checkpoints=False)
+    assert "loss.name: identical -> cycle" in caplog.text
     assert (tmp_path / "r.old-1" / "done.json").is_file() and calls[-1] == ("r", 10) and len(calls) == 3
     assert not list((tmp_path / "r" / "checkpoints").glob("*.ckpt"))

@@ -48,6 +48,24 @@ def test_claim_sets_aside_a_folder_of_other_settings_and_keeps_one_of_the_same(t
     assert (tmp_path / "run.old-2").is_dir()
 
 
+def test_settings_changes_names_each_differing_leaf():
+    old = {"data": {"num_workers": 0, "size": [240, 320]}, "optim": {"lr": 3e-4}}
+    new = {"data": {"num_workers": 1, "size": [240, 320]}, "optim": {"lr": 3e-4}, "extra": {"w": 1}}
+    assert reuse.settings_changes(old, new) == "data.num_workers: 0 -> 1, extra.w: (absent) -> 1"
+    assert reuse.settings_changes(old, old) == ""
+    many = reuse.settings_changes({f"k{i}": i for i in range(5)}, {}, limit=2)
+    assert many == "k0: 0 -> (absent), k1: 1 -> (absent) and 3 more"
+
+
+def test_claim_says_what_changed_when_it_sets_a_folder_aside(tmp_path, caplog):
+    run = tmp_path / "run"
+    reuse.claim(run, "k1")
+    (run / "weights").write_text("k1")
+    with caplog.at_level("WARNING"):
+        reuse.claim(run, "k2", changes="data.num_workers: 0 -> 1")
+    assert "made with other settings (data.num_workers: 0 -> 1)" in caplog.text and "run.old-1" in caplog.text
+
+
 def test_only_the_combined_loss_gets_a_semantics_marker():
     assert reuse.with_loss_semantics({"a": 1}, "cycle") == {"a": 1}
     assert "loss_semantics" in reuse.with_loss_semantics({"a": 1}, "cycle+identical")
