@@ -54,6 +54,13 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 TARGETS = {"loss": 0.05, "step": 1.15, "eval_outside": 0.10, "track_overhead": 0.10}
+# The unordered losses timed alone on one step's descriptors.
+LOSS_ALONE = ("identical", "cycle", "cycle+identical")
+
+
+def share(value: float | None) -> str:
+    """A ratio as a percentage; ``n/a`` for one not measured."""
+    return "n/a" if value is None else f"{value:.1%}"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -212,7 +219,7 @@ def job_train(spec: dict) -> dict:
     from torch.utils.data import DataLoader
 
     from cyclecorr.data.folder import UnorderedImageDataset
-    from cyclecorr.losses import create_loss
+    from cyclecorr.losses import create_loss, uses_image_b
     from cyclecorr.train.config import build_config
     from cyclecorr.train.module import DescriptorTrainer, loss_conf
 
@@ -301,11 +308,14 @@ def job_train(spec: dict) -> dict:
 
     # Each unordered loss alone (forward + backward) on the same descriptors, as loss_speed.py did.
     batch = {k: v.to(device) if torch.is_tensor(v) else v for k, v in next(it).items()}
-    losses = {name: create_loss(name, loss_conf(build_config(None, [{"loss": {"name": name}}])), stride=net.stride)
-              for name in ("identical", "cycle", "cycle+identical")}
-    per_loss = {name: [] for name in losses}
     with forward_timer(net, clock, detach=True) as rec, autocast(torch, device, spec["precision"]):
         data = module.unordered_inputs(batch)
+    # A step whose loss needs no third image (identical view) describes none: the losses that
+    # need one are not timed (None).
+    names = [n for n in LOSS_ALONE if data.get("desc_b") is not None or not uses_image_b(n)]
+    losses = {name: create_loss(name, loss_conf(build_config(None, [{"loss": {"name": name}}])), stride=net.stride)
+              for name in names}
+    per_loss = {name: [] for name in losses}
     leaf = rec["leaves"][0]
     for _ in range(max(spec["repeats"], 3)):
         for name, fn in losses.items():
@@ -337,7 +347,8 @@ def job_train(spec: dict) -> dict:
         "ratio_augment": ratio("augment"),
         "ratio_optimizer": ratio("optimizer"),
         "ratio_intrinsic_data": med["intrinsic_data"] / med["backbone"],
-        "loss_only_ratio": {name: median(v) / med["backbone"] for name, v in per_loss.items()},
+        "loss_only_ratio": {name: median(per_loss[name]) / med["backbone"] if name in per_loss else None
+                            for name in LOSS_ALONE},
         "images_per_s": b / med["total"],
         "rss_setup_mb": rss_setup,
         "rss_peak_mb": rss_peak,
@@ -507,7 +518,7 @@ def print_train(name: str, size: str, r: dict) -> None:
     )
     print(
         "         loss alone / backbone: "
-        + ", ".join(f"{k} {v:.1%}" for k, v in r["loss_only_ratio"].items())
+        + ", ".join(f"{k} {share(v)}" for k, v in r["loss_only_ratio"].items())
         + f"   memory: {mem}   load {r['load_before']} -> {r['load_after']}"
     )
     if "unsplit_step_s" in r:
@@ -566,7 +577,7 @@ def markdown_summary(results: dict) -> str:
             lines.append(
                 f"| {r['backbone']} | {r['size']} | {r['median_s']['total']:.2f} | {r['backbone_s']:.2f} | {r['ratio_loss']:.1%} | "
                 f"{r['ratio_step']:.3f} | {r['ratio_data_stall']:.1%} | {r['ratio_augment']:.1%} | {r['ratio_optimizer']:.1%} | "
-                f"{lo['identical']:.1%} / {lo['cycle']:.1%} / {lo['cycle+identical']:.1%} | {r['images_per_s']:.2f} | {mem} | {load_s} |"
+                f"{' / '.join(share(lo.get(n)) for n in LOSS_ALONE)} | {r['images_per_s']:.2f} | {mem} | {load_s} |"
             )
         lines.append("")
     rows = [r for r in results["results"] if r["part"] == "eval"]

@@ -79,3 +79,15 @@ def test_gpu_script_logic_on_cpu_quick():
         line = next(ln for ln in proc.stdout.splitlines() if ln.strip().startswith(part))
         assert "not measured" not in line, line
     assert "loss/backbone" in proc.stdout and "peak RSS" in proc.stdout
+
+
+def test_a_step_of_identical_view_is_timed_and_the_losses_needing_b_are_not():
+    """Identical view describes no third image: the step is measured, cycle alone is ``n/a``."""
+    proc = subprocess.run(
+        [sys.executable, str(BENCH / "speed.py"), "--quick", "--parts", "train", "--loss", "identical",
+         "--backbones", "efficientnet_lite0", "--workers", "0"],
+        capture_output=True, text=True, timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    row = next(ln for ln in proc.stdout.splitlines() if ln.startswith("| efficientnet_lite0"))
+    assert "not measured" not in row and " / n/a / n/a |" in row, row
